@@ -182,22 +182,33 @@ class HybridController:
         """Advance ``n`` ticks for which no measurement came (the rig's clock ran ahead).
 
         On a real-time target the rig keeps sampling when the host misses
-        samples. The virtual substructure integrates on over the missed ticks
-        with the last interface force held (ZOH) and the external force of
-        each tick, and the tick counter moves on, so the basis and the
-        excitation stay phase-locked to the rig's time. The gap-rate estimate
-        restarts (its next value is 0: no false power spike). LMS and
-        supervisor do not act on ticks without a measurement.
+        samples. Every state that runs on the rig's clock moves on with it:
+        the virtual substructure integrates over the missed ticks with the last
+        interface force held (ZOH) and the external force of each tick; the
+        peak filter is fed the feedforward it would have had (the current
+        ``theta`` on each tick's basis; during identification the probe), so
+        it stays phase-locked to the rig instead of lagging a sample per miss;
+        the tick counter moves on, so basis and excitation stay locked too.
+        The gap-rate estimate restarts (its next value is 0: no false power
+        spike). LMS and supervisor do not act on ticks without a measurement.
+        The demands computed for the missed ticks are never applied (the
+        target held its last demand); ``u`` is left at the last one sent.
         """
         f_b = -np.atleast_1d(np.asarray(force, dtype=float))
         f_ext = np.zeros(self.virtual.n_dof)
+        peak = self.peak
         for _ in range(int(n)):
-            t = self.k * self.dt
+            k = self.k
+            t = k * self.dt
             if self.phase == ADAPTATION:
                 ramp = 1.0 if t >= self.ramp_s else t / self.ramp_s
                 np.multiply(self.f_ext_amp, ramp * math.cos(self.omega0 * t), out=f_ext)
+                if peak is not None:
+                    peak.step(self.basis.matrix(t) @ self.lms.theta)
+            elif peak is not None:
+                peak.step(np.asarray(self.identifier.demand(k), dtype=float).reshape(-1))
             self.virtual.step(f_b, f_ext)
-            self.k += 1
+            self.k = k + 1
         self.rate.reset()
 
     def step_siso(self, y_exp: float, force: float) -> float:

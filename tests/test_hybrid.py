@@ -157,3 +157,80 @@ def test_skip_keeps_the_virtual_time_locked_to_the_rig(numerical_cfg):
     np.testing.assert_allclose(b.virtual.x, a.virtual.x, rtol=1e-12, atol=1e-18)
     b.step(y, f)
     assert b.gap_rate[0] == 0.0        # the rate estimate restarted: no false power spike
+
+
+@pytest.mark.parametrize("siso", [True, False])
+def test_skip_keeps_the_peak_filter_locked_to_the_rig(numerical_cfg, siso):
+    """Missed samples do not shift the demand: the peak filter runs on through them.
+
+    ``a`` gets every tick; ``b`` misses three of them (the same held force).
+    With the adaptation frozen (mu ~ 0) the demand depends on the rig's time
+    only, so after the miss both must send the same demand. A peak filter that
+    stood still over the miss would lag by three samples (16 deg at 50 Hz).
+    """
+    cfg = numerical_cfg("adaptation.mu_init=1e-12", "supervisor.enabled=false")
+    assert cfg["peak_filter"]["enabled"]
+    a, b = build_controller(cfg), build_controller(cfg)
+    P = np.array([[0.5, -0.2], [0.2, 0.5]])
+    for c in (a, b):
+        c.use_scalar(siso)
+        c.start_adaptation(P)
+        c.lms.theta[:] = [1e-3, 4e-4]
+    y, f = 1e-4, 0.2
+    def tick(c):
+        return c.step_siso(y, f) if siso else float(c.step(np.full(1, y), np.full(1, f))[0])
+    for _ in range(2000):
+        tick(a), tick(b)
+    for _ in range(3):
+        tick(a)
+    b.skip(3, np.full(1, f))
+    assert b.k == a.k
+    ua, ub = [tick(a) for _ in range(200)], [tick(b) for _ in range(200)]
+    np.testing.assert_allclose(ub, ua, rtol=1e-9, atol=1e-12)
+    assert max(map(abs, ua)) > 1e-4          # the demand is not trivially zero
+
+
+
+@pytest.mark.slow
+def test_missed_samples_do_not_stop_the_synchronization(tmp_path):
+    """The host misses 2 % of the rig's samples (as over a jittery link): the test still synchronizes.
+
+    The validation's 10 Hz case on the linear rig at 2 kHz (the HIL rate),
+    supervised, mu_init = 30/s. On a seeded 2 % of the ticks the rig runs on
+    one more control period with the demand held, so the loop sees the rig's
+    clock jump and skips (:meth:`HybridController.skip`). With a peak filter
+    that stood still over the misses this run ended with mu = 0 and a gap of
+    22 % of y_amp^VIR; now it meets the validation's final-gap criterion
+    (measured: 3.1 %, mu 13.9/s, 454 samples missed).
+    """
+    import tomllib
+
+    from experiments import validation as val
+    from rig_sim.config import load_config
+    from rig_sim.sim import make_sim_rig
+
+    class MissingSamplesRig:
+        def __init__(self, rig, p, seed):
+            self._rig, self._p, self._rng, self.missed = rig, p, np.random.default_rng(seed), 0
+
+        def __getattr__(self, name):
+            return getattr(self._rig, name)
+
+        def write(self, cmd):
+            self._rig.write(cmd)
+            if self._rig._ticks > 8000 and self._rng.random() < self._p:   # adaptation phase
+                self._rig.write(cmd)          # a period whose sample the host never saw
+                self.missed += 1
+
+    dt = 5e-4
+    case = {**val.CASES[0], "mu_init": 30.0}
+    base = tomllib.loads(val.BASE_CONFIG.read_text())
+    cfg = load_config(base=base, overrides=[*val.case_overrides(case, dt), f"run.dt={dt}", "run.name=missed"])
+    rig = MissingSamplesRig(make_sim_rig(cfg), 0.02, seed=1)
+    res = run_hybrid_test(cfg, tmp_path, rig=rig)
+    assert res.stop_reason == "completed", res.message
+    assert rig.missed > 300
+    m = val.analyze(val.adaptation_ticks(res.log_path), cfg)
+    print(f"{rig.missed} samples missed: final gap {m['final_gap_rel']:.4f} y_amp^VIR, final mu {m['final_mu']:.3g}/s")
+    assert m["final_gap_rel"] <= 0.05
+    assert 0.0 < m["final_mu"] < case["mu_init"]
