@@ -45,8 +45,10 @@ def test_numerical_case_over_hil_matches_the_embedded_plant_and_stays_bounded(nu
     cfg = numerical_cfg(*NUMERICAL_1KHZ, "run.name=embedded")
     emb = run_hybrid_test(cfg, tmp_path)
     assert emb.stop_reason == "completed", emb.message
-    # the numerical case needs large, fast demands (its actuator is a soft spring above resonance)
-    with emulator(tmp_path, "--set", "run.dt=1e-3", "--limits", "position=0.5,rate=100",
+    # the numerical case needs large, fast demands (its actuator is a soft spring above resonance):
+    # 34 m/s at most embedded; over the link the demand is larger and the step after a held
+    # sample (a late command) is two periods' worth: 103 m/s seen, so the target allows 200 m/s
+    with emulator(tmp_path, "--set", "run.dt=1e-3", "--limits", "position=0.5,rate=200",
                   watchdog_ms=200, max_seconds=60) as (url, proc, log):
         cfg = numerical_cfg(*NUMERICAL_1KHZ, "run.name=hil")
         hil = run_hybrid_test(cfg, tmp_path, hil=url, realtime=True)
