@@ -206,7 +206,7 @@ class HybridController:
                 if peak is not None:
                     peak.step(self.basis.matrix(t) @ self.lms.theta)
             elif peak is not None:
-                peak.step(np.asarray(self.identifier.demand(k), dtype=float).reshape(-1))
+                peak.step(self.identifier.demand(k))
             self.virtual.step(f_b, f_ext)
             self.k = k + 1
         self.rate.reset()

@@ -34,9 +34,9 @@ def _case(f):
     return next(c for c in val.CASES if c["frequency_hz"] == f)
 
 
-def _cfg(case, *extra):
+def _cfg(case, *extra, dt=val.CASES_DT):
     base = tomllib.loads(val.BASE_CONFIG.read_text())
-    return load_config(base=base, overrides=[*val.case_overrides(case), *extra])
+    return load_config(base=base, overrides=[*val.case_overrides(case, dt), f"run.dt={dt!r}", *extra])
 
 
 @pytest.fixture(scope="module")
@@ -156,3 +156,48 @@ def test_three_harmonics_synchronize_the_2nd_and_3rd(harmonic_spectra):
     floor = 1e-3 * s1["y_exp"][0]
     assert s3["gap"][1] <= max(0.1 * s1["gap"][1], floor), (s1["gap"], s3["gap"])
     assert s3["gap"][0] <= max(0.1 * s1["gap"][0], floor)
+
+
+class _MissingSamplesRig:
+    """A rig that runs one more control period, demand held, on a seeded share of the ticks
+    after the first ``after`` ones: samples the host never saw, as over a jittery link."""
+
+    def __init__(self, rig, p, seed, after):
+        self._rig, self._p, self._rng, self._after = rig, p, np.random.default_rng(seed), after
+        self.writes = self.missed = 0
+
+    def __getattr__(self, name):
+        return getattr(self._rig, name)
+
+    def write(self, cmd):
+        self._rig.write(cmd)
+        self.writes += 1
+        if self.writes > self._after and self._rng.random() < self._p:
+            self._rig.write(cmd)
+            self.missed += 1
+
+
+def test_missed_samples_do_not_stop_the_synchronization(tmp_path):
+    """The host misses 2 % of the rig's samples (as over a jittery link): the test still synchronizes.
+
+    The 10 Hz case at 2 kHz (the HIL rate), supervised, mu_init = 30/s. On a
+    seeded 2 % of the adaptation's ticks the rig runs on one more period with
+    the demand held, so the loop sees the rig's clock jump and skips
+    (:meth:`HybridController.skip`). With a peak filter that stood still over
+    the misses this run ended with mu = 0 and a gap of 22 % of y_amp^VIR; now
+    it meets the final-gap criterion (measured: 3.1 %, mu 13.9/s, 454 missed).
+    """
+    from rig_sim.sim import make_sim_rig
+
+    case = {**_case(10.0), "mu_init": 30.0}
+    cfg = _cfg(case, "run.name=missed", dt=5e-4)
+    ident = cfg["identification"]
+    n_ident = int(round((ident["settle_s"] + ident["record_s"]) / cfg["run"]["dt"]))
+    rig = _MissingSamplesRig(make_sim_rig(cfg), 0.02, seed=1, after=n_ident)
+    res = run_hybrid_test(cfg, tmp_path, rig=rig)
+    assert res.stop_reason == "completed", res.message
+    assert rig.missed > 300
+    m = val.analyze(val.adaptation_ticks(res.log_path), cfg)
+    print(f"{rig.missed} samples missed: final gap {m['final_gap_rel']:.4f} y_amp^VIR, final mu {m['final_mu']:.3g}/s")
+    assert m["final_gap_rel"] <= 0.05
+    assert 0.0 < m["final_mu"] < case["mu_init"]
