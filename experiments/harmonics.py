@@ -31,7 +31,7 @@ import numpy as np  # noqa: E402
 from controller.identification import fit_harmonics  # noqa: E402
 from rig_sim.config import ConfigError, load_config  # noqa: E402
 from rig_sim.experiment import (Progress, experiment_config, experiment_parser, fail, n_jobs_for,  # noqa: E402
-                                report, run_parallel, write_summary)
+                                report, run_parallel, save_figure, write_summary)
 from rig_sim.experiment import adaptation_ticks as _adaptation_ticks  # noqa: E402
 from rig_sim.loop import run_hybrid_test  # noqa: E402
 
@@ -116,11 +116,7 @@ def make_figures(out: pathlib.Path, data: dict) -> list[pathlib.Path]:
     axes[-1][1].set_xlabel(r"harmonic of $\Omega_0$")
     fig.suptitle(f"Interface displacements at {f0:g} Hz for 1-{ns[-1]} harmonics in the basis (cf. Fig. 8)",
                  fontsize=11)
-    fig.tight_layout()
-    p = out / "fig8_harmonics.png"
-    fig.savefig(p, dpi=100)
-    plt.close(fig)
-    figs.append(p)
+    figs.append(save_figure(fig, out / "fig8_harmonics.png", dpi=100))
     # the gap spectra side by side
     fig, ax = plt.subplots(figsize=(7, 3.8))
     w = 0.8 / len(ns)
@@ -135,11 +131,7 @@ def make_figures(out: pathlib.Path, data: dict) -> list[pathlib.Path]:
     ax.grid(True, alpha=0.3, axis="y")
     ax.legend(fontsize=8)
     ax.set_title("Spectrum of the interface gap (last periods)", fontsize=10)
-    fig.tight_layout()
-    p = out / "fig8_gap_spectrum.png"
-    fig.savefig(p, dpi=100)
-    plt.close(fig)
-    figs.append(p)
+    figs.append(save_figure(fig, out / "fig8_gap_spectrum.png", dpi=100))
     return figs
 
 

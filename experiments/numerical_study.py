@@ -34,7 +34,7 @@ from controller.identification import response_from_p_gu  # noqa: E402
 from controller.plants import lumped_mass_gap_response  # noqa: E402
 from controller.reference import reference_metrics_joined  # noqa: E402
 from rig_sim.experiment import (Progress, experiment_config, experiment_parser, n_jobs_for,  # noqa: E402
-                                report, run_parallel, write_summary)
+                                report, run_parallel, save_figure, write_summary)
 from rig_sim.loop import run_hybrid_test, save_p_gu  # noqa: E402
 
 BASE_CONFIG = ROOT / "configs" / "numerical_study.toml"
@@ -151,11 +151,7 @@ def make_figures(out: pathlib.Path, results: dict, plan, ref, cfg: dict) -> list
         ax.grid(True, alpha=0.3)
         ax.set_title(f"adaptation gain, sweep of {sym[key]} (others as Table 2)", fontsize=9)
     axes[-1].set_xlabel("time in adaptation phase [s]")
-    fig.tight_layout()
-    p = out / "fig5_adaptation_gain.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    figs.append(p)
+    figs.append(save_figure(fig, out / "fig5_adaptation_gain.png", dpi=110))
     # Fig. 6: leakage, power inflow, energy inflow and gap envelope for the Delta_down a_mu sweep
     fig, axes = plt.subplots(4, 1, figsize=(8, 11), sharex=True)
     for val, name in runs_of("da_mu_down"):
@@ -181,11 +177,7 @@ def make_figures(out: pathlib.Path, results: dict, plan, ref, cfg: dict) -> list
     for ax in axes:
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=7)
-    fig.tight_layout()
-    p = out / "fig6_power_and_gap.png"
-    fig.savefig(p, dpi=110)
-    plt.close(fig)
-    figs.append(p)
+    figs.append(save_figure(fig, out / "fig6_power_and_gap.png", dpi=110))
     return figs
 
 

@@ -40,7 +40,7 @@ import numpy as np  # noqa: E402
 from rig_sim.config import ConfigError, load_config  # noqa: E402
 from rig_sim.driver import Status  # noqa: E402
 from rig_sim.experiment import (Progress, experiment_config, experiment_parser, fail, md_table,  # noqa: E402
-                                n_jobs_for, report, run_parallel, write_summary)
+                                n_jobs_for, report, run_parallel, save_figure, write_summary)
 from rig_sim.experiment import adaptation_ticks as _adaptation_ticks  # noqa: E402
 from rig_sim.loop import run_hybrid_test, save_p_gu  # noqa: E402
 
@@ -301,11 +301,7 @@ def make_figures(out: pathlib.Path, data: dict, cases: list, extra: dict) -> lis
         axes[-1][1].set_xlabel("t [s]")
         axes[-1][2].set_xlabel("t [s]")
         fig.suptitle(f"Learning curve and interface synchronization {fig_title}", fontsize=11)
-        fig.tight_layout()
-        p = out / fig_name
-        fig.savefig(p, dpi=100)
-        plt.close(fig)
-        figs.append(p)
+        figs.append(save_figure(fig, out / fig_name, dpi=100))
 
     # Fig. 10 (unsupervised) and Fig. 12 (supervised): power and energy inflow to the actuation system
     for fig_name, mode, fig_title in (("fig10_unsupervised_power_energy.png", "unsup", "without"),
@@ -335,11 +331,7 @@ def make_figures(out: pathlib.Path, data: dict, cases: list, extra: dict) -> lis
         axes[-1][1].set_xlabel("time in adaptation phase [s]")
         fig.suptitle(f"Power and energy inflow to the actuation system {fig_title} power-flow supervision",
                      fontsize=11)
-        fig.tight_layout()
-        p = out / fig_name
-        fig.savefig(p, dpi=100)
-        plt.close(fig)
-        figs.append(p)
+        figs.append(save_figure(fig, out / fig_name, dpi=100))
 
     # Fig. 11: adaptation gain and leakage factor with supervision
     fig, axes = plt.subplots(1, 2, figsize=(12, 3.8))
@@ -361,11 +353,7 @@ def make_figures(out: pathlib.Path, data: dict, cases: list, extra: dict) -> lis
         ax.legend(fontsize=8)
         ax.set_xlim(0, 2.0)
     fig.suptitle("Adaptation gain and leakage factor with power-flow supervision (first 2 s)", fontsize=11)
-    fig.tight_layout()
-    p = out / "fig11_supervised_mu_nu.png"
-    fig.savefig(p, dpi=100)
-    plt.close(fig)
-    figs.append(p)
+    figs.append(save_figure(fig, out / "fig11_supervised_mu_nu.png", dpi=100))
 
     # the gap-rate estimate: mu with and without the low pass; P_in noise in steady state
     raw = extra.get("raw_rate_name")
@@ -405,11 +393,7 @@ def make_figures(out: pathlib.Path, data: dict, cases: list, extra: dict) -> lis
             axes[2].legend(fontsize=8)
         fig.suptitle(f"Gap-rate estimate at {RAW_RATE_HZ:g} Hz: differentiated gap with and without low pass",
                      fontsize=11)
-        fig.tight_layout()
-        p = out / "fig_gap_rate_estimate.png"
-        fig.savefig(p, dpi=100)
-        plt.close(fig)
-        figs.append(p)
+        figs.append(save_figure(fig, out / "fig_gap_rate_estimate.png", dpi=100))
     return figs
 
 

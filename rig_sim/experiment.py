@@ -170,3 +170,12 @@ def adaptation_ticks(path, keys, rebase: bool = True) -> dict:
     if rebase and out["t"].size:
         out["t"] = out["t"] - out["t"][0]
     return out
+
+
+def save_figure(fig, path: pathlib.Path, dpi: int = 100) -> pathlib.Path:
+    """Lay out, write and close a matplotlib figure; return its path."""
+    import matplotlib.pyplot as plt
+    fig.tight_layout()
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
