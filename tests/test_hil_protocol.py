@@ -125,6 +125,23 @@ def test_seq_arithmetic_wraps():
     assert P.seq_diff(2, 2**32 - 2) == 4 and P.seq_diff(2**32 - 2, 2) == -4
 
 
+def test_seq_window_tells_new_duplicate_and_old_across_the_wrap():
+    w = P.SeqWindow()
+    start = 2**32 - 3
+    assert w.check(start) == "new"
+    assert w.check(start) == "dup"
+    assert [w.check((start + i) & P.U32) for i in (1, 2, 4, 5)] == ["new"] * 4   # across the wrap
+    assert w.hi == (start + 5) & P.U32
+    assert w.check((start + 3) & P.U32) == "old"     # reordered, inside the window: remembered
+    assert w.check((start + 3) & P.U32) == "dup"
+    assert w.check((start + 4) & P.U32) == "dup"
+    assert w.check((start + 5 - 64) & P.U32) == "old"  # beyond the window: old, never dup
+    assert w.check((start + 5 - 64) & P.U32) == "old"
+    assert w.check((start + 5 + 100) & P.U32) == "new"  # a jump wider than the window
+    assert w.mask == 1
+    assert w.check((start + 5) & P.U32) == "old"
+
+
 # -- rejection of every malformed class --------------------------------------------
 def reseal(b: bytearray) -> bytes:
     struct.pack_into("<I", b, len(b) - 4, zlib.crc32(bytes(b[:-4])))

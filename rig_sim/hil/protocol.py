@@ -320,6 +320,42 @@ def seq_newer(a: int, b: int) -> bool:
     return 0 < ((a - b) & U32) < (1 << 31)
 
 
+class SeqWindow:
+    """A receiver's view of the sender's sequence numbers: the highest seen and a 64-wide window.
+
+    :meth:`check` says whether a packet is ``"new"`` (newer than any seen; it
+    becomes the highest), ``"dup"`` (seen before, within the window) or
+    ``"old"`` (older than the highest; remembered if within the window).
+    """
+
+    __slots__ = ("hi", "mask")
+    WIDTH = 64
+
+    def __init__(self):
+        self.hi: int | None = None   # highest seq received
+        self.mask = 0                # bit i: seq hi - i seen
+
+    def check(self, seq: int) -> str:
+        """``'new'``, ``'dup'`` or ``'old'`` for sequence number ``seq`` (RFC 1982 arithmetic)."""
+        w = self.WIDTH
+        if self.hi is None:
+            self.hi, self.mask = seq, 1
+            return "new"
+        d = (seq - self.hi) & U32
+        if d == 0:
+            return "dup"
+        if d < (1 << 31):
+            self.mask = ((self.mask << d) | 1) & ((1 << w) - 1) if d < w else 1
+            self.hi = seq
+            return "new"
+        back = (self.hi - seq) & U32
+        if back < w:
+            if self.mask >> back & 1:
+                return "dup"
+            self.mask |= 1 << back
+        return "old"
+
+
 # -- packing -----------------------------------------------------------------
 def _finish(body: bytes) -> bytes:
     return body + CRC.pack(zlib.crc32(body))

@@ -199,8 +199,7 @@ class _Session:
     def __init__(self, sid: int, peer, n: int):
         self.sid = sid
         self.peer = peer
-        self.rx_hi = None          # highest seq received from the host
-        self.rx_mask = 0           # bit i: seq rx_hi - i seen
+        self.seq_check = P.SeqWindow().check   # the host's sequence numbers: 'new', 'dup' or 'old'
         self.tx_seq = 0
         self.state = TargetState.DISABLED
         self.trip = Trip.NONE
@@ -233,24 +232,6 @@ class _Session:
         self.saturated = False
         self.prev_pos = None
         self.counters = dict.fromkeys(P.COUNTER_NAMES, 0)
-
-    def seq_check(self, seq: int) -> str:
-        """'new', 'dup' or 'old' (RFC 1982 window of 64)."""
-        if self.rx_hi is None:
-            self.rx_hi, self.rx_mask = seq, 1
-            return "new"
-        d = (seq - self.rx_hi) & P.U32
-        if d == 0:
-            return "dup"
-        if d < (1 << 31):
-            self.rx_mask = ((self.rx_mask << d) | 1) & ((1 << 64) - 1) if d < 64 else 1
-            self.rx_hi = seq
-            return "new"
-        back = (self.rx_hi - seq) & P.U32
-        if back >= 64 or self.rx_mask >> back & 1:
-            return "dup" if back < 64 else "old"
-        self.rx_mask |= 1 << back
-        return "old"
 
 
 class Emulator:

@@ -135,8 +135,7 @@ class UdpRigDriver(RigDriver):
 
     def _reset_link(self) -> None:
         self._tx_seq = secrets.randbits(32)
-        self._rx_hi = None
-        self._rx_mask = 0
+        self._seq_check = P.SeqWindow().check   # the target's sequence numbers
         self._rx: P.MeasurementMsg | None = None   # newest measurement received
         self._rx_t = 0                             # its arrival time [ns]
         self._rx_sample = -1
@@ -175,24 +174,6 @@ class UdpRigDriver(RigDriver):
         return ev
 
     # -- packets in ----------------------------------------------------------------
-    def _seq_check(self, seq: int) -> str:
-        if self._rx_hi is None:
-            self._rx_hi, self._rx_mask = seq, 1
-            return "new"
-        d = (seq - self._rx_hi) & P.U32
-        if d == 0:
-            return "dup"
-        if d < (1 << 31):
-            self._rx_mask = ((self._rx_mask << d) | 1) & ((1 << 64) - 1) if d < 64 else 1
-            self._rx_hi = seq
-            return "new"
-        back = (self._rx_hi - seq) & P.U32
-        if back < 64 and self._rx_mask >> back & 1:
-            return "dup"
-        if back < 64:
-            self._rx_mask |= 1 << back
-        return "old"
-
     def _datagram(self, data: bytes, t_rx: int) -> None:
         c = self.counters
         try:
