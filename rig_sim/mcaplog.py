@@ -880,8 +880,31 @@ class _FrameReader:
                 self.buf += data
 
 
+def _lower_priority() -> str:
+    """Make the writer yield the CPU to everything else (the paced loop above all).
+
+    Compressing a chunk costs the writer 4.5-9 ms of CPU; on a 2-core machine
+    that also runs ``rig serve`` it would otherwise take a core from the loop
+    or the emulator for that long. SCHED_IDLE (Linux) runs it only on a core
+    that nothing else wants; elsewhere nice 19. If the writer starves, the
+    pipe fills and the parent's ``os.write`` waits, which frees the CPU for it:
+    nothing is lost.
+    """
+    try:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+        return "SCHED_IDLE"
+    except (AttributeError, OSError):
+        pass
+    try:
+        os.nice(19)
+        return "nice 19"
+    except (AttributeError, OSError):
+        return "unchanged"
+
+
 def _child_main(out_fd: int, inp_fd: int = 0, force_slow: bool = False) -> int:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _lower_priority()
     if hasattr(signal, "SIGTSTP"):
         signal.signal(signal.SIGTSTP, signal.SIG_IGN)
     from mcap.writer import CompressionType
