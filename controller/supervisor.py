@@ -101,6 +101,12 @@ class PowerFlowSupervisor:
     enabled : bool, optional
         When False the supervisor only counts violations and :meth:`step`
         returns ``(mu_init, 0.0)`` (the unsupervised LMS). Default True.
+    hold_share_max : float, optional
+        Largest long-run share of ticks that :meth:`hold` may hold, in [0, 1).
+        Default 0.5.
+    hold_capacity_ticks : int, optional
+        Size of the hold budget in ticks; 0 (default) disables :meth:`hold`,
+        i.e. Algorithm 1 exactly as the paper.
 
     Attributes
     ----------
@@ -118,6 +124,11 @@ class PowerFlowSupervisor:
         Number of ticks with ``P_in < P_lim`` (or NaN) since the last reset.
     violated : bool
         Whether the last tick was a violation.
+    held : bool
+        Whether the last tick was held (see :meth:`hold`).
+    held_ticks, held_violations, holds_cut : int
+        Ticks held, violations among them, and holds ended early by the
+        budget, since the last reset.
 
     Notes
     -----
@@ -133,11 +144,19 @@ class PowerFlowSupervisor:
     ``P_in`` of Eq. (12). All state is plain Python floats.
     """
 
-    def __init__(self, params, enabled=True):
+    def __init__(self, params, enabled=True, hold_share_max=0.5, hold_capacity_ticks=0):
         if not isinstance(params, SupervisorParams):
             raise ValueError(f"params must be a SupervisorParams, got {params!r}")
+        share = float(hold_share_max)
+        if not 0.0 <= share < 1.0:
+            raise ValueError(f"hold_share_max must be in [0, 1), got {hold_share_max!r}")
+        cap = int(hold_capacity_ticks)
+        if cap < 0:
+            raise ValueError(f"hold_capacity_ticks must be >= 0, got {hold_capacity_ticks!r}")
         self.params = params
         self.enabled = bool(enabled)
+        self.hold_share_max = share
+        self.hold_capacity_ticks = cap
         self._mu_init = params.mu_init
         self._b_mu = params.b_mu
         self._da_mu_down = params.da_mu_down
@@ -160,6 +179,41 @@ class PowerFlowSupervisor:
         self.gamma = 0.0
         self.violations = 0
         self.violated = False
+        self.held = False
+        self.held_ticks = 0
+        self.held_violations = 0
+        self.holds_cut = 0
+        self._hold_left = 0
+        self._hold_budget = float(self.hold_capacity_ticks)
+
+    def hold(self, n_ticks):
+        """Keep ``a_mu`` and ``a_gamma`` as they are for the next ``n_ticks`` ticks.
+
+        For ticks right after a measurement the rig could not deliver (a lost
+        or superseded HIL sample, a pacing overrun): the demand was held on the
+        rig meanwhile, and the transient that follows is the link's, not the
+        adaptation's. Violations during a hold are counted (``violations`` and
+        ``held_violations``) and flagged (``violated``) but do not move the
+        variables. A new hold extends a running one.
+
+        Holds draw on a budget (a leaky bucket) so that supervision can never
+        be switched off for long: it fills by ``hold_share_max`` per tick up
+        to ``hold_capacity_ticks`` and every held tick takes 1 from it. When
+        it runs dry the hold ends (``holds_cut`` counts those), so over any
+        long stretch at most ``hold_share_max`` of the ticks are held, and no
+        more than about ``hold_capacity_ticks / (1 - hold_share_max)`` in a
+        row. With ``hold_capacity_ticks = 0`` (the default) nothing is held.
+
+        Parameters
+        ----------
+        n_ticks : int
+            Ticks to hold, >= 0.
+        """
+        n = int(n_ticks)
+        if n < 0:
+            raise ValueError(f"n_ticks must be >= 0, got {n_ticks!r}")
+        if n > self._hold_left:
+            self._hold_left = n
 
     def step(self, p_in):
         """One tick of Algorithm 1.
@@ -176,6 +230,25 @@ class PowerFlowSupervisor:
         gamma : float
             Regularization factor.
         """
+        if self.hold_capacity_ticks:
+            b = self._hold_budget + self.hold_share_max
+            self._hold_budget = b = b if b < self.hold_capacity_ticks else float(self.hold_capacity_ticks)
+            if self._hold_left:
+                if b >= 1.0:
+                    self._hold_left -= 1
+                    self._hold_budget = b - 1.0
+                    self.held_ticks += 1
+                    self.held = True
+                    self.violated = v = not p_in > self._p_lim and p_in != self._p_lim
+                    if v:
+                        self.violations += 1
+                        self.held_violations += 1
+                    if not self.enabled:
+                        return self._mu_init, 0.0
+                    return self.mu, self.gamma
+                self._hold_left = 0
+                self.holds_cut += 1
+            self.held = False
         if p_in > self._p_lim:
             self.violated = False
             if not self.enabled:

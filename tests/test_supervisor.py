@@ -180,3 +180,59 @@ def test_power_monitor():
     assert (pm.p_in, pm.e_in) == (0.0, 0.0)
     with pytest.raises(ValueError, match="dt"):
         PowerMonitor(0.0)
+
+
+# -- hold (after a glitch of the link) ---------------------------------------------------
+def test_hold_keeps_the_variables_and_counts_what_it_held():
+    sup = PowerFlowSupervisor(SupervisorParams(**TABLE2), hold_capacity_ticks=100)
+    sup.step(-5.0)                                    # one violation acted upon
+    a_mu, a_gamma = sup.a_mu, sup.a_gamma
+    sup.hold(3)
+    for _ in range(3):
+        assert sup.step(-5.0) == (sup.mu, sup.gamma)
+        assert sup.held and sup.violated
+        assert (sup.a_mu, sup.a_gamma) == (a_mu, a_gamma)
+    assert sup.held_ticks == 3 and sup.held_violations == 3 and sup.violations == 4
+    sup.step(-5.0)                                    # the hold is over: Algorithm 1 acts again
+    assert not sup.held and sup.a_mu < a_mu and sup.a_gamma > a_gamma
+    sup.hold(2)
+    sup.step(0.5)                                     # a passive tick in a hold: no decay of a_gamma either
+    assert sup.held and not sup.violated and sup.a_gamma == pytest.approx(a_gamma + TABLE2["da_gamma_up"])
+
+
+def test_hold_is_a_no_op_without_a_budget_and_the_paper_algorithm_is_unchanged():
+    sup = PowerFlowSupervisor(SupervisorParams(**TABLE2))        # hold_capacity_ticks = 0
+    sup.hold(50)
+    sup.step(-5.0)
+    assert not sup.held and sup.held_ticks == 0 and sup.a_mu < 1.0
+    rng = np.random.default_rng(4)
+    seq = list(rng.normal(-0.8, 0.5, 3000))
+    check_against_reference(TABLE2, seq)              # with the default arguments: Algorithm 1 exactly
+
+
+def test_the_hold_budget_bounds_the_share_and_the_length_of_holds():
+    share, cap = 0.25, 40
+    sup = PowerFlowSupervisor(SupervisorParams(**TABLE2), hold_share_max=share, hold_capacity_ticks=cap)
+    sup.hold(10**6)                                   # one endless hold: cut when the budget is spent
+    run = 0
+    while sup.step(-5.0) and sup.held:
+        run += 1
+    assert cap <= run <= cap / (1 - share) + 1 and sup.holds_cut == 1
+    sup.reset()
+    n = 20000
+    for _ in range(n):                                # a hold asked for on every tick
+        sup.hold(20)
+        sup.step(-5.0)
+    assert sup.held_ticks <= share * n + cap
+    assert sup.held_ticks >= share * n - 1
+    assert sup.a_mu == 0.0                            # the unheld violations still drove mu down
+
+
+@pytest.mark.parametrize("kw, match", [({"hold_share_max": 1.0}, "hold_share_max"),
+                                       ({"hold_share_max": -0.1}, "hold_share_max"),
+                                       ({"hold_capacity_ticks": -1}, "hold_capacity_ticks")])
+def test_hold_arguments_are_checked(kw, match):
+    with pytest.raises(ValueError, match=match):
+        PowerFlowSupervisor(SupervisorParams(**TABLE2), **kw)
+    with pytest.raises(ValueError, match="n_ticks"):
+        PowerFlowSupervisor(SupervisorParams(**TABLE2), hold_capacity_ticks=5).hold(-1)
