@@ -63,11 +63,22 @@ class HybridController:
         Low pass on the differentiated gap [Hz]; 0: none.
     ramp_s : float
         Linear ramp-up of the excitation [s].
+    hold_after_glitch_s : float
+        After a glitch of the link (ticks without a measurement,
+        :meth:`skip`; a target that held its demand,
+        :meth:`hold_adaptation`) the adaptation holds for this long [s]:
+        ``theta`` is not updated (``mu_bar = 0``, ``nu = 1``) and Algorithm 1
+        keeps ``a_mu`` and ``a_gamma``. 0: never (the paper's algorithm). The
+        budget of :meth:`~controller.supervisor.PowerFlowSupervisor.hold` is
+        ten such holds, refilled at ``hold_share_max`` per tick.
+    hold_share_max : float
+        Largest long-run share of held ticks, in [0, 1).
     """
 
     def __init__(self, virtual: VirtualSubstructure, omega0: float, f_ext_amp, dt: float,
                  supervisor: SupervisorParams, supervised: bool = True, n_harmonics: int = 1,
-                 peak_q: float | None = 2.0, gap_rate_cutoff_hz: float = 0.0, ramp_s: float = 0.0):
+                 peak_q: float | None = 2.0, gap_rate_cutoff_hz: float = 0.0, ramp_s: float = 0.0,
+                 hold_after_glitch_s: float = 0.0, hold_share_max: float = 0.5):
         self.virtual = virtual
         self.dt = float(dt)
         self.n_iface = virtual.n_iface
@@ -76,7 +87,11 @@ class HybridController:
         self.basis = HarmonicBasis(self.omegas, self.n_iface)
         self.f_ext_amp = np.asarray(f_ext_amp, dtype=float).reshape(virtual.n_dof)
         self.params = supervisor
-        self.supervisor = PowerFlowSupervisor(supervisor, enabled=supervised)
+        if not (math.isfinite(hold_after_glitch_s) and hold_after_glitch_s >= 0.0):
+            raise ValueError(f"hold_after_glitch_s must be >= 0 s, got {hold_after_glitch_s!r}")
+        self.hold_ticks = int(math.ceil(hold_after_glitch_s / self.dt - 1e-9))
+        self.supervisor = PowerFlowSupervisor(supervisor, enabled=supervised, hold_share_max=hold_share_max,
+                                              hold_capacity_ticks=10 * self.hold_ticks)
         self.monitor = PowerMonitor(self.dt)
         self.peak = PeakFilter(self.omegas, peak_q, self.dt, n_ch=self.n_iface) if peak_q else None
         self.rate = Differentiator(self.dt, cutoff_hz=gap_rate_cutoff_hz or None, n_ch=self.n_iface)
@@ -190,7 +205,9 @@ class HybridController:
         it stays phase-locked to the rig instead of lagging a sample per miss;
         the tick counter moves on, so basis and excitation stay locked too.
         The gap-rate estimate restarts (its next value is 0: no false power
-        spike). LMS and supervisor do not act on ticks without a measurement.
+        spike). LMS and supervisor do not act on ticks without a measurement,
+        and the adaptation then holds for ``hold_after_glitch_s`` (the rig held
+        its demand meanwhile; the transient that follows is the link's).
         The demands computed for the missed ticks are never applied (the
         target held its last demand); ``u`` is left at the last one sent.
         """
@@ -210,6 +227,18 @@ class HybridController:
             self.virtual.step(f_b, f_ext)
             self.k = k + 1
         self.rate.reset()
+        if n > 0:
+            self.hold_adaptation()
+
+    def hold_adaptation(self) -> None:
+        """Hold ``theta`` and Algorithm 1 for ``hold_after_glitch_s`` from the next tick.
+
+        For a glitch of the link the rig reports without a missing sample: a
+        HIL target that held its last demand because no new command came in
+        time (``Status.DEMAND_HELD``). :meth:`skip` calls it too.
+        """
+        if self.phase == ADAPTATION and self.hold_ticks:
+            self.supervisor.hold(self.hold_ticks)
 
     def step_siso(self, y_exp: float, force: float) -> float:
         """:meth:`step` for one interface and one virtual DOF, on Python floats.
@@ -231,7 +260,7 @@ class HybridController:
         p_in, self.e_in = self.monitor.step(force, gr)
         if self.phase == ADAPTATION:
             mu, gamma = self.supervisor.step(p_in)
-            mu_bar = dt * mu / (self._lam_max + gamma)
+            mu_bar = 0.0 if self.supervisor.held else dt * mu / (self._lam_max + gamma)
             nu = 1.0 - mu_bar * gamma
             w = self._w
             for i, om in enumerate(self._om_list):
@@ -287,7 +316,7 @@ class HybridController:
         if self.phase == ADAPTATION:
             mu, gamma = self.supervisor.step(self.p_in)
             W = self.basis.matrix(t)
-            self.mu_bar, self.nu = self.lms.update(W, gap, mu, gamma)
+            self.mu_bar, self.nu = self.lms.update(W, gap, 0.0 if self.supervisor.held else mu, gamma)
             self.mu, self.gamma = mu, gamma
             u_ff = W @ self.lms.theta
             ramp = 1.0 if t >= self.ramp_s else t / self.ramp_s

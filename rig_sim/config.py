@@ -114,6 +114,11 @@ SCHEMA: dict[str, Any] = {
     "adaptation": {
         "n_harmonics": Key("int", 1, "harmonics in the basis, Omega_k = k Omega_0", _ge(1)),
         "mu_init": Key("float", 10.0, "initial normalized adaptation gain [1/s]", _gt(0)),
+        "hold_after_glitch_s": Key("float", 0.0, "after a glitch of the link (rig samples without a measurement, "
+                                   "a target that held its demand) hold theta, a_mu and a_gamma this long [s] "
+                                   "(0: never, the paper's algorithm)", _ge(0)),
+        "hold_share_max": Key("float", 0.5, "largest long-run share of held ticks, in [0, 1)",
+                              lambda v: None if 0.0 <= v < 1.0 else f"must be in [0, 1), got {v!r}"),
     },
     "supervisor": {
         "enabled": Key("bool", True, "power-flow supervision (Algorithm 1) on/off"),

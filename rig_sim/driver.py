@@ -75,6 +75,7 @@ class Status(enum.IntFlag):
     ESTOP = 1 << 7              # emergency stop
     STALE = 1 << 8              # measurement repeated (lost or late packet)
     FAULT = 1 << 9              # any other fault (see the event log)
+    DEMAND_HELD = 1 << 10       # HIL: no new command for this sample, the target holds the last demand
 
 
 @dataclass(slots=True)

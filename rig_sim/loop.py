@@ -73,7 +73,8 @@ def build_controller(cfg: dict) -> HybridController:
         f_ext_amp=cfg["excitation"]["amplitude_n"], dt=dt, supervisor=supervisor_params(cfg),
         supervised=cfg["supervisor"]["enabled"], n_harmonics=cfg["adaptation"]["n_harmonics"],
         peak_q=pf["q"] if pf["enabled"] else None, gap_rate_cutoff_hz=cfg["gap_rate"]["cutoff_hz"],
-        ramp_s=cfg["excitation"]["ramp_s"])
+        ramp_s=cfg["excitation"]["ramp_s"], hold_after_glitch_s=cfg["adaptation"]["hold_after_glitch_s"],
+        hold_share_max=cfg["adaptation"]["hold_share_max"])
 
 
 def make_rig(cfg: dict, hil: str | None = None) -> RigDriver:
@@ -320,7 +321,8 @@ def _run_phase(rig, cmd, ctrl, logger, pacer, n_ticks, stats, safety, div, progr
     step1, row = ctrl.step_siso, ctrl.row
     phase_f = float(ctrl.phase)
     stale_flag = int(Status.STALE)
-    n_stale = 0
+    held_flag = int(Status.DEMAND_HELD)
+    n_stale = n_held_demand = 0
     try:
         while ctrl.k < n_ticks:                # ticks of the rig's clock, missed ones included
             i += 1
@@ -341,9 +343,15 @@ def _run_phase(rig, cmd, ctrl, logger, pacer, n_ticks, stats, safety, div, progr
                 missed = int(round((m.t - t_prev) / dt)) - 1
                 ctrl.skip(min(missed, n_ticks - 1 - ctrl.k), m.force)
                 if logger:
+                    held = ctrl.hold_ticks if ctrl.phase == ADAPTATION else 0
                     logger.event(m.t, "skip", f"{missed} rig sample(s) without a measurement: virtual "
-                                 "substructure advanced with the last force held", missed=missed)
+                                 "substructure advanced with the last force held"
+                                 + (f"; adaptation held for {held} tick(s)" if held else ""),
+                                 missed=missed, hold_ticks=held)
             t_prev = m.t
+            if m.status & held_flag:           # HIL: the target held its demand (our command was late)
+                ctrl.hold_adaptation()
+                n_held_demand += 1
             if siso:
                 demand[0] = step1(m.position.item(0), m.force.item(0))
                 write(cmd)
@@ -392,6 +400,7 @@ def _run_phase(rig, cmd, ctrl, logger, pacer, n_ticks, stats, safety, div, progr
         stats["loop_s"] = stats.get("loop_s", 0.0) + perf() - t_phase
         stats["loop_ticks"] = stats.get("loop_ticks", 0) + i + 1
         stats["stale_ticks"] = stats.get("stale_ticks", 0) + n_stale
+        stats["demand_held_ticks"] = stats.get("demand_held_ticks", 0) + n_held_demand
     return tail
 
 
@@ -422,8 +431,12 @@ def _metrics(stats, ctrl, tail, period_ticks) -> dict:
         "energy_in_final": ctrl.e_in,
         "violations": stats["violations"],
         "final_a_mu": ctrl.supervisor.a_mu,
+        "held_ticks": ctrl.supervisor.held_ticks,
+        "held_violations": ctrl.supervisor.held_violations,
+        "holds_cut": ctrl.supervisor.holds_cut,
         "loop_us_per_tick": 1e6 * stats.get("loop_s", 0.0) / max(1, stats.get("loop_ticks", 0)),
         "stale_ticks": stats.get("stale_ticks", 0),
+        "demand_held_ticks": stats.get("demand_held_ticks", 0),
     }
 
 

@@ -188,3 +188,48 @@ def test_skip_keeps_the_peak_filter_locked_to_the_rig(numerical_cfg, siso):
     ua, ub = [tick(a) for _ in range(200)], [tick(b) for _ in range(200)]
     np.testing.assert_allclose(ub, ua, rtol=1e-9, atol=1e-12)
     assert max(map(abs, ua)) > 1e-4          # the demand is not trivially zero
+
+
+@pytest.mark.parametrize("siso", [True, False])
+def test_a_glitch_holds_theta_and_the_supervisor(numerical_cfg, siso):
+    """After a skip (or a target that held its demand) theta and a_mu / a_gamma stay put for
+    adaptation.hold_after_glitch_s, then the adaptation resumes; without it nothing is held."""
+    c = build_controller(numerical_cfg("adaptation.hold_after_glitch_s=0.002", "supervisor.p_lim=-1e-6"))
+    r = build_controller(numerical_cfg("supervisor.p_lim=-1e-6"))       # the same, without holds
+    assert c.hold_ticks == 20 and r.hold_ticks == 0                     # 2 ms at 10 kHz
+    f = 0.3
+    for x in (c, r):
+        x.use_scalar(siso)
+        x.start_adaptation(np.array([[0.5, -0.2], [0.2, 0.5]]))
+
+    def tick(x, k):
+        y = 1e-3 * math.sin(300.0 * k * x.dt)
+        return x.step_siso(y, f) if siso else x.step(np.full(1, y), np.full(1, f))
+
+    def state(x):
+        return x.theta.copy(), (x.supervisor.a_mu, x.supervisor.a_gamma)
+    for k in range(500):
+        tick(c, k), tick(r, k)
+    for x in (c, r):
+        x.skip(2, np.full(1, f))
+    (tc, ac), (tr, ar) = state(c), state(r)
+    for k in range(502, 522):
+        tick(c, k), tick(r, k)
+        assert c.mu_bar == 0.0 and c.supervisor.held
+        assert r.mu_bar > 0.0 and not r.supervisor.held
+    np.testing.assert_array_equal(c.theta, tc)
+    assert state(c)[1] == ac
+    assert np.any(r.theta != tr) and state(r)[1] != ar        # there was something to hold
+    tick(c, 522)
+    assert not c.supervisor.held and c.mu_bar > 0.0 and np.any(c.theta != tc)
+    c.hold_adaptation()                                       # Status.DEMAND_HELD from a HIL target
+    tick(c, 523)
+    assert c.supervisor.held and c.supervisor.held_ticks == 21
+
+
+def test_no_hold_during_identification(numerical_cfg):
+    c = build_controller(numerical_cfg("adaptation.hold_after_glitch_s=0.01"))
+    c.start_identification(1e-4, 0.1, 0.05)
+    c.skip(3, np.zeros(1))
+    c.hold_adaptation()
+    assert c.supervisor._hold_left == 0
