@@ -341,3 +341,73 @@ def test_bad_url_and_options():
     assert d.max_outage_s == pytest.approx(0.12) and d.max_lost == 7
     with pytest.raises(Exception):
         d.write(Command())                                   # not active
+
+
+# -- samples without a command: extrapolate, then hold ---------------------------------
+def _ramp_through_dropped_commands(tmp_path, *extra, drop=0.1, n=800, v=0.01):
+    """Answer sample j with the ramp v (j - j0) dt while the target drops a share of the commands.
+
+    Returns {j: (status, demand the target applied over the period before sample j)}, j0 and dt.
+    """
+    with emulator(tmp_path, "--faults", f"drop_in={drop},seed=3", *extra) as (url, proc, log):
+        d = driver(url)
+        d.configure()
+        d.activate()
+        cmd = Command(position_demand=np.zeros(1))
+        rows, j0 = {}, None
+        for _ in range(n):
+            m = d.read()
+            if not m.status & Status.STALE:
+                j = int(round(m.t / d.dt))
+                j0 = j if j0 is None else j0
+                rows[j] = (int(m.status), float(d.applied_demand[0]))
+                cmd.position_demand[0] = v * (j - j0) * d.dt
+            d.write(cmd)
+        d.deactivate()
+        d.close()
+        proc.wait(15)
+    return rows, j0, d.dt, session_summary(log)["counters"]
+
+
+def _flagged(rows):
+    """(k, run): samples flagged DEMAND_HELD whose next sample arrived; run = flagged in a row up to k."""
+    out, run = [], 0
+    for k in sorted(rows):
+        run = run + 1 if rows[k][0] & Status.DEMAND_HELD and rows.get(k - 1, (0,))[0] & Status.DEMAND_HELD \
+            else (1 if rows[k][0] & Status.DEMAND_HELD else 0)
+        if run and k + 1 in rows and k > min(rows) + 5:
+            out.append((k, run))
+    return out
+
+
+def test_a_missing_command_continues_the_demand_slope(tmp_path):
+    """The target flags each sample without a new command (DEMAND_HELD) and continues the slope
+    of the last two commands to the sample now due: on a ramp, exactly the ramp."""
+    v = 0.01
+    rows, j0, dt, counters = _ramp_through_dropped_commands(tmp_path, v=v)
+    flagged = _flagged(rows)
+    assert len(flagged) >= 20 and counters["samples_without_command"] >= len(flagged), (len(flagged), counters)
+    # the command due at sample k answers k - 1: the demand applied from k on, seen in sample k + 1
+    ok = [abs(rows[k + 1][1] - v * (k - 1 - j0) * dt) < 1e-9 for k, run in flagged if run <= 5]
+    assert sum(ok) >= 0.95 * len(ok), f"{sum(ok)} of {len(ok)} extrapolated demands on the ramp"
+
+
+def test_without_extrapolation_a_missing_command_holds_the_demand(tmp_path):
+    rows, j0, dt, _ = _ramp_through_dropped_commands(tmp_path, "--extrapolate-ms", "0")
+    flagged = _flagged(rows)
+    assert len(flagged) >= 20
+    held = [rows[k + 1][1] == rows[k][1] for k, _ in flagged]
+    assert all(held), f"{len(held) - sum(held)} of {len(held)} flagged samples changed the demand"
+
+
+def test_extrapolation_stops_after_its_horizon(tmp_path):
+    """--extrapolate-ms 1 at 1 kHz: one sample is extrapolated, the second in a row holds it."""
+    v = 0.01
+    rows, j0, dt, _ = _ramp_through_dropped_commands(tmp_path, "--extrapolate-ms", "1", drop=0.3)
+    second = [k for k, run in _flagged(rows) if run == 2]
+    assert len(second) >= 5
+    held = [abs(rows[k + 1][1] - rows[k][1]) < 1e-12 for k in second]
+    assert sum(held) >= 0.9 * len(held), f"{sum(held)} of {len(held)} second misses held"
+    first = [k for k, run in _flagged(rows) if run == 1 and k + 1 in rows]
+    moved = [abs(rows[k + 1][1] - v * (k - 1 - j0) * dt) < 1e-9 for k in first]
+    assert sum(moved) >= 0.9 * len(moved)

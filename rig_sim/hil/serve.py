@@ -52,6 +52,7 @@ DEFAULT_FACTORY = "rig_sim.sim:make_sim_rig"
 _RECV_MAX = 2048
 _DRAIN_MAX = 256                 # datagrams processed per drain call (bounded)
 _ENABLED_STATES = (TargetState.ENABLED, TargetState.RAMPING)
+_DEMAND_HELD = int(Status.DEMAND_HELD)
 _ANNOUNCE_EVERY = 10             # samples between repetitions of an unanswered trip STATUS
 
 
@@ -231,6 +232,7 @@ class _Session:
         self.announce_k = -1       # re-send the trip STATUS at this sample (-1: no)
         self.saturated = False
         self.prev_pos = None
+        self.cmd_hist = []         # [(sample answered, demand)] of the last two applied commands
         self.counters = dict.fromkeys(P.COUNTER_NAMES, 0)
 
 
@@ -248,13 +250,16 @@ class Emulator:
     faults : :class:`FaultSpec` (tests).
     once : return after one session.
     max_seconds : stop serving after this long (0: no limit).
+    extrapolate_s : at a sample without a new command the target continues the slope of the
+        last two commands (per sample they answer) to the sample now due, for at most this long
+        past the newest command, then holds (0: always hold).
     """
 
     def __init__(self, make_rig: Callable[[], RigDriver], *, host: str = "127.0.0.1", port: int = 0,
                  watchdog_s: float = 0.020, ramp_s: float = 0.1, session_timeout_s: float = 5.0,
                  limits: TargetLimits | None = None, faults: FaultSpec | None = None,
                  spin_s: float = 200e-6, max_consecutive_overruns: int = 100, once: bool = False,
-                 max_seconds: float = 0.0, log=None, quiet: bool = False):
+                 max_seconds: float = 0.0, log=None, quiet: bool = False, extrapolate_s: float = 0.005):
         self.make_rig = make_rig
         self.host, self.port = host, int(port)
         self.watchdog_ns = int(round(watchdog_s * 1e9))
@@ -263,6 +268,9 @@ class Emulator:
         self.limits = limits or TargetLimits()
         self.faults = faults or FaultSpec()
         self.spin_s = spin_s
+        if not (math.isfinite(extrapolate_s) and extrapolate_s >= 0.0):
+            raise ValueError(f"extrapolate_s must be >= 0 s, got {extrapolate_s!r}")
+        self.extrapolate_s = float(extrapolate_s)
         self.max_consecutive_overruns = max_consecutive_overruns
         self.once = once
         self.max_seconds = float(max_seconds)
@@ -313,6 +321,7 @@ class Emulator:
         self.n = n
         self.dt = float(rig.dt)
         self.dt_ns = int(round(self.dt * 1e9))
+        self._extrapolate_n = int(math.floor(self.extrapolate_s / self.dt + 1e-9))
         self.cmd = Command(position_demand=np.zeros(n), enable=False)
         self._rig_dead = False
         d = rig.describe()
@@ -550,6 +559,7 @@ class Emulator:
             s.state = TargetState.ENABLED
             s.hold = [0.0] * self.n
             s.u = [float(x) for x in self.rig.read().position]   # demand := measured position
+            s.cmd_hist = []
             s.cmd_new = False
             s.enable_k = s.k_sent + 1
             s.last_cmd_ns = now
@@ -674,30 +684,54 @@ class Emulator:
             if not s.cmd_new:
                 if s.k_sent > s.enable_k:
                     s.counters["samples_without_command"] += 1
-                return True                          # hold the last demand
+                h = s.cmd_hist
+                if len(h) < 2:
+                    return True                      # hold the last demand
+                (j0, d0), (j1, d1) = h
+                ahead = s.k_sent - 1 - j1            # the command due now answers sample k_sent - 1
+                if not 0 < ahead <= self._extrapolate_n:
+                    return True                      # hold
+                r = ahead / (j1 - j0)                # continue the newest commands' slope per sample
+                return self._apply([b + (b - a) * r for a, b in zip(d0, d1)])
             s.cmd_new = False
             if not s.cmd_enable:
+                s.cmd_hist = []
                 return True
-            L = self.limits
-            lo, hi = L.position_min, L.position_max
-            max_step = L.demand_rate_max * self.dt * (1 + 1e-9)
-            new = []
-            sat = False
-            for i, x in enumerate(s.cmd_demand):
-                if x != x or x in (math.inf, -math.inf):
-                    self._trip(Trip.FAULT, int(Status.FAULT), f"non-finite position demand {x} (DOF {i})")
-                    return self._demand()
-                if x < lo or x > hi:
-                    x = lo if x < lo else hi
-                    sat = True
-                if abs(x - s.u[i]) > max_step:
-                    self._trip(Trip.DEMAND_RATE, int(Status.VELOCITY_LIMIT),
-                               f"demand rate {abs(x - s.u[i]) / self.dt:.4g} m/s > {L.demand_rate_max:g} m/s")
-                    return self._demand()
-                new.append(x)
-            s.saturated = sat
-            s.u = new
-            return True
+            ok = self._apply(s.cmd_demand)
+            if s.state == TargetState.ENABLED:
+                h = s.cmd_hist
+                if h and h[-1][0] >= s.cmd_sample:
+                    h.clear()
+                h.append((s.cmd_sample, s.u))
+                del h[:-2]
+            return ok
+        return self._ramp_or_off()
+
+    def _apply(self, demand: list) -> bool:
+        """Check ``demand`` against the target's limits and make it ``s.u`` (ENABLED only)."""
+        s, L = self.s, self.limits
+        lo, hi = L.position_min, L.position_max
+        max_step = L.demand_rate_max * self.dt * (1 + 1e-9)
+        new = []
+        sat = False
+        for i, x in enumerate(demand):
+            if x != x or x in (math.inf, -math.inf):
+                self._trip(Trip.FAULT, int(Status.FAULT), f"non-finite position demand {x} (DOF {i})")
+                return self._demand()
+            if x < lo or x > hi:
+                x = lo if x < lo else hi
+                sat = True
+            if abs(x - s.u[i]) > max_step:
+                self._trip(Trip.DEMAND_RATE, int(Status.VELOCITY_LIMIT),
+                           f"demand rate {abs(x - s.u[i]) / self.dt:.4g} m/s > {L.demand_rate_max:g} m/s")
+                return self._demand()
+            new.append(x)
+        s.saturated = sat
+        s.u = new
+        return True
+
+    def _ramp_or_off(self) -> bool:
+        s = self.s
         if s.state == TargetState.RAMPING:
             i = s.k_sent + 1 - s.ramp_k0
             a = min(1.0, (i + 1) / s.ramp_n)
@@ -724,11 +758,14 @@ class Emulator:
         if m.status & P.TRIP_FLAGS and s.trip == Trip.NONE and not self._rig_dead:
             self._trip(Trip.RIG, int(m.status) & P.TRIP_FLAGS, "the rig reports an interlock")
         k = s.k_sent + 1
+        status = self._status_word() | (int(m.status) & P.TRIP_FLAGS)
+        if not s.cmd_new and s.state == TargetState.ENABLED and k > s.enable_k:
+            status |= _DEMAND_HELD           # _demand() will hold the last demand from this sample on
         t_tx = self.clock()
         dwell = t_tx - s.echo_rx_ns if s.echo_t else 0
         pkt = P.pack_measurement(s.sid, self._next_seq(), t_tx, sample=k, t_sample_ns=int(round(m.t * 1e9)),
                                  echo_t_ns=s.echo_t, echo_dwell_ns=dwell, echo_seq=s.echo_seq,
-                                 status=self._status_word() | (int(m.status) & P.TRIP_FLAGS),
+                                 status=status,
                                  state=s.state, commands_late=s.counters["commands_late"],
                                  position=pos, force=force, demand=s.u)
         self._send(pkt, measurement=True)
@@ -855,6 +892,9 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"rig factory f(config, seed) -> RigDriver (default {DEFAULT_FACTORY})")
     p.add_argument("--seed", type=int, default=None, help="seed of the rig (default: run.seed)")
     p.add_argument("--spin-us", type=float, default=200.0, help="pacer spin before each deadline (default 200)")
+    p.add_argument("--extrapolate-ms", type=float, default=5.0, metavar="MS",
+                   help="a sample without a new command continues the last demand step for at most "
+                        "this long in a row, then the demand is held (default 5; 0: always hold)")
     p.add_argument("--quiet", action="store_true", help="no diagnostic log on stderr")
 
 
@@ -879,7 +919,7 @@ def build_emulator(args) -> Emulator:
                     watchdog_s=args.watchdog_ms * 1e-3, ramp_s=args.ramp_ms * 1e-3,
                     session_timeout_s=args.session_timeout, limits=limits, faults=faults,
                     spin_s=args.spin_us * 1e-6, once=args.once, max_seconds=args.max_seconds,
-                    quiet=args.quiet)
+                    quiet=args.quiet, extrapolate_s=args.extrapolate_ms * 1e-3)
 
 
 def run(args) -> int:
