@@ -58,6 +58,11 @@ TABLE4_DA_MU_DOWN = 0.001
 #: violating tick, so at another run.dt the case's step is scaled by run.dt / CASES_DT to act
 #: alike per second (the HIL emulator runs at 2 kHz); an explicit --set supervisor.da_mu_down wins
 CASES_DT = 1e-4
+#: mu_init per frequency at other control periods [s -> {Hz: 1/s}]. At 2 kHz, the HIL emulator's
+#: rate, the loop carries one or two samples of delay (embedded / over the link) instead of 0.1 ms,
+#: and the 10 kHz values diverge before the supervisor can act (docs/validation.md, "Over the HIL
+#: link"): these are the values with which the 2 kHz runs, embedded with the link's delay, synchronize
+MU_INIT_AT_DT = {5e-4: {10.0: 15.0, 20.0: 60.0, 30.0: 100.0}}
 #: the sensitivity sweep: every Delta_down a_mu x every multiple of the case's mu_init
 SWEEP = {"da_mu_down": (0.001, 0.002, 0.005), "mu_scale": (0.4, 1.0, 2.5)}
 SWEEP_S = 6.0
@@ -80,6 +85,12 @@ QUICK_UNSUP_SWEEP_MU = (0.1,)
 
 
 # --------------------------------------------------------------------------- configuration
+def cases_for(dt: float) -> list[dict]:
+    """The CASES with the mu_init of :data:`MU_INIT_AT_DT` at control period ``dt`` [s], if it has one."""
+    table = next((v for k, v in MU_INIT_AT_DT.items() if abs(k - dt) <= 1e-9 * k), {})
+    return [{**c, "mu_init": table.get(c["frequency_hz"], c["mu_init"])} for c in CASES]
+
+
 def case_overrides(case: dict, dt: float = CASES_DT) -> list[str]:
     """``--set`` strings of one case (frequency, amplitude, mu_init, Delta_down a_mu at ``dt``)."""
     da = min(1.0, case["da_mu_down"] * dt / CASES_DT)
@@ -408,7 +419,7 @@ def main(argv=None) -> int:
     if args.quick:
         for sec, vals in QUICK.items():
             base.setdefault(sec, {}).update(vals)
-    experiment_config(args, base)            # validate --config / --set before anything runs
+    run_dt = experiment_config(args, base)["run"]["dt"]   # validate --config / --set before anything runs
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     sweep = QUICK_SWEEP if args.quick else SWEEP
@@ -420,7 +431,7 @@ def main(argv=None) -> int:
         unsup_skip = False
     sweep_s = QUICK_SWEEP_S if args.quick else SWEEP_S
     n_jobs = n_jobs_for(args)
-    cases = [dict(c) for c in CASES]
+    cases = cases_for(run_dt)
     unsup_mu = () if unsup_skip else (QUICK_UNSUP_SWEEP_MU if args.quick else UNSUP_SWEEP_MU)
     n_sweep = len(cases) * (len(sweep["da_mu_down"]) * len(sweep["mu_scale"]) + len(unsup_mu))
     progress = Progress(2 * len(cases) + len(cases) + 1 + n_sweep)

@@ -185,7 +185,8 @@ def test_missed_samples_do_not_stop_the_synchronization(tmp_path):
     the demand held, so the loop sees the rig's clock jump and skips
     (:meth:`HybridController.skip`). With a peak filter that stood still over
     the misses this run ended with mu = 0 and a gap of 22 % of y_amp^VIR; now
-    it meets the final-gap criterion (measured: 3.1 %, mu 13.9/s, 454 missed).
+    it meets the final-gap criterion (measured: 3.1 %, mu 13.9/s, 454 missed; with the 10 ms
+    hold after each miss of configs/validation.toml: 3.5 %, mu 8.4/s).
     """
     from rig_sim.sim import make_sim_rig
 

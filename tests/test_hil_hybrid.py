@@ -69,3 +69,50 @@ def test_numerical_case_over_hil_matches_the_embedded_plant_and_stays_bounded(nu
     assert np.all(np.isfinite(d["lateness"])) and np.all(np.isfinite(d["gap"]))
     kinds = {m["kind"] for _, m in read_json_channel(hil.log_path, "/events")}
     assert "start" in kinds
+
+
+def test_supervised_10hz_validation_over_hil_synchronizes_like_the_embedded_run(tmp_path):
+    """The validation's supervised 10 Hz case, embedded and against `rig serve`, at the HIL rate.
+
+    Both at 2 kHz with the 2 kHz mu_init (experiments/validation.py MU_INIT_AT_DT), the same
+    configuration (configs/validation.toml), each identifying its own P_gu. Both must meet the
+    validation's final-gap criterion (docs/validation.md): final gap <= 5 % of y_amp^VIR with
+    0 < mu < mu_init. Over the link the target extrapolates the demand through a missing
+    command and the adaptation holds for 10 ms after each glitch (adaptation.hold_after_glitch_s).
+
+    A run that the machine's own stalls stop safely (a host descheduled for tens of ms trips the
+    target's watchdog or demand-rate limit) is not a result about the algorithm: it is printed and
+    the HIL run is repeated once. The final-gap criterion is never retried.
+    """
+    from experiments import validation as val
+    from tests.test_claims_rig import _cfg
+
+    dt = 5e-4
+    case = next(c for c in val.cases_for(dt) if c["frequency_hz"] == 10.0)
+    assert case["mu_init"] < next(c for c in val.CASES if c["frequency_hz"] == 10.0)["mu_init"]
+    emb = run_hybrid_test(_cfg(case, "run.name=embedded", dt=dt), tmp_path)
+    assert emb.stop_reason == "completed", emb.message
+    results = []
+    for attempt in range(2):
+        with emulator(tmp_path, "--config", str(val.BASE_CONFIG), "--set", f"run.dt={dt}",
+                      watchdog_ms=50, max_seconds=90) as (url, proc, log):
+            cfg = _cfg(case, f"run.name=hil{attempt}", dt=dt)
+            hil = run_hybrid_test(cfg, tmp_path, hil=url, realtime=True)
+        results.append(hil)
+        print(f"HIL attempt {attempt}: {hil.stop_reason} {hil.message}")
+        if hil.stop_reason == "completed":
+            break
+    assert hil.stop_reason == "completed", [(r.stop_reason, r.message) for r in results]
+    me = val.analyze(val.adaptation_ticks(emb.log_path), cfg)
+    mh = val.analyze(val.adaptation_ticks(hil.log_path), cfg)
+    x = hil.metrics
+    print(f"final gap embedded {me['final_gap_rel']:.4f}, HIL {mh['final_gap_rel']:.4f} y_amp^VIR; "
+          f"final mu embedded {me['final_mu']:.3g}, HIL {mh['final_mu']:.3g}/s; HIL: "
+          f"{x['demand_held_ticks']} samples the target held, {x['held_ticks']} ticks held, "
+          f"{x['held_violations']} violations in them, {x['violations']} in all, {x['holds_cut']} holds cut by "
+          f"the budget")
+    for m in (me, mh):
+        assert m["final_gap_rel"] <= 0.05
+        assert 0.0 < m["final_mu"] < case["mu_init"]
+    kinds = {m["kind"] for _, m in read_json_channel(hil.log_path, "/events")}
+    assert {"start", "phase"} <= kinds
