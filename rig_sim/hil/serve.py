@@ -681,9 +681,7 @@ class Emulator:
         """Set ``s.u`` for the coming period; return the drive's enable."""
         s = self.s
         if s.state == TargetState.ENABLED:
-            if not s.cmd_new:
-                if s.k_sent > s.enable_k:
-                    s.counters["samples_without_command"] += 1
+            if not s.cmd_new:                        # counted and flagged DEMAND_HELD in _tick
                 h = s.cmd_hist
                 if len(h) < 2:
                     return True                      # hold the last demand
@@ -760,7 +758,8 @@ class Emulator:
         k = s.k_sent + 1
         status = self._status_word() | (int(m.status) & P.TRIP_FLAGS)
         if not s.cmd_new and s.state == TargetState.ENABLED and k > s.enable_k:
-            status |= _DEMAND_HELD           # _demand() will hold the last demand from this sample on
+            s.counters["samples_without_command"] += 1
+            status |= _DEMAND_HELD           # _demand() extrapolates or holds the demand from this sample on
         t_tx = self.clock()
         dwell = t_tx - s.echo_rx_ns if s.echo_t else 0
         pkt = P.pack_measurement(s.sid, self._next_seq(), t_tx, sample=k, t_sample_ns=int(round(m.t * 1e9)),
@@ -893,8 +892,8 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=None, help="seed of the rig (default: run.seed)")
     p.add_argument("--spin-us", type=float, default=200.0, help="pacer spin before each deadline (default 200)")
     p.add_argument("--extrapolate-ms", type=float, default=5.0, metavar="MS",
-                   help="a sample without a new command continues the last demand step for at most "
-                        "this long in a row, then the demand is held (default 5; 0: always hold)")
+                   help="a sample without a new command continues the slope of the last two commands "
+                        "for at most this long past the newest, then the demand is held (default 5; 0: always hold)")
     p.add_argument("--quiet", action="store_true", help="no diagnostic log on stderr")
 
 
