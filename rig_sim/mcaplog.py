@@ -880,7 +880,7 @@ class _FrameReader:
                 self.buf += data
 
 
-def _lower_priority() -> str:
+def _lower_priority() -> None:
     """Make the writer yield the CPU to everything else (the paced loop above all).
 
     Compressing a chunk costs the writer 4.5-9 ms of CPU; on a 2-core machine
@@ -892,14 +892,13 @@ def _lower_priority() -> str:
     """
     try:
         os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
-        return "SCHED_IDLE"
+        return
     except (AttributeError, OSError):
         pass
     try:
         os.nice(19)
-        return "nice 19"
     except (AttributeError, OSError):
-        return "unchanged"
+        pass
 
 
 def _child_main(out_fd: int, inp_fd: int = 0, force_slow: bool = False) -> int:
