@@ -20,7 +20,6 @@ import math
 import pathlib
 import sys
 import time
-import tomllib
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
@@ -30,7 +29,7 @@ import numpy as np  # noqa: E402
 
 from controller.identification import fit_harmonics  # noqa: E402
 from rig_sim.config import ConfigError, load_config  # noqa: E402
-from rig_sim.experiment import (Progress, experiment_config, experiment_parser, fail, n_jobs_for,  # noqa: E402
+from rig_sim.experiment import (Progress, experiment_parser, experiment_setup, fail, n_jobs_for,  # noqa: E402
                                 report, run_parallel, save_figure, write_summary)
 from rig_sim.experiment import adaptation_ticks as _adaptation_ticks  # noqa: E402
 from rig_sim.loop import run_hybrid_test  # noqa: E402
@@ -139,13 +138,7 @@ def main(argv=None) -> int:
     parser = experiment_parser(__doc__.splitlines()[1], default_out="out/harmonics")
     args = parser.parse_args(argv)
     t_start = time.perf_counter()
-    base = tomllib.loads(BASE_CONFIG.read_text())
-    if args.quick:
-        for sec, vals in QUICK.items():
-            base.setdefault(sec, {}).update(vals)
-    experiment_config(args, base)
-    out = pathlib.Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    base, _, out = experiment_setup(args, BASE_CONFIG, QUICK)
     jobs = [(n, make_config(args, base, n), out, args.hil, args.realtime) for n in N_HARMONICS]
     progress = Progress(len(jobs))
     n_jobs = n_jobs_for(args)

@@ -22,7 +22,6 @@ import math
 import pathlib
 import sys
 import time
-import tomllib
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
@@ -33,7 +32,7 @@ import numpy as np  # noqa: E402
 from controller.identification import response_from_p_gu  # noqa: E402
 from controller.plants import lumped_mass_gap_response  # noqa: E402
 from controller.reference import reference_metrics_joined  # noqa: E402
-from rig_sim.experiment import (Progress, experiment_config, experiment_parser, n_jobs_for,  # noqa: E402
+from rig_sim.experiment import (Progress, experiment_parser, experiment_setup, n_jobs_for,  # noqa: E402
                                 report, run_parallel, save_figure, write_summary)
 from rig_sim.loop import run_hybrid_test, save_p_gu  # noqa: E402
 
@@ -184,12 +183,7 @@ def make_figures(out: pathlib.Path, results: dict, plan, ref, cfg: dict) -> list
 def main(argv=None) -> int:
     parser = experiment_parser(__doc__.splitlines()[1], default_out="out/numerical_study")
     args = parser.parse_args(argv)
-    base = tomllib.loads(BASE_CONFIG.read_text())
-    if args.quick:
-        base = _merge(base, QUICK)
-    cfg = experiment_config(args, base)
-    out = pathlib.Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    _, cfg, out = experiment_setup(args, BASE_CONFIG, QUICK)
     plan = run_plan(cfg)
     progress = Progress(len(plan) + 1)
     plant = plant_parameters(cfg)

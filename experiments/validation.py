@@ -29,7 +29,6 @@ import math
 import pathlib
 import sys
 import time
-import tomllib
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
@@ -39,7 +38,7 @@ import numpy as np  # noqa: E402
 
 from rig_sim.config import ConfigError, load_config  # noqa: E402
 from rig_sim.driver import Status  # noqa: E402
-from rig_sim.experiment import (Progress, experiment_config, experiment_parser, fail, md_table,  # noqa: E402
+from rig_sim.experiment import (Progress, experiment_parser, experiment_setup, fail, md_table,  # noqa: E402
                                 n_jobs_for, report, run_parallel, save_figure, write_summary)
 from rig_sim.experiment import adaptation_ticks as _adaptation_ticks  # noqa: E402
 from rig_sim.loop import run_hybrid_test, save_p_gu  # noqa: E402
@@ -415,13 +414,8 @@ def main(argv=None) -> int:
     parser.add_argument("--sweep", action="store_true", help="run the sweeps also with --hil / --realtime")
     args = parser.parse_args(argv)
     t_start = time.perf_counter()
-    base = tomllib.loads(BASE_CONFIG.read_text())
-    if args.quick:
-        for sec, vals in QUICK.items():
-            base.setdefault(sec, {}).update(vals)
-    run_dt = experiment_config(args, base)["run"]["dt"]   # validate --config / --set before anything runs
-    out = pathlib.Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    base, cfg0, out = experiment_setup(args, BASE_CONFIG, QUICK)
+    run_dt = cfg0["run"]["dt"]
     sweep = QUICK_SWEEP if args.quick else SWEEP
     if args.no_sweep or ((args.hil or args.realtime) and not args.sweep):
         sweep, unsup_skip = {"da_mu_down": (), "mu_scale": ()}, True

@@ -14,10 +14,11 @@ import pathlib
 import re
 import sys
 import time
+import tomllib
 
 from rig_sim.config import ConfigError, load_config
 
-__all__ = ["experiment_parser", "experiment_config", "Progress", "write_summary", "md_table", "report", "fail",
+__all__ = ["experiment_parser", "experiment_config", "experiment_setup", "Progress", "write_summary", "md_table", "report", "fail",
            "check_hil_url", "n_jobs_for", "run_parallel", "first_dof", "adaptation_ticks"]
 
 
@@ -53,6 +54,23 @@ def experiment_config(args, base: dict) -> dict:
         return load_config(args.config, args.overrides, base=base)
     except ConfigError as e:
         fail(str(e))
+
+
+def experiment_setup(args, base_config: pathlib.Path, quick: dict) -> tuple[dict, dict, pathlib.Path]:
+    """An experiment's start: its base configuration, the validated configuration, the output folder.
+
+    Reads ``base_config`` (TOML), merges ``quick`` into it section by section
+    with ``--quick``, validates ``--config`` / ``--set`` on top (exits with a
+    one-line error, before anything runs) and creates ``--out``.
+    """
+    base = tomllib.loads(pathlib.Path(base_config).read_text())
+    if args.quick:
+        for sec, vals in quick.items():
+            base.setdefault(sec, {}).update(vals)
+    cfg = experiment_config(args, base)
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    return base, cfg, out
 
 
 class Progress:
