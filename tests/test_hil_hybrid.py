@@ -74,7 +74,7 @@ def test_numerical_case_over_hil_matches_the_embedded_plant_and_stays_bounded(nu
 def test_supervised_10hz_validation_over_hil_synchronizes_like_the_embedded_run(tmp_path):
     """The validation's supervised 10 Hz case, embedded and against `rig serve`, at the HIL rate.
 
-    Both at 2 kHz with the 2 kHz mu_init (experiments/validation.py MU_INIT_AT_DT), the same
+    Both at 2 kHz with the case values for that rate (experiments/validation.py CASES_AT_DT), the same
     configuration (configs/validation.toml), each identifying its own P_gu. Both must meet the
     validation's final-gap criterion (docs/validation.md): final gap <= 5 % of y_amp^VIR with
     0 < mu < mu_init. Over the link the target extrapolates the demand through a missing
