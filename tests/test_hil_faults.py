@@ -381,8 +381,8 @@ def _flagged(rows):
 
 
 def test_a_missing_command_continues_the_demand_slope(tmp_path):
-    """The target flags each sample without a new command (DEMAND_HELD) and continues the slope
-    of the last two commands to the sample now due: on a ramp, exactly the ramp."""
+    """The target flags each sample without a new command (DEMAND_HELD) and projects the newest
+    command along the slope of the last two to the sample now due: on a ramp, exactly the ramp."""
     v = 0.01
     rows, j0, dt, counters = _ramp_through_dropped_commands(tmp_path, v=v)
     flagged = _flagged(rows)
@@ -390,6 +390,9 @@ def test_a_missing_command_continues_the_demand_slope(tmp_path):
     # the command due at sample k answers k - 1: the demand applied from k on, seen in sample k + 1
     ok = [abs(rows[k + 1][1] - v * (k - 1 - j0) * dt) < 1e-9 for k, run in flagged if run <= 5]
     assert sum(ok) >= 0.95 * len(ok), f"{sum(ok)} of {len(ok)} extrapolated demands on the ramp"
+    # late commands are projected the same way: the rig's demand is the ramp at every sample
+    every = [abs(rows[k + 1][1] - v * (k - 1 - j0) * dt) < 1e-9 for k in rows if k + 1 in rows and k > min(rows) + 5]
+    assert sum(every) >= 0.99 * len(every), f"{len(every) - sum(every)} of {len(every)} demands off the ramp"
 
 
 def test_without_extrapolation_a_missing_command_holds_the_demand(tmp_path):

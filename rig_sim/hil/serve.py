@@ -250,9 +250,10 @@ class Emulator:
     faults : :class:`FaultSpec` (tests).
     once : return after one session.
     max_seconds : stop serving after this long (0: no limit).
-    extrapolate_s : at a sample without a new command the target continues the slope of the
-        last two commands (per sample they answer) to the sample now due, for at most this long
-        past the newest command, then holds (0: always hold).
+    extrapolate_s : when the newest command answers an older sample than the one now due (it
+        came late, or none came), project it along the slope of the last two commands (per sample
+        they answer), for at most this long past it (0: never; a late command is then used as it
+        is, a missing one holds the demand).
     """
 
     def __init__(self, make_rig: Callable[[], RigDriver], *, host: str = "127.0.0.1", port: int = 0,
@@ -681,28 +682,27 @@ class Emulator:
         """Set ``s.u`` for the coming period; return the drive's enable."""
         s = self.s
         if s.state == TargetState.ENABLED:
-            if not s.cmd_new:                        # counted and flagged DEMAND_HELD in _tick
-                h = s.cmd_hist
-                if len(h) < 2:
-                    return True                      # hold the last demand
-                (j0, d0), (j1, d1) = h
-                ahead = s.k_sent - 1 - j1            # the command due now answers sample k_sent - 1
-                if not 0 < ahead <= self._extrapolate_n:
-                    return True                      # hold
-                r = ahead / (j1 - j0)                # continue the newest commands' slope per sample
-                return self._apply([b + (b - a) * r for a, b in zip(d0, d1)])
-            s.cmd_new = False
-            if not s.cmd_enable:
-                s.cmd_hist = []
-                return True
-            ok = self._apply(s.cmd_demand)
-            if s.state == TargetState.ENABLED:
-                h = s.cmd_hist
+            new, s.cmd_new = s.cmd_new, False
+            h = s.cmd_hist
+            if new:
+                if not s.cmd_enable:
+                    h.clear()
+                    return True
                 if h and h[-1][0] >= s.cmd_sample:
                     h.clear()
-                h.append((s.cmd_sample, s.u))
+                h.append((s.cmd_sample, s.cmd_demand))
                 del h[:-2]
-            return ok
+            elif not h:                              # (counted and flagged DEMAND_HELD in _tick)
+                return True                          # hold the last demand
+            # the command due now answers sample k_sent - 1; a late or missing one is projected
+            # along the slope of the newest two, per sample they answer, within the horizon
+            j1, d1 = h[-1]
+            ahead = s.k_sent - 1 - j1
+            if len(h) == 2 and 0 < ahead <= self._extrapolate_n:
+                j0, d0 = h[0]
+                r = ahead / (j1 - j0)
+                return self._apply([b + (b - a) * r for a, b in zip(d0, d1)])
+            return self._apply(d1) if new else True  # on time (or no slope yet); else hold
         return self._ramp_or_off()
 
     def _apply(self, demand: list) -> bool:
@@ -892,8 +892,8 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=None, help="seed of the rig (default: run.seed)")
     p.add_argument("--spin-us", type=float, default=200.0, help="pacer spin before each deadline (default 200)")
     p.add_argument("--extrapolate-ms", type=float, default=5.0, metavar="MS",
-                   help="a sample without a new command continues the slope of the last two commands "
-                        "for at most this long past the newest, then the demand is held (default 5; 0: always hold)")
+                   help="project a late or missing command along the slope of the last two commands "
+                        "for at most this long past the newest (default 5; 0: never)")
     p.add_argument("--quiet", action="store_true", help="no diagnostic log on stderr")
 
 
