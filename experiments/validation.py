@@ -63,7 +63,7 @@ CASES_DT = 1e-4
 #: 10 kHz values diverge before the supervisor can act (docs/validation.md, "Over the HIL link").
 #: At 10 Hz the step is 0.002 per 2 kHz tick: with 0.01 the violations of the start-up over the link
 #: drove mu to 0 in one run of five
-CASES_AT_DT = {5e-4: {10.0: {"mu_init": 60.0, "da_mu_down": 0.0004},
+CASES_AT_DT = {5e-4: {10.0: {"mu_init": 30.0, "da_mu_down": 0.0004},
                       20.0: {"mu_init": 60.0}, 30.0: {"mu_init": 100.0}}}
 #: the sensitivity sweep: every Delta_down a_mu x every multiple of the case's mu_init
 SWEEP = {"da_mu_down": (0.001, 0.002, 0.005), "mu_scale": (0.4, 1.0, 2.5)}
