@@ -27,8 +27,8 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
-from rig_sim.driver import Command, SafetyStop  # noqa: E402
-from rig_sim.hil.udp_driver import UdpRigDriver  # noqa: E402
+from rig.driver import Command, SafetyStop  # noqa: E402
+from rig.hil.udp import UdpRigDriver  # noqa: E402
 
 
 def one_rate(rate: float, seconds: float, watchdog_ms: float) -> dict:
@@ -37,7 +37,7 @@ def one_rate(rate: float, seconds: float, watchdog_ms: float) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         log = pathlib.Path(tmp) / "serve.log"
         with open(log, "w") as err:
-            p = subprocess.Popen([sys.executable, "-m", "rig_sim.hil.serve", "--set", f"run.dt={dt!r}", "--once",
+            p = subprocess.Popen([sys.executable, "-m", "rig.hil.target.serve", "--set", f"run.dt={dt!r}", "--once",
                                   "--max-seconds", str(seconds + 30), "--watchdog-ms", str(watchdog_ms)],
                                  stdout=subprocess.PIPE, stderr=err, text=True, cwd=ROOT, env=env)
         result: dict = {"rate_hz": rate}

@@ -30,8 +30,8 @@ import numpy as np  # noqa: E402
 from controller.identification import p_gu_from_response  # noqa: E402
 from controller.plants import lumped_mass_gap_response  # noqa: E402
 from models_mjcf import model_path  # noqa: E402
-from rig_sim.config import load_config  # noqa: E402
-from rig_sim.loop import run_hybrid_test  # noqa: E402
+from testconfig.schema import load_config  # noqa: E402
+from runner.loop import run_hybrid_test  # noqa: E402
 
 
 def bare_step_us(n: int) -> float:

@@ -19,7 +19,7 @@ import time
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 
-from rig_sim.pacing import OverrunStop, Pacer  # noqa: E402
+from rig.pacing import OverrunStop, Pacer  # noqa: E402
 
 
 def main(argv=None) -> int:

@@ -3,7 +3,7 @@
 This is the algorithm of Fig. 2 of the paper with the power-flow supervision
 of section 3, free of I/O: it gets the measured interface displacement and
 force of one tick and returns the actuator demand for the next control
-period. The loop in :mod:`rig_sim.loop` owns the rig, the clock and the log.
+period. The loop in :mod:`runner.loop` owns the rig, the clock and the log.
 
 Tick ``k`` (time ``t = k dt``), adaptation phase:
 

@@ -28,11 +28,11 @@ if str(ROOT) not in sys.path:
 import numpy as np  # noqa: E402
 
 from controller.identification import fit_harmonics  # noqa: E402
-from rig_sim.config import ConfigError, load_config  # noqa: E402
-from rig_sim.experiment import (Progress, experiment_parser, experiment_setup, fail, n_jobs_for,  # noqa: E402
+from testconfig.schema import ConfigError, load_config  # noqa: E402
+from experiments.lib import (Progress, experiment_parser, experiment_setup, fail, n_jobs_for,  # noqa: E402
                                 report, run_parallel, save_figure, write_summary)
-from rig_sim.experiment import adaptation_ticks as _adaptation_ticks  # noqa: E402
-from rig_sim.loop import run_hybrid_test  # noqa: E402
+from experiments.lib import adaptation_ticks as _adaptation_ticks  # noqa: E402
+from runner.loop import run_hybrid_test  # noqa: E402
 
 BASE_CONFIG = ROOT / "configs" / "harmonics.toml"
 N_HARMONICS = (1, 2, 3)

@@ -32,9 +32,9 @@ import numpy as np  # noqa: E402
 from controller.identification import response_from_p_gu  # noqa: E402
 from controller.plants import lumped_mass_gap_response  # noqa: E402
 from controller.reference import reference_metrics_joined  # noqa: E402
-from rig_sim.experiment import (Progress, experiment_parser, experiment_setup, n_jobs_for,  # noqa: E402
+from experiments.lib import (Progress, experiment_parser, experiment_setup, n_jobs_for,  # noqa: E402
                                 report, run_parallel, save_figure, write_summary)
-from rig_sim.loop import run_hybrid_test, save_p_gu  # noqa: E402
+from runner.loop import run_hybrid_test, save_p_gu  # noqa: E402
 
 BASE_CONFIG = ROOT / "configs" / "numerical_study.toml"
 
@@ -115,7 +115,7 @@ def make_figures(out: pathlib.Path, results: dict, plan, ref, cfg: dict) -> list
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from rig_sim.mcaplog import read_ticks
+    from runlog.writer import read_ticks
 
     period = int(round(1.0 / (cfg["excitation"]["frequency_hz"] * cfg["run"]["dt"])))
     data = {}
@@ -200,7 +200,7 @@ def main(argv=None) -> int:
             return 1
         p_gu = np.array(ires.p_gu)
     else:
-        from rig_sim.loop import load_p_gu
+        from runner.loop import load_p_gu
         p_gu = (np.array(cfg["identification"]["p_gu"]) if cfg["identification"]["source"] == "config"
                 else load_p_gu(cfg["identification"]["file"]))
     omega = 2 * math.pi * cfg["excitation"]["frequency_hz"]

@@ -36,12 +36,12 @@ if str(ROOT) not in sys.path:
 
 import numpy as np  # noqa: E402
 
-from rig_sim.config import ConfigError, load_config  # noqa: E402
-from rig_sim.driver import Status  # noqa: E402
-from rig_sim.experiment import (Progress, experiment_parser, experiment_setup, fail, md_table,  # noqa: E402
+from testconfig.schema import ConfigError, load_config  # noqa: E402
+from rig.driver import Status  # noqa: E402
+from experiments.lib import (Progress, experiment_parser, experiment_setup, fail, md_table,  # noqa: E402
                                 n_jobs_for, report, run_parallel, save_figure, write_summary)
-from rig_sim.experiment import adaptation_ticks as _adaptation_ticks  # noqa: E402
-from rig_sim.loop import run_hybrid_test, save_p_gu  # noqa: E402
+from experiments.lib import adaptation_ticks as _adaptation_ticks  # noqa: E402
+from runner.loop import run_hybrid_test, save_p_gu  # noqa: E402
 
 BASE_CONFIG = ROOT / "configs" / "validation.toml"
 
@@ -453,7 +453,7 @@ def main(argv=None) -> int:
                 return 1
             p_gu = np.array(res.p_gu)
         else:
-            from rig_sim.loop import load_p_gu
+            from runner.loop import load_p_gu
             ident = cfg["identification"]
             p_gu = np.array(ident["p_gu"]) if ident["source"] == "config" else load_p_gu(ident["file"])
         case["p_gu"] = p_gu

@@ -12,7 +12,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from rig_sim.config import load_config  # noqa: E402
+from testconfig.schema import load_config  # noqa: E402
 
 
 @pytest.fixture(scope="session")
@@ -32,7 +32,7 @@ def numerical_cfg(numerical_base):
 @pytest.fixture(scope="session")
 def numerical_p_gu(numerical_cfg) -> np.ndarray:
     """P_gu identified on the simulated Table 1 plant with a short identification (5 s)."""
-    from rig_sim.loop import run_hybrid_test
+    from runner.loop import run_hybrid_test
     cfg = numerical_cfg("identification.settle_s=3", "identification.record_s=2")
     res = run_hybrid_test(cfg, None, identify_only=True)
     assert res.stop_reason == "completed", res.message

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from controller.identification import fit_harmonics
-from rig_sim.loop import build_controller, make_rig, run_hybrid_test
-from rig_sim.driver import Command
+from runner.loop import build_controller, make_rig, run_hybrid_test
+from rig.driver import Command
 
 pytestmark = pytest.mark.slow
 

@@ -18,8 +18,8 @@ import pytest
 
 from experiments import harmonics as harm
 from experiments import validation as val
-from rig_sim.config import load_config
-from rig_sim.loop import run_hybrid_test
+from testconfig.schema import load_config
+from runner.loop import run_hybrid_test
 
 pytestmark = pytest.mark.slow
 
@@ -188,7 +188,7 @@ def test_missed_samples_do_not_stop_the_synchronization(tmp_path):
     it meets the final-gap criterion (measured: 3.1 %, mu 13.9/s, 454 missed; with the 10 ms
     hold after each miss of configs/validation.toml: 3.5 %, mu 8.4/s).
     """
-    from rig_sim.sim import make_sim_rig
+    from rig.sim.rig import make_sim_rig
 
     case = {**_case(10.0), "mu_init": 30.0}
     cfg = _cfg(case, "run.name=missed", dt=5e-4)

@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from rig_sim.config import ConfigError, dump_toml, load_config, parse_override
+from testconfig.schema import ConfigError, dump_toml, load_config, parse_override
 from tests.conftest import ROOT
 
 

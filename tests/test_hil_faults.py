@@ -21,10 +21,10 @@ import zlib
 import numpy as np
 import pytest
 
-from rig_sim.driver import Command, DriverError, Lifecycle, SafetyStop, Status
-from rig_sim.hil import protocol as P
-from rig_sim.hil import serve
-from rig_sim.hil.udp_driver import UdpRigDriver, parse_url
+from rig.driver import Command, DriverError, Lifecycle, SafetyStop, Status
+from rig.hil import protocol as P
+from rig.hil.target import serve
+from rig.hil.udp import UdpRigDriver, parse_url
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 DT = 0.001
@@ -35,7 +35,7 @@ def emulator(tmp_path, *extra, watchdog_ms=200, max_seconds=40):
     """Start `rig serve` at 1 kHz; yield (url, process, log path)."""
     log = tmp_path / f"serve-{time.monotonic_ns()}.log"
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    cmd = [sys.executable, "-m", "rig_sim.hil.serve", "--set", f"run.dt={DT}", "--once",
+    cmd = [sys.executable, "-m", "rig.hil.target.serve", "--set", f"run.dt={DT}", "--once",
            "--max-seconds", str(max_seconds), "--watchdog-ms", str(watchdog_ms), *extra]
     with open(log, "w") as err:
         p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, text=True, cwd=ROOT, env=env)

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from controller.identification import fit_harmonics
-from rig_sim.loop import run_hybrid_test
-from rig_sim.mcaplog import read_json_channel, read_ticks
+from runner.loop import run_hybrid_test
+from runlog.writer import read_json_channel, read_ticks
 from tests.test_hil_faults import emulator, session_summary
 
 pytestmark = pytest.mark.slow

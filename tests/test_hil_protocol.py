@@ -9,9 +9,9 @@ import zlib
 import numpy as np
 import pytest
 
-from rig_sim.driver import Status
-from rig_sim.hil import protocol as P
-from rig_sim.hil.protocol import MsgType, ProtocolError
+from rig.driver import Status
+from rig.hil import protocol as P
+from rig.hil.protocol import MsgType, ProtocolError
 
 SID = 0x1234ABCD
 DOC = pathlib.Path(__file__).resolve().parents[1] / "docs" / "hil-protocol.md"

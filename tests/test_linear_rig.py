@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 
 from models_mjcf import model_path
-from rig_sim.cascaded import CascadedDrive
-from rig_sim.characterize import (TABLE3_K, TABLE3_K3, bandwidth_3db, fit_cubic,
+from rig.sim.drives.cascaded import CascadedDrive
+from rigcli.characterize import (TABLE3_K, TABLE3_K3, bandwidth_3db, fit_cubic,
                                   frequency_response, quasi_static)
 
 ASSEMBLY = model_path("linear_rig", scene=False)
@@ -272,7 +272,7 @@ def test_drive_parameters_are_checked():
 
 
 def test_make_drive_builds_the_cascaded_drive():
-    from rig_sim.drive import make_drive
+    from rig.sim.drives.base import make_drive
     drive = make_drive("cascaded", {"kp_pos": 100.0, "encoder_resolution_m": 5e-7})
     assert isinstance(drive, CascadedDrive) and drive.encoder_resolution_m == 5e-7
 
@@ -292,7 +292,7 @@ def test_characterize_quick_writes_its_outputs(tmp_path, capsys):
     import argparse
     import json
 
-    from rig_sim import characterize
+    from rigcli import characterize
 
     parser = argparse.ArgumentParser(prog="rig")
     characterize.register(parser.add_subparsers(dest="command"))

@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rig_sim import cli
-from rig_sim.mcaplog import McapLogger, hybrid_tick_fields
+from rigcli import main as cli
+from runlog.writer import McapLogger, hybrid_tick_fields
 
 ROOT = Path(__file__).resolve().parents[1]
 N = 4000
@@ -191,7 +191,7 @@ def test_unknown_field_names_it_and_lists_the_available(run_log, tmp_path, capsy
 def test_errors_from_a_real_process_have_no_traceback(tmp_path):
     env = dict(os.environ)
     env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    r = subprocess.run([sys.executable, "-m", "rig_sim.cli", "log", "summary", str(tmp_path / "missing.mcap")],
+    r = subprocess.run([sys.executable, "-m", "rigcli.main", "log", "summary", str(tmp_path / "missing.mcap")],
                        capture_output=True, text=True, env=env, timeout=60)
     assert r.returncode != 0 and r.stdout == ""
     assert r.stderr.strip().splitlines() == [f"rig log: error: no such file: {tmp_path / 'missing.mcap'}"]
@@ -199,7 +199,7 @@ def test_errors_from_a_real_process_have_no_traceback(tmp_path):
 
 # ---------------------------------------------------------------------------- registry
 def test_registry_and_help(capsys):
-    assert cli.SUBCOMMANDS["log"] == "rig_sim.logview"
+    assert cli.SUBCOMMANDS["log"] == "rigcli.log"
     with pytest.raises(SystemExit) as e:
         cli.main(["-h"])
     assert e.value.code == 0

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rig_sim.mcaplog import (
+from runlog.writer import (
     CDR_HEADER,
     HYBRID_TICK_FIELDS,
     Field,
@@ -309,7 +309,7 @@ def test_pipe_is_enlarged(tmp_path):
 
 _SCRIPT = """
 import os, sys, time
-from rig_sim.mcaplog import McapLogger, Field
+from runlog.writer import McapLogger, Field
 fields = [Field("t", unit="s"), Field("x", 2)]
 mode = sys.argv[2]
 lg = McapLogger(sys.argv[1], fields, batch=100)

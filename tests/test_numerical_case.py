@@ -11,7 +11,7 @@ from controller.identification import response_from_p_gu
 from controller.plants import lumped_mass_gap_response
 from experiments.numerical_study import plant_parameters
 from models_mjcf import model_path
-from rig_sim.loop import run_hybrid_test
+from runner.loop import run_hybrid_test
 
 TABLE1 = {"m_act": 0.1, "d_act": 1.0, "k_act": 100.0, "m_exp": 0.02, "d_exp": 0.05, "k_exp": 1000.0}
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rig_sim.driver import SafetyStop
-from rig_sim.pacing import BlockArray, OverrunStop, Pacer
+from rig.driver import SafetyStop
+from rig.pacing import BlockArray, OverrunStop, Pacer
 
 
 class FakeClock:

@@ -6,9 +6,9 @@ import copy
 import numpy as np
 import pytest
 
-from rig_sim.config import load_config
-from rig_sim.driver import Command, LifecycleError, SafetyStop, Status
-from rig_sim.sim import SimRig, make_sim_rig
+from testconfig.schema import load_config
+from rig.driver import Command, LifecycleError, SafetyStop, Status
+from rig.sim.rig import SimRig, make_sim_rig
 
 
 def _rig(*overrides, seed=0):

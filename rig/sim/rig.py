@@ -2,10 +2,10 @@
 
 One control period ``dt`` is ``n_sub`` physics steps of the model's own
 ``opt.timestep``; a ``dt`` that is not an integer multiple of it is an error
-naming both numbers (dm_control's rule). The drive (:mod:`rig_sim.drive`)
+naming both numbers (dm_control's rule). The drive (:mod:`rig.sim.drives.base`)
 runs before every physics step. The load cell (force sensor ``load_cell``,
 component along the stroke) and the encoder (``encoder``) pass through the
-sensor models of :mod:`rig_sim.sensors` once per control period.
+sensor models of :mod:`rig.sim.sensors` once per control period.
 
 Safety: the position demand is clipped to ``rig.limits.position_m`` (the rig
 never moves beyond its limits by command); a measured position, force or
@@ -28,9 +28,9 @@ import mujoco
 import numpy as np
 
 from models_mjcf import model_path
-from rig_sim.driver import Command, DriverError, Measurement, RigDriver, SafetyStop, Status
-from rig_sim.drive import make_drive
-from rig_sim.sensors import SensorModel, SensorParams
+from rig.driver import Command, DriverError, Measurement, RigDriver, SafetyStop, Status
+from rig.sim.drives.base import make_drive
+from rig.sim.sensors import SensorModel, SensorParams
 
 __all__ = ["SimRig", "make_sim_rig", "mjcf_files"]
 

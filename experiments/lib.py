@@ -16,7 +16,7 @@ import sys
 import time
 import tomllib
 
-from rig_sim.config import ConfigError, load_config
+from testconfig.schema import ConfigError, load_config
 
 __all__ = ["experiment_parser", "experiment_config", "experiment_setup", "Progress", "write_summary", "md_table", "report", "fail",
            "check_hil_url", "n_jobs_for", "run_parallel", "first_dof", "adaptation_ticks"]
@@ -181,7 +181,7 @@ def adaptation_ticks(path, keys, rebase: bool = True) -> dict:
 
     With ``rebase`` the time ``t`` starts at 0 at the phase's first tick.
     """
-    from rig_sim.mcaplog import read_ticks
+    from runlog.writer import read_ticks
     d = read_ticks(path)
     sel = first_dof(d, "phase") == 1
     out = {k: first_dof(d, k)[sel] for k in ("t", *keys) if k in d}

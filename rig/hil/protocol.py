@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from rig_sim.driver import Status
+from rig.driver import Status
 
 __all__ = [
     "MAGIC", "VERSION", "MAX_IFACE", "HEADER", "HEADER_SIZE", "CRC_SIZE", "MIN_SIZE", "REASONS",
@@ -279,7 +279,7 @@ class MeasurementMsg:
     echo_t_ns: int            # t_send_ns of the newest command received (0: none yet)
     echo_dwell_ns: int        # time that command waited at the target before this packet left
     echo_seq: int             # seq of that command
-    status: int               # rig_sim.driver.Status flags
+    status: int               # rig.driver.Status flags
     state: int                # TargetState
     commands_late: int        # target counter
     position: np.ndarray      # y_exp [m]  (read-only views into the datagram)

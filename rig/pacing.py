@@ -24,7 +24,7 @@ Overrun policy
       pacer noticed). No deadline is lost without a record:
       ``ticks + skipped_total == k + 1`` at all times.
     * After ``max_consecutive_overruns`` late ticks in a row, :meth:`wait`
-      raises :class:`OverrunStop` (a :class:`rig_sim.driver.SafetyStop`), so
+      raises :class:`OverrunStop` (a :class:`rig.driver.SafetyStop`), so
       the loop stops through its safe-stop path. The tick that trips is
       recorded first.
 
@@ -40,7 +40,7 @@ from typing import Callable
 
 import numpy as np
 
-from rig_sim.driver import SafetyStop
+from rig.driver import SafetyStop
 
 __all__ = ["Pacer", "TickTiming", "OverrunStop", "BlockArray"]
 

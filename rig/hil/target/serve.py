@@ -1,9 +1,9 @@
 """``rig serve``: the rig emulator, a real-time target behind the HIL wire protocol.
 
-It runs a :class:`rig_sim.driver.RigDriver` (by default the embedded
-:class:`rig_sim.sim.SimRig` built by :func:`rig_sim.sim.make_sim_rig` from the
+It runs a :class:`rig.driver.RigDriver` (by default the embedded
+:class:`rig.sim.rig.SimRig` built by :func:`rig.sim.rig.make_sim_rig` from the
 experiment configuration) behind the UDP protocol of docs/hil-protocol.md,
-as its own process, paced in real time by :class:`rig_sim.pacing.Pacer` at
+as its own process, paced in real time by :class:`rig.pacing.Pacer` at
 the rig's ``dt``. It is the clock master: it samples at its own period, and
 the host follows.
 
@@ -40,15 +40,15 @@ from typing import Callable
 
 import numpy as np
 
-from rig_sim.driver import Command, Lifecycle, RigDriver, SafetyStop, Status
-from rig_sim.hil import protocol as P
-from rig_sim.hil.protocol import MsgType, ProtocolError, Result, TargetState, Trip
-from rig_sim.pacing import OverrunStop, Pacer
+from rig.driver import Command, Lifecycle, RigDriver, SafetyStop, Status
+from rig.hil import protocol as P
+from rig.hil.protocol import MsgType, ProtocolError, Result, TargetState, Trip
+from rig.pacing import OverrunStop, Pacer
 
 __all__ = ["Emulator", "TargetLimits", "FaultSpec", "parse_faults", "parse_limits", "load_factory",
            "register", "run", "main"]
 
-DEFAULT_FACTORY = "rig_sim.sim:make_sim_rig"
+DEFAULT_FACTORY = "rig.sim.rig:make_sim_rig"
 _RECV_MAX = 2048
 _DRAIN_MAX = 256                 # datagrams processed per drain call (bounded)
 _ENABLED_STATES = (TargetState.ENABLED, TargetState.RAMPING)
@@ -907,7 +907,7 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 
 def build_emulator(args) -> Emulator:
-    from rig_sim.config import load_config
+    from testconfig.schema import load_config
 
     cfg = load_config(args.config, args.overrides)
     seed = cfg["run"]["seed"] if args.seed is None else args.seed

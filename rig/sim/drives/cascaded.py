@@ -14,7 +14,7 @@ models_mjcf/linear_rig/README.md):
 * an incremental encoder quantizing the stroke to ``encoder_resolution_m``;
   velocity = backward difference of the counts, first-order low pass;
 * the position P and velocity PI loops run at ``loop_hz`` (10 kHz), decimated
-  from :meth:`CascadedDrive.step`, which :class:`rig_sim.sim.SimRig` calls
+  from :meth:`CascadedDrive.step`, which :class:`rig.sim.rig.SimRig` calls
   before every physics step;
 * the current loop runs every physics step (20 kHz with the linear_rig
   model): a PI on the measured coil current (the ``motor`` dcmotor's
@@ -41,7 +41,7 @@ import math
 
 import mujoco
 
-from rig_sim.drive import Drive
+from rig.sim.drives.base import Drive
 
 __all__ = ["CascadedDrive"]
 

@@ -1,6 +1,6 @@
 """Drive models: what sits between the position demand and the MuJoCo actuators.
 
-A drive is part of the physical side. :class:`rig_sim.sim.SimRig` calls
+A drive is part of the physical side. :class:`rig.sim.rig.SimRig` calls
 :meth:`Drive.step` once per physics step, before ``mj_step``; a drive that runs
 at a lower rate of its own decimates internally. Drives look their actuators
 and joints up by name (never by raw index) in :meth:`Drive.bind`.
@@ -79,6 +79,6 @@ def make_drive(kind: str, params: dict | None = None) -> Drive:
     if kind == "direct":
         return DirectDrive(**params)
     if kind == "cascaded":
-        from rig_sim.cascaded import CascadedDrive  # the physical rig's drive (issue 3)
+        from rig.sim.drives.cascaded import CascadedDrive  # the physical rig's drive (issue 3)
         return CascadedDrive(**params)
     raise ValueError(f"rig.drive: unknown drive '{kind}' (known: 'direct', 'cascaded')")

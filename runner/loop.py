@@ -4,8 +4,8 @@
 configuration (rig_sim/config.py): the identification phase (unless P_gu is
 given), a rest period with zero demand, then the adaptation phase. Each tick:
 ``read -> controller.step -> write -> log``. Headless it runs as fast as it
-can; with ``realtime=True`` a :class:`rig_sim.pacing.Pacer` holds absolute
-deadlines. The rig is either the embedded :class:`rig_sim.sim.SimRig` or,
+can; with ``realtime=True`` a :class:`rig.pacing.Pacer` holds absolute
+deadlines. The rig is either the embedded :class:`rig.sim.rig.SimRig` or,
 with ``hil="udp://HOST:PORT"``, the UDP hardware driver: the loop does not
 know which.
 
@@ -28,8 +28,8 @@ import numpy as np
 from controller.hybrid import ADAPTATION, IDENTIFICATION, STOPPED, HybridController
 from controller.supervisor import SupervisorParams
 from controller.virtual import VirtualSubstructure
-from rig_sim.config import dump_toml
-from rig_sim.driver import Command, DriverError, RigDriver, SafetyStop, Status
+from testconfig.schema import dump_toml
+from rig.driver import Command, DriverError, RigDriver, SafetyStop, Status
 
 __all__ = ["RunResult", "build_controller", "make_rig", "tick_fields", "run_hybrid_test",
            "load_p_gu", "save_p_gu"]
@@ -80,16 +80,16 @@ def build_controller(cfg: dict) -> HybridController:
 def make_rig(cfg: dict, hil: str | None = None) -> RigDriver:
     """The embedded simulated rig, or the hardware driver at ``hil`` (``udp://HOST:PORT``)."""
     if hil:
-        from rig_sim.hil.udp_driver import UdpRigDriver
+        from rig.hil.udp import UdpRigDriver
         # the target refuses a session whose control period differs from the configuration's
         return UdpRigDriver(hil, dt=cfg["run"]["dt"])
-    from rig_sim.sim import make_sim_rig
+    from rig.sim.rig import make_sim_rig
     return make_sim_rig(cfg)
 
 
 def tick_fields(n_dof: int, n_iface: int, n_theta: int):
     """The fields of the ``/hybrid/tick`` channel, in record order (docs/logging.md)."""
-    from rig_sim.mcaplog import hybrid_tick_fields
+    from runlog.writer import hybrid_tick_fields
     return hybrid_tick_fields(n_iface=n_iface, n_vir=n_dof, n_omega=n_theta // (2 * n_iface))
 
 
@@ -104,7 +104,7 @@ def load_p_gu(path: str | pathlib.Path) -> np.ndarray:
     if not p.is_file():
         raise ValueError(f"identification.file: no such file '{path}'")
     if p.suffix == ".mcap":
-        from rig_sim.mcaplog import read_json_channel
+        from runlog.writer import read_json_channel
         msgs = read_json_channel(p, "/identification")
         if not msgs:
             raise ValueError(f"identification.file: '{path}' has no /identification message")
@@ -167,7 +167,7 @@ def run_hybrid_test(cfg: dict, out_dir: str | pathlib.Path | None = None, *, p_g
     n_theta = controller.basis.n_theta
     n_iface = controller.n_iface
     if out_dir is not None and want_log:
-        from rig_sim.mcaplog import McapLogger
+        from runlog.writer import McapLogger
         out_dir = pathlib.Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
         log_path = out_dir / f"{name}.mcap"
@@ -181,7 +181,7 @@ def run_hybrid_test(cfg: dict, out_dir: str | pathlib.Path | None = None, *, p_g
                                               **{k: str(v) for k, v in (meta or {}).items()}}})
     pacer = None
     if realtime and hil is None:    # with --hil the target is the clock master: read() waits for it
-        from rig_sim.pacing import Pacer
+        from rig.pacing import Pacer
         rt = cfg["realtime"]
         pacer = Pacer(1.0 / dt, spin_s=rt["spin_s"], max_consecutive_overruns=rt["max_consecutive_overruns"])
     safety = cfg["safety"]

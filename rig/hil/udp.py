@@ -39,11 +39,11 @@ import urllib.parse
 
 import numpy as np
 
-from rig_sim.driver import (Command, DriverError, Lifecycle, LifecycleError, Measurement, RigDriver,
+from rig.driver import (Command, DriverError, Lifecycle, LifecycleError, Measurement, RigDriver,
                             SafetyStop, Status)
-from rig_sim.hil import protocol as P
-from rig_sim.hil.protocol import MsgType, ProtocolError, Result, TargetState, Trip
-from rig_sim.pacing import BlockArray
+from rig.hil import protocol as P
+from rig.hil.protocol import MsgType, ProtocolError, Result, TargetState, Trip
+from rig.pacing import BlockArray
 
 __all__ = ["UdpRigDriver", "parse_url"]
 

@@ -4,7 +4,7 @@ The shape follows ros2_control's hardware components: a lifecycle
 ``configure -> activate -> (read, write)* -> deactivate -> close`` and a hot
 path of exactly two calls per tick. The loop and the controllers never know
 which implementation they drive; the embedded MuJoCo rig
-(:class:`rig_sim.sim.SimRig`) and the UDP hardware driver both implement it.
+(:class:`rig.sim.rig.SimRig`) and the UDP hardware driver both implement it.
 
 All quantities are SI: metres, newtons, seconds.
 

@@ -3,7 +3,7 @@
 Each entry of :data:`SUBCOMMANDS` names a module that exposes
 ``register(subparsers)``: it adds its parser and sets ``func`` (a callable
 ``func(args) -> int``) with ``set_defaults``. Modules are imported only when
-needed: ``rig log ...`` imports ``rig_sim.logview`` alone; ``rig -h`` imports
+needed: ``rig log ...`` imports ``rigcli.log`` alone; ``rig -h`` imports
 them all to list them. A module that fails to import does not break the
 others: its command then reports the import error.
 """
@@ -17,10 +17,10 @@ __all__ = ["SUBCOMMANDS", "build_parser", "main"]
 
 # name -> module exposing register(subparsers); one line each
 SUBCOMMANDS: dict[str, str] = {
-    "log": "rig_sim.logview",
-    "characterize": "rig_sim.characterize",
-    "serve": "rig_sim.hil.serve",
-    "render": "rig_sim.render",
+    "log": "rigcli.log",
+    "characterize": "rigcli.characterize",
+    "serve": "rig.hil.target.serve",
+    "render": "rigcli.render",
 }
 
 

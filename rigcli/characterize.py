@@ -13,7 +13,7 @@ Outputs in ``--out DIR``: ``characterize.json`` (both parts),
 
 MuJoCo is used directly: model + data, :meth:`CascadedDrive.bind`,
 :meth:`CascadedDrive.step` before every ``mj_step`` (as
-:class:`rig_sim.sim.SimRig` does). Sensor values are the model's ideal
+:class:`rig.sim.rig.SimRig` does). Sensor values are the model's ideal
 sensors, the encoder quantized to the drive's resolution.
 """
 from __future__ import annotations
@@ -30,7 +30,7 @@ import mujoco
 import numpy as np
 
 from models_mjcf import model_path
-from rig_sim.cascaded import CascadedDrive
+from rig.sim.drives.cascaded import CascadedDrive
 
 __all__ = ["TABLE3_K", "TABLE3_K3", "fit_cubic", "quasi_static", "frequency_response",
            "bandwidth_3db", "register", "run", "main"]

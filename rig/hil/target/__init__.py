@@ -1,0 +1,1 @@
+"""The HIL target: the simulated rig behind the wire protocol (``rig serve``)."""

@@ -1,0 +1,1 @@
+"""Drive models: what sits between the position demand and the MuJoCo actuators."""

@@ -1,0 +1,1 @@
+"""The typed configuration of a hybrid test (TOML file, ``--set`` overrides, validation)."""
