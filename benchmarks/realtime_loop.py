@@ -29,7 +29,7 @@ from controller.identification import p_gu_from_response  # noqa: E402
 from controller.plants import lumped_mass_gap_response  # noqa: E402
 from testconfig.schema import load_config  # noqa: E402
 from runner.loop import run_hybrid_test  # noqa: E402
-from runlog.writer import read_json_channel, read_ticks  # noqa: E402
+from runlog import read_json_channel, read_ticks  # noqa: E402
 
 
 def main() -> int:

@@ -181,7 +181,7 @@ def adaptation_ticks(path, keys, rebase: bool = True) -> dict:
 
     With ``rebase`` the time ``t`` starts at 0 at the phase's first tick.
     """
-    from runlog.writer import read_ticks
+    from runlog import read_ticks
     d = read_ticks(path)
     sel = first_dof(d, "phase") == 1
     out = {k: first_dof(d, k)[sel] for k in ("t", *keys) if k in d}

@@ -115,7 +115,7 @@ def make_figures(out: pathlib.Path, results: dict, plan, ref, cfg: dict) -> list
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from runlog.writer import read_ticks
+    from runlog import read_ticks
 
     period = int(round(1.0 / (cfg["excitation"]["frequency_hz"] * cfg["run"]["dt"])))
     data = {}

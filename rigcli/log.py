@@ -35,7 +35,7 @@ class LogViewError(Exception):
 
 # --------------------------------------------------------------------------- loading
 def _load(path: str):
-    from runlog.writer import NotMcapError, read_log
+    from runlog import NotMcapError, read_log
 
     p = Path(path)
     if not p.exists():
@@ -400,7 +400,7 @@ def add_arguments(subparsers) -> None:
 def register(subparsers) -> None:
     """Register ``rig log ...`` on the ``rig`` CLI."""
     p = subparsers.add_parser("log", help="inspect MCAP run logs (summary, plot, export)",
-                              description="Inspect MCAP run logs written by runlog.writer.")
+                              description="Inspect MCAP run logs written by the runner (runlog).")
     sub = p.add_subparsers(dest="log_cmd", metavar="{summary,plot,export}")
     add_arguments(sub)
     p.set_defaults(func=run, log_parser=p)
@@ -423,7 +423,7 @@ def run(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog=PROG, description="Inspect MCAP run logs written by runlog.writer.")
+    ap = argparse.ArgumentParser(prog=PROG, description="Inspect MCAP run logs written by the runner (runlog).")
     sub = ap.add_subparsers(dest="log_cmd", metavar="{summary,plot,export}")
     add_arguments(sub)
     ap.set_defaults(log_parser=ap)

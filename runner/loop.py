@@ -89,7 +89,7 @@ def make_rig(cfg: dict, hil: str | None = None) -> RigDriver:
 
 def tick_fields(n_dof: int, n_iface: int, n_theta: int):
     """The fields of the ``/hybrid/tick`` channel, in record order (docs/logging.md)."""
-    from runlog.writer import hybrid_tick_fields
+    from runlog import hybrid_tick_fields
     return hybrid_tick_fields(n_iface=n_iface, n_vir=n_dof, n_omega=n_theta // (2 * n_iface))
 
 
@@ -104,7 +104,7 @@ def load_p_gu(path: str | pathlib.Path) -> np.ndarray:
     if not p.is_file():
         raise ValueError(f"identification.file: no such file '{path}'")
     if p.suffix == ".mcap":
-        from runlog.writer import read_json_channel
+        from runlog import read_json_channel
         msgs = read_json_channel(p, "/identification")
         if not msgs:
             raise ValueError(f"identification.file: '{path}' has no /identification message")
@@ -167,7 +167,7 @@ def run_hybrid_test(cfg: dict, out_dir: str | pathlib.Path | None = None, *, p_g
     n_theta = controller.basis.n_theta
     n_iface = controller.n_iface
     if out_dir is not None and want_log:
-        from runlog.writer import McapLogger
+        from runlog import McapLogger
         out_dir = pathlib.Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
         log_path = out_dir / f"{name}.mcap"

@@ -25,7 +25,7 @@ def _png(path: pathlib.Path) -> None:
 
 
 def _mcap(path: pathlib.Path) -> None:
-    from runlog.writer import read_ticks
+    from runlog import read_ticks
     assert path.is_file(), f"missing {path.name}"
     assert len(read_ticks(path)["t"]) > 0
 

@@ -14,7 +14,7 @@ import pytest
 
 from controller.identification import fit_harmonics
 from runner.loop import run_hybrid_test
-from runlog.writer import read_json_channel, read_ticks
+from runlog import read_json_channel, read_ticks
 from tests.test_hil_faults import emulator, session_summary
 
 pytestmark = pytest.mark.slow

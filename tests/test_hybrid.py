@@ -41,7 +41,7 @@ def test_scalar_path_equals_general_path(numerical_cfg, supervised, n_harmonics)
 
 
 def test_log_holds_every_field_of_every_tick(numerical_cfg, numerical_p_gu, tmp_path):
-    from runlog.writer import read_attachments, read_json_channel, read_metadata, read_ticks
+    from runlog import read_attachments, read_json_channel, read_metadata, read_ticks
     cfg = numerical_cfg("run.duration_s=0.5", "run.name=short")
     res = run_hybrid_test(cfg, tmp_path, p_gu=numerical_p_gu)
     d = read_ticks(res.log_path)
@@ -72,7 +72,7 @@ def test_fields_match_the_record():
 
 def test_interrupt_leaves_a_readable_log(numerical_cfg, numerical_p_gu, tmp_path):
     """Ctrl-C inside the loop: the run stops safely, the rig is closed and the log is complete."""
-    from runlog.writer import read_json_channel, read_ticks
+    from runlog import read_json_channel, read_ticks
     from rig.sim.rig import make_sim_rig
     cfg = numerical_cfg("run.duration_s=2", "run.name=interrupted")
     rig = make_sim_rig(cfg)
@@ -95,7 +95,7 @@ def test_interrupt_leaves_a_readable_log(numerical_cfg, numerical_p_gu, tmp_path
 
 
 def test_divergence_is_stopped_and_logged(numerical_cfg, numerical_p_gu, tmp_path):
-    from runlog.writer import read_json_channel
+    from runlog import read_json_channel
     cfg = numerical_cfg("supervisor.enabled=false", "run.duration_s=10", "run.divergence_gap_m=0.005")
     res = run_hybrid_test(cfg, tmp_path, p_gu=numerical_p_gu)
     assert res.stop_reason == "diverged" and "divergence_gap_m" in res.message
@@ -129,7 +129,7 @@ def test_p_gu_from_an_earlier_run_or_the_configuration(numerical_cfg, tmp_path):
 
 
 def test_scenario_change_during_a_run_is_logged(numerical_cfg, numerical_p_gu, tmp_path):
-    from runlog.writer import read_json_channel
+    from runlog import read_json_channel
     cfg = numerical_cfg("run.duration_s=1.0", "run.name=scenario",
                         'rig.events=[{t_s=0.4, target="joint.stroke.damping", value=3.0}]')
     res = run_hybrid_test(cfg, tmp_path, p_gu=numerical_p_gu)

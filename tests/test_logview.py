@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from rigcli import main as cli
-from runlog.writer import McapLogger, hybrid_tick_fields
+from runlog import McapLogger, hybrid_tick_fields
 
 ROOT = Path(__file__).resolve().parents[1]
 N = 4000
