@@ -1,13 +1,20 @@
 """The run log: one MCAP file per run, written by a child process, and its reader.
 
 The public API (import it from here): :class:`McapLogger` and :class:`Field`
-to write; :func:`read_log`, :func:`read_ticks`, :func:`read_json_channel`,
+to write (``record``, ``record_array``, ``record_rows``, ``event``,
+``message``, ``attach``, ``add_metadata``, ``flush``, ``close``);
+:func:`read_log`, :func:`read_ticks`, :func:`read_json_channel`,
 :func:`read_attachments`, :func:`read_metadata` to read.
-"""
-from runlog.writer import (Field, HYBRID_TICK_FIELDS, LogContents, McapLogger, McapWriterError, NotMcapError,
-                           hybrid_tick_fields, parse_schema, read_attachments, read_json_channel, read_log,
-                           read_metadata, read_ticks, schema_text)
 
-__all__ = ["Field", "HYBRID_TICK_FIELDS", "LogContents", "McapLogger", "McapWriterError", "NotMcapError",
-           "hybrid_tick_fields", "parse_schema", "read_attachments", "read_json_channel", "read_log",
-           "read_metadata", "read_ticks", "schema_text"]
+Modules: :mod:`runlog.fields` (tick fields and their ``ros2msg`` schema),
+:mod:`runlog.writer` (the logger, parent side), :mod:`runlog.child` (the
+writer process), :mod:`runlog.reader` (reading logs into numpy).
+"""
+from runlog.fields import HYBRID_TICK_FIELDS, Field, hybrid_tick_fields, parse_schema, schema_text
+from runlog.reader import (ChannelInfo, LogContents, NotMcapError, read_attachments, read_json_channel, read_log,
+                           read_metadata, read_ticks)
+from runlog.writer import McapLogger, McapWriterError
+
+__all__ = ["ChannelInfo", "Field", "HYBRID_TICK_FIELDS", "LogContents", "McapLogger", "McapWriterError",
+           "NotMcapError", "hybrid_tick_fields", "parse_schema", "read_attachments", "read_json_channel",
+           "read_log", "read_metadata", "read_ticks", "schema_text"]

@@ -1,0 +1,357 @@
+"""The writer process of the run log: frames from a pipe in, an MCAP file out.
+
+:class:`runlog.writer.McapLogger` starts this file as a script::
+
+    python -c BOOT .../runlog/child.py --writer-child OUT_FD
+
+(``BOOT`` runs it with :func:`runpy.run_path`), so the process imports this
+file, numpy and mcap and nothing else: no package ``__init__`` of this
+project. It reads the frames that the logger writes into its standard input,
+writes the file with the public API of :class:`mcap.writer.Writer`
+(``start``, ``register_schema``, ``register_channel``, ``add_message``,
+``add_attachment``, ``add_metadata``, ``finish``) and finishes the file when
+the pipe reaches end of file, whatever ended the logging process.
+
+Wire format
+-----------
+A frame is ``<kind u32><length u32>`` (little-endian, :data:`FRAME`) and
+``length`` bytes of payload. The first frame is :data:`K_CONFIG`. A
+:data:`K_TICKS` payload is ``n`` rows of ``width`` little-endian float64 (the
+tick values, nothing else); the child prepends :data:`CDR_HEADER` to each row
+to make the CDR message. The logger builds the frames (``runlog.writer``);
+this module defines their layout because it is the one module the writer
+process loads.
+
+The process
+-----------
+* ignores SIGINT (and SIGTSTP): Ctrl-C is for the logging process, which
+  then closes the log; it also runs in its own process group;
+* runs at SCHED_IDLE, else nice 19 (:func:`lower_priority`);
+* reads the pipe non-blocking and sleeps 5 ms when it is empty
+  (:class:`FrameReader`): a reader blocked in ``read`` is woken by every
+  write, which cost the parent 15-100 us per ``os.write`` on a VM;
+* writes the ``software`` metadata itself (the parent only reserves its
+  place) and, last, the ``end`` metadata: how the log ended (``closed``,
+  ``exception``, ``atexit``, ``interrupted``, or ``eof`` when the pipe closed
+  without a goodbye), ``ticks_written``, ``writer_seconds`` (life time of the
+  process) and ``write_seconds`` (time spent in ``Writer.add_message`` for
+  ticks, chunk compression and file writes included).
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import struct
+import sys
+import time
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "FRAME", "JSON_HEAD", "CDR_HEADER",
+    "K_CONFIG", "K_TICKS", "K_CHANNEL", "K_JSON", "K_ATTACH", "K_META", "K_END",
+    "FrameReader", "TickWriter", "compression_type", "lower_priority", "software_metadata", "child_main",
+]
+
+# --------------------------------------------------------------------------- wire format
+FRAME = struct.Struct("<II")  # kind, payload length [bytes]
+K_CONFIG, K_TICKS, K_CHANNEL, K_JSON, K_ATTACH, K_META, K_END = range(1, 8)
+JSON_HEAD = struct.Struct("<HQ")  # channel key, log_time [ns]
+CDR_HEADER = b"\x00\x01\x00\x00"  # CDR_LE encapsulation, options 0
+
+
+class FrameReader:
+    """Frames from the pipe, read without ever being woken by the parent.
+
+    A reader blocked in ``read`` makes every ``os.write`` of the parent wake
+    it: on a VM that costs the parent 15-100 us per write and invites the
+    scheduler to run the writer on the parent's CPU. So the pipe is read
+    non-blocking, and when it is empty the child sleeps ``poll`` seconds. A
+    full pipe still wakes a blocked parent as soon as the child reads.
+
+    Parameters
+    ----------
+    fd : int
+        Read end of the pipe.
+    poll : float
+        Sleep when the pipe is empty [s].
+    """
+
+    def __init__(self, fd: int, poll: float = 0.005) -> None:
+        self.fd = fd
+        self.poll = poll
+        self.buf = bytearray()
+        self.pos = 0
+        self.eof = False
+        os.set_blocking(fd, False)
+
+    def next(self) -> tuple[int, bytes] | None:
+        """The next complete frame ``(kind, payload)``.
+
+        Returns
+        -------
+        tuple of (int, bytes) or None
+            None at end of file; a partial last frame (the parent died in
+            the middle of a write) is dropped.
+        """
+        while True:
+            avail = len(self.buf) - self.pos
+            if avail >= FRAME.size:
+                kind, ln = FRAME.unpack_from(self.buf, self.pos)
+                if avail - FRAME.size >= ln:
+                    a = self.pos + FRAME.size
+                    body = bytes(self.buf[a : a + ln])
+                    self.pos = a + ln
+                    return kind, body
+            if self.eof:
+                return None
+            if self.pos:
+                del self.buf[: self.pos]
+                self.pos = 0
+            try:
+                data = os.read(self.fd, 1 << 20)
+            except BlockingIOError:
+                time.sleep(self.poll)
+                continue
+            if not data:
+                self.eof = True
+            else:
+                self.buf += data
+
+
+class TickWriter:
+    """Tick rows into ``Writer.add_message``, one message per row.
+
+    Parameters
+    ----------
+    writer : mcap.writer.Writer
+        A started writer.
+    channel_id : int
+        The tick channel.
+    width : int
+        float64 values per row.
+
+    Notes
+    -----
+    ``log_time = publish_time = round(t * 1e9)`` ns with ``t`` the first
+    value of the row (0 for a non-finite or non-positive ``t``);
+    ``sequence`` is the tick index mod 2**32.
+    """
+
+    def __init__(self, writer: Any, channel_id: int, width: int) -> None:
+        self.writer = writer
+        self.channel_id = channel_id
+        self.width = width
+        self.count = 0  # ticks written
+        self.seconds = 0.0  # time spent in write() [s]
+
+    def write(self, body: bytes | memoryview) -> int:
+        """Write the rows of one :data:`K_TICKS` payload.
+
+        Parameters
+        ----------
+        body : bytes-like
+            ``n * width`` little-endian float64.
+
+        Returns
+        -------
+        int
+            ``n``, the number of messages added.
+        """
+        t0 = time.perf_counter()
+        w = self.width
+        vals = np.frombuffer(body, dtype="<f8")
+        n = len(vals) // w
+        vals = vals[: n * w].reshape(n, w)
+        t = vals[:, 0]
+        with np.errstate(invalid="ignore", over="ignore"):
+            lt = np.where(np.isfinite(t) & (t > 0), np.rint(t * 1e9), 0.0)
+        times = np.minimum(lt, 1.8e19).astype(np.uint64).tolist()
+        s = len(CDR_HEADER) + 8 * w
+        msgs = np.empty((n, s), np.uint8)
+        msgs[:, : len(CDR_HEADER)] = np.frombuffer(CDR_HEADER, np.uint8)
+        msgs[:, len(CDR_HEADER) :] = vals.view(np.uint8).reshape(n, 8 * w)
+        data = msgs.tobytes()
+        add, cid, seq = self.writer.add_message, self.channel_id, self.count
+        for i in range(n):
+            x = times[i]
+            add(cid, x, data[i * s : (i + 1) * s], x, (seq + i) & 0xFFFFFFFF)
+        self.count += n
+        self.seconds += time.perf_counter() - t0
+        return n
+
+
+def lower_priority() -> None:
+    """Make the writer yield the CPU to everything else (the paced loop above all).
+
+    Compressing a chunk costs the writer 4.5-9 ms of CPU; on a 2-core machine
+    that also runs ``rig serve`` it would otherwise take a core from the loop
+    or the emulator for that long. SCHED_IDLE (Linux) runs it only on a core
+    that nothing else wants; elsewhere nice 19. If the writer starves, the
+    pipe fills and the parent's ``os.write`` waits, which frees the CPU for it:
+    nothing is lost.
+    """
+    try:
+        os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+        return
+    except (AttributeError, OSError):
+        pass
+    try:
+        os.nice(19)
+    except (AttributeError, OSError):
+        pass
+
+
+def _version(dist: str) -> str:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version(dist)
+    except PackageNotFoundError:
+        return "unknown"
+
+
+def software_metadata() -> dict[str, str]:
+    """Versions of the software that wrote the log (the ``software`` metadata record)."""
+    import platform
+
+    mujoco = _version("mujoco")
+    if mujoco == "unknown":
+        mujoco = _version("mujoco-core")
+    return {
+        "rtht-rig": _version("rtht-rig"),
+        "python": platform.python_version(),
+        "python_implementation": platform.python_implementation(),
+        "mujoco": mujoco,
+        "numpy": np.__version__,
+        "mcap": _version("mcap"),
+        "platform": platform.platform(),
+    }
+
+
+def compression_type(name: str) -> Any:
+    """``CompressionType`` for ``lz4``/``zstd``/``none``; NONE when the codec is not importable."""
+    from mcap.writer import CompressionType
+
+    if name == "lz4":
+        try:
+            import lz4.frame  # noqa: F401
+        except ImportError:
+            return CompressionType.NONE
+        return CompressionType.LZ4
+    if name == "zstd":
+        try:
+            import zstandard  # noqa: F401
+        except ImportError:
+            return CompressionType.NONE
+        return CompressionType.ZSTD
+    if name == "none":
+        return CompressionType.NONE
+    raise ValueError(f"unknown compression {name!r}")
+
+
+def child_main(out_fd: int, inp_fd: int = 0) -> int:
+    """Run the writer: frames from ``inp_fd`` into an MCAP file on ``out_fd``.
+
+    Parameters
+    ----------
+    out_fd : int
+        The output file, opened for writing by the parent.
+    inp_fd : int
+        Read end of the pipe (standard input).
+
+    Returns
+    -------
+    int
+        Exit code: 0, or 1 when an error cut the stream short (the file is
+        finished all the same, with ``writer_error`` in the ``end`` record).
+    """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    lower_priority()
+    if hasattr(signal, "SIGTSTP"):
+        signal.signal(signal.SIGTSTP, signal.SIG_IGN)
+    from mcap.writer import LIBRARY_IDENTIFIER, Writer
+
+    inp = FrameReader(inp_fd)
+    out = open(out_fd, "wb", buffering=1 << 20)
+    writer = None
+    ticks: TickWriter | None = None
+    end: dict[str, Any] | None = None
+    error = ""
+    t0_ns = time.time_ns()
+    try:
+        frame = inp.next()
+        if frame is None:
+            raise EOFError("no configuration received")
+        kind, body = frame
+        if kind != K_CONFIG:
+            raise ValueError("protocol error: the first frame is not the configuration")
+        cfg = json.loads(body)
+        writer = Writer(out, chunk_size=int(cfg["chunk_size"]), compression=compression_type(cfg["compression"]))
+        writer.start(profile="", library=f"rtht-rig runlog; {LIBRARY_IDENTIFIER}")
+        sid = writer.register_schema(cfg["schema_name"], "ros2msg", cfg["schema"].encode())
+        ticks = TickWriter(writer, writer.register_channel(cfg["topic"], "cdr", sid), int(cfg["width"]))
+        try:
+            os.write(1, b"R")  # ready: the parent may stop waiting
+        except OSError:
+            pass  # the parent did not wait
+        os.dup2(os.open(os.devnull, os.O_WRONLY), 1)
+        json_cids: dict[int, int] = {}
+
+        while True:
+            frame = inp.next()
+            if frame is None:
+                break  # end of file; a partial last frame (parent died mid-write) is dropped
+            kind, body = frame
+            if kind == K_TICKS:
+                ticks.write(body)
+            elif kind == K_JSON:
+                key, lt = JSON_HEAD.unpack_from(body)
+                writer.add_message(json_cids[key], lt, body[JSON_HEAD.size :], lt)
+            elif kind == K_CHANNEL:
+                c = json.loads(body)
+                s = writer.register_schema(
+                    str(c["schema"].get("title", c["topic"])), "jsonschema", json.dumps(c["schema"]).encode()
+                )
+                json_cids[c["key"]] = writer.register_channel(c["topic"], "json", s)
+            elif kind == K_ATTACH:
+                (hl,) = struct.unpack_from("<I", body)
+                h = json.loads(body[4 : 4 + hl])
+                writer.add_attachment(h["create_time"], 0, h["name"], h["media_type"], body[4 + hl :])
+            elif kind == K_META:
+                m = json.loads(body)
+                writer.add_metadata(m["name"], software_metadata() if m["data"] is None else m["data"])
+            elif kind == K_END:
+                end = json.loads(body)
+            else:
+                raise ValueError(f"protocol error: unknown frame kind {kind}")
+    except Exception as e:  # finish the file with what we have
+        import traceback
+
+        traceback.print_exc()
+        error = f"{type(e).__name__}: {e}"
+    finally:
+        if writer is not None:
+            if end is None:
+                end = {"status": "eof", "reason": error or "pipe closed without close(): the logging process ended"}
+            end = {k: str(v) for k, v in end.items()}
+            end["ticks_written"] = str(ticks.count if ticks is not None else 0)
+            end["writer_seconds"] = f"{(time.time_ns() - t0_ns) * 1e-9:.3f}"
+            end["write_seconds"] = f"{ticks.seconds if ticks is not None else 0.0:.3f}"
+            if error:
+                end["writer_error"] = error
+            try:
+                writer.add_metadata("end", end)
+            finally:
+                writer.finish()
+        out.close()
+    return 1 if error else 0
+
+
+if __name__ == "__main__":
+    if len(sys.argv) == 3 and sys.argv[1] == "--writer-child":
+        sys.exit(child_main(int(sys.argv[2])))
+    print("usage: runlog/child.py --writer-child OUT_FD (started by runlog.McapLogger)", file=sys.stderr)
+    sys.exit(2)
