@@ -6,6 +6,7 @@ import json
 import os
 import re
 import signal
+import struct
 import subprocess
 import sys
 import textwrap
@@ -98,6 +99,72 @@ def test_record_rejects_wrong_width(tmp_path):
             lg.record_array(np.zeros(WIDTH - 1))
         lg.record(*([0.0] * WIDTH))
     assert len(read_ticks(tmp_path / "w.mcap")["t"]) == 1
+
+
+def test_record_rows_round_trip_with_record_and_record_array(tmp_path):
+    rows = _rows(5000, seed=17)
+    path = tmp_path / "rows.mcap"
+    with McapLogger(path, FIELDS, batch=64, wait_ready=False) as lg:
+        assert (lg.width, lg.batch, lg.pending) == (WIDTH, 64, 0)
+        for r in rows[:10].tolist():
+            lg.record(*r)
+        lg.record_rows(rows[10:40])  # fits the buffer: pending, like record()
+        assert lg.pending == 40 and lg.ticks == 40
+        lg.record_array(np.ascontiguousarray(rows[40]))
+        lg.record_rows(rows[41:3041])  # pending + 3000 rows leave together
+        assert lg.pending == 0 and lg.ticks == 3041
+        lg.record_rows(rows[3041:4000][::-1][::-1])  # a view: copied as needed
+        lg.record_rows(np.asfortranarray(rows[4000:4500]))  # not C-contiguous
+        lg.record_rows(np.zeros((0, WIDTH)))  # nothing
+        for r in rows[4500:4510].tolist():
+            lg.record(*r)
+        lg.record_rows(rows[4510:])
+        assert lg.ticks == 5000
+    ticks = read_ticks(path)
+    got = np.column_stack([ticks["t"], ticks["gap"], ticks["mu"], ticks["theta"]])
+    np.testing.assert_array_equal(_bits(got), _bits(rows))
+
+
+def test_record_rows_hands_over_with_one_write_per_frame(tmp_path, monkeypatch):
+    import runlog.writer as writer_module
+
+    calls = []
+    real_write, real_writev = os.write, os.writev
+    rows = _rows(2000, seed=19)
+    path = tmp_path / "frames.mcap"
+    with McapLogger(path, FIELDS, batch=64) as lg:
+        monkeypatch.setattr(os, "write", lambda fd, b: calls.append(("write", len(b))) or real_write(fd, b))
+        monkeypatch.setattr(os, "writev", lambda fd, bs: calls.append(("writev", sum(map(len, bs))))
+                            or real_writev(fd, bs))
+        lg.record_rows(rows[:63])  # fills the buffer but one row: no write
+        assert calls == []
+        lg.record_rows(rows[63:1000])  # 63 pending + 937 rows: one frame, one system call
+        assert calls == [("writev", 8 + 1000 * 8 * WIDTH)]
+        calls.clear()
+        # frames of at most _MAX_FRAME bytes: 1000 rows leave as 600 + 400, one system call each
+        monkeypatch.setattr(writer_module, "_MAX_FRAME", 600 * 8 * WIDTH)
+        lg.record_rows(rows[1000:2000])
+        assert calls == [("writev", 8 + 600 * 8 * WIDTH), ("writev", 8 + 400 * 8 * WIDTH)]
+        monkeypatch.undo()
+    np.testing.assert_array_equal(_bits(read_ticks(path)["theta"]), _bits(rows[:, 5:]))
+
+
+def test_record_rows_rejects_wrong_arrays(tmp_path):
+    with McapLogger(tmp_path / "bad_rows.mcap", FIELDS, wait_ready=False) as lg:
+        with pytest.raises(TypeError):
+            lg.record_rows(np.zeros((3, WIDTH), dtype=np.float32))
+        with pytest.raises(TypeError):
+            lg.record_rows(np.zeros((3, WIDTH), dtype=np.int64))
+        with pytest.raises(TypeError):
+            lg.record_rows([[0.0] * WIDTH])
+        with pytest.raises(ValueError):
+            lg.record_rows(np.zeros((3, WIDTH + 1)))
+        with pytest.raises(ValueError):
+            lg.record_rows(np.zeros(WIDTH))
+        lg.record_rows(np.ones((2, WIDTH)))
+    with pytest.raises(McapWriterError):
+        lg.record_rows(np.ones((2, WIDTH)))
+    np.testing.assert_array_equal(read_ticks(tmp_path / "bad_rows.mcap")["mu"], [1.0, 1.0])
 
 
 def test_field_validation(tmp_path):
@@ -458,6 +525,47 @@ def test_never_closed_logger_is_finished_at_exit(tmp_path):
     assert proc.returncode == 0, err
     log = _check_ticks(path, at_least=333, exactly=333)
     assert log.metadata["end"]["status"] == "atexit"
+
+
+def test_killed_writer_leaves_a_file_read_up_to_its_last_complete_chunk(tmp_path):
+    """SIGKILL of the writer process mid-run: no footer; every complete chunk is read."""
+    from mcap.exceptions import EndOfFile
+    from mcap.records import Channel, Message
+    from mcap.stream_reader import StreamReader
+
+    path = tmp_path / "killed.mcap"
+    rows = _rows(60_000, seed=23)  # ~6.4 MB of incompressible ticks
+    lg = McapLogger(path, FIELDS, chunk_size=256 * 1024, metadata={"run": {"experiment": "killed"}})
+    lg.record_rows(rows)
+    t_end = time.monotonic() + 30
+    while path.stat().st_size < 2_000_000 and time.monotonic() < t_end:  # several chunks on disk
+        time.sleep(0.005)
+    os.kill(lg._proc.pid, signal.SIGKILL)
+    with pytest.raises(McapWriterError, match="exited with code"):
+        lg.close()
+
+    # what mcap itself finds: messages of every chunk before the cut
+    expected = 0
+    with open(path, "rb") as f:
+        records = StreamReader(f).records
+        tick = None
+        while True:
+            try:
+                rec = next(records)
+            except (EndOfFile, struct.error):  # the cut record
+                break
+            if isinstance(rec, Channel) and rec.topic == "/hybrid/tick":
+                tick = rec.id
+            elif isinstance(rec, Message) and rec.channel_id == tick:
+                expected += 1
+    log = read_log(path)
+    assert not log.complete
+    n = len(log.ticks["t"])
+    assert 0 < n == expected < len(rows)
+    got = np.column_stack([log.ticks["t"], log.ticks["gap"], log.ticks["mu"], log.ticks["theta"]])
+    np.testing.assert_array_equal(_bits(got), _bits(rows[:n]))
+    assert log.topic("/hybrid/tick").count == n
+    assert log.metadata["run"] == {"experiment": "killed"} and "end" not in log.metadata
 
 
 def test_truncated_file_is_read_up_to_the_last_complete_record(tmp_path, full_log):
