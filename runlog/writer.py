@@ -326,7 +326,10 @@ class McapLogger:
         finally:
             out.close()  # type: ignore[union-attr]
         if not ok:
-            code = self._proc.poll()  # type: ignore[union-attr]
+            try:  # end of file on stdout: the writer is exiting; its exit code comes at once
+                code = self._proc.wait(timeout=1.0) if r else self._proc.poll()  # type: ignore[union-attr]
+            except subprocess.TimeoutExpired:
+                code = None
             raise McapWriterError(
                 f"the MCAP writer process for {self._path} did not start "
                 + (f"(exit code {code}; see its stderr)" if code is not None else f"within {timeout} s")
