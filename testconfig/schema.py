@@ -1,392 +1,396 @@
-"""Experiment configuration: TOML files, ``--set KEY=VALUE`` overrides, validation.
+"""The schema of a hybrid test: every key, its unit, default and range, written once.
 
-Every experiment is described by a TOML file. :func:`load_config` merges, in
-order, the schema defaults, the file and the overrides, then validates the
-result against :data:`SCHEMA` before anything runs. An unknown key, a wrong
-type or an out-of-range value raises :class:`ConfigError` whose message names
-the key, e.g. ``supervisor.p_lim: must be < 0, got 0.5``. The experiment
-scripts print that one line and exit with status 2.
+One frozen dataclass per TOML table (:mod:`testconfig.spec` does the
+coercion and the checks); :class:`TestConfig` is the whole file. The
+parameter records the components take are defined here too, so that their
+ranges exist once: :class:`SupervisorParams` (Algorithm 1, taken by
+:mod:`controller.supervisor`), :class:`SensorParams`, :class:`DirectDriveParams`
+and :class:`CascadedDriveParams` (taken by :mod:`rig.sim`).
 
-All values are SI (m, N, s, kg); keys with a unit suffix (``_hz``, ``_s``,
-``_m``, ``_n``) state it.
+All values are SI (m, N, s, kg; Hz only in keys named ``*_hz``). Checks that
+need more than the configuration (the model file, the drive's binding to it,
+scenario targets, a P_gu file's content) run in :func:`runner.build.preflight`,
+before the first tick.
 """
 from __future__ import annotations
 
-import copy
-import difflib
 import math
 import pathlib
-import tomllib
+import re
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Literal
 
 import numpy as np
-import tomli_w
 
-__all__ = ["ConfigError", "SCHEMA", "load_config", "validate", "parse_override", "dump_toml",
-           "Key", "defaults"]
+from testconfig.spec import ConfigError, Matrix, Section, param, section
 
-
-class ConfigError(ValueError):
-    """A configuration value is missing, unknown, of the wrong type or out of range."""
-
-
-@dataclass(frozen=True)
-class Key:
-    """One configuration key: its type, default, check and meaning."""
-
-    kind: str                     # float | int | bool | str | floats | matrix | table | events
-    default: Any
-    doc: str = ""
-    check: Callable[[Any], str | None] | None = None   # returns an error text or None
-    choices: tuple = ()
-
-
-def _ge(lo):
-    return lambda v: None if v >= lo else f"must be >= {lo}, got {v!r}"
-
-
-def _gt(lo):
-    return lambda v: None if v > lo else f"must be > {lo}, got {v!r}"
-
-
-def _lt(hi):
-    return lambda v: None if v < hi else f"must be < {hi}, got {v!r}"
-
-
-def _unit():
-    return lambda v: None if 0.0 <= v <= 1.0 else f"must be in [0, 1], got {v!r}"
-
-
-def _range(lo, hi):
-    return lambda v: None if lo < v <= hi else f"must be in ({lo}, {hi}], got {v!r}"
-
-
-_SENSOR = {
-    "noise_std": Key("float", 0.0, "white noise standard deviation (unit of the quantity)", _ge(0)),
-    "resolution": Key("float", 0.0, "quantization step (0: continuous)", _ge(0)),
-    "offset": Key("float", 0.0, "constant offset"),
-    "bandwidth_hz": Key("float", 0.0, "first-order bandwidth [Hz] (0: infinite)", _ge(0)),
-    "delay_s": Key("float", 0.0, "transport delay [s], whole samples", _ge(0)),
-}
+__all__ = ["TestConfig", "Run", "RigConfig", "RigLimits", "Sensors", "SensorParams", "ScenarioEvent",
+           "DirectDriveParams", "CascadedDriveParams", "DRIVE_PARAMS", "Virtual", "Excitation",
+           "Identification", "Adaptation", "Algorithm1", "SupervisorParams", "Supervisor", "PeakFilter",
+           "GapRate", "Safety", "Realtime", "Log", "Target", "TargetFaults", "HIL_URL"]
 
 INF = math.inf
-
-SCHEMA: dict[str, Any] = {
-    "run": {
-        "name": Key("str", "run", "name of the run (file names)"),
-        "dt": Key("float", 1e-4, "control period [s]", _range(0, 0.01)),
-        "duration_s": Key("float", 30.0, "length of the adaptation phase [s]", _gt(0)),
-        "seed": Key("int", 0, "seed of every random source of the run", _ge(0)),
-        "divergence_gap_m": Key("float", 0.05, "|gap| above which the run is stopped as diverged [m]", _gt(0)),
-    },
-    "rig": {
-        "model": Key("str", "numerical_case", "models_mjcf assembly name or path of an MJCF file"),
-        "drive": Key("str", "direct", "drive model", choices=("direct", "cascaded")),
-        "drive_params": Key("table", {}, "keyword parameters of the drive (see rig_sim/drive.py)"),
-        "sensors": {"force": dict(_SENSOR), "position": dict(_SENSOR)},
-        "limits": {
-            "position_m": Key("float", INF, "|y_exp| the rig never exceeds: demand clipped, interlock beyond [m]", _gt(0)),
-            "force_n": Key("float", INF, "|lambda| interlock [N]", _gt(0)),
-            "velocity_m_s": Key("float", INF, "|rod velocity| interlock [m/s]", _gt(0)),
-        },
-        "events": Key("events", [], "scenario events: [[rig.events]] t_s, target, value"),
-    },
-    "virtual": {
-        "M": Key("matrix", [[0.1]], "mass matrix [kg]"),
-        "D": Key("matrix", [[0.05]], "damping matrix [N s/m]"),
-        "K": Key("matrix", [[1000.0]], "stiffness matrix [N/m]"),
-        "G": Key("matrix", [[1.0]], "interface map (n_iface x n_dof) [-]"),
-    },
-    "excitation": {
-        "amplitude_n": Key("floats", [10.0], "harmonic force amplitude per virtual DOF [N]"),
-        "frequency_hz": Key("float", 50.0, "excitation frequency Omega_0 / 2 pi [Hz]", _gt(0)),
-        "ramp_s": Key("float", 0.0, "linear ramp-up of the excitation [s]", _ge(0)),
-    },
-    "identification": {
-        "source": Key("str", "identify", "where P_gu comes from", choices=("identify", "file", "config")),
-        "file": Key("str", "", "P_gu JSON or an earlier run's MCAP (source = 'file')"),
-        "p_gu": Key("matrix", [], "P_gu given directly (source = 'config')"),
-        "amplitude_m": Key("float", 1e-3, "probe amplitude of the actuator demand [m]", _gt(0)),
-        "settle_s": Key("float", 30.0, "settling time before recording, per input [s]", _ge(0)),
-        "record_s": Key("float", 20.0, "recording time, per input [s]", _gt(0)),
-    },
-    "adaptation": {
-        "n_harmonics": Key("int", 1, "harmonics in the basis, Omega_k = k Omega_0", _ge(1)),
-        "mu_init": Key("float", 10.0, "initial normalized adaptation gain [1/s]", _gt(0)),
-        "hold_after_glitch_s": Key("float", 0.0, "after a glitch of the link (rig samples without a measurement, "
-                                   "a target that held its demand) hold theta, a_mu and a_gamma this long [s] "
-                                   "(0: never, the paper's algorithm)", _ge(0)),
-        "hold_share_max": Key("float", 0.5, "largest long-run share of held ticks, in [0, 1)",
-                              lambda v: None if 0.0 <= v < 1.0 else f"must be in [0, 1), got {v!r}"),
-    },
-    "supervisor": {
-        "enabled": Key("bool", True, "power-flow supervision (Algorithm 1) on/off"),
-        "da_mu_down": Key("float", 0.001, "step size of a_mu on a violation", _unit()),
-        "b_mu": Key("float", 10.0, "exponent b_mu (Eq. 14)", _gt(0)),
-        "da_gamma_up": Key("float", 0.01, "step size of a_gamma up on a violation", _unit()),
-        "da_gamma_down": Key("float", 0.001, "step size of a_gamma down when passive", _unit()),
-        "gamma_max": Key("float", 1.0, "maximum regularization factor", _ge(0)),
-        "b_gamma": Key("float", 2.0, "exponent b_gamma >= 1 (Eq. 15)", _ge(1)),
-        "p_lim": Key("float", -1.0, "power-generation limit P_lim < 0 [W]", _lt(0)),
-    },
-    "peak_filter": {
-        "enabled": Key("bool", True, "peak filter at the actuator input (section 4)"),
-        "q": Key("float", 10.0, "quality factor of each band", _gt(0)),
-    },
-    "gap_rate": {
-        "cutoff_hz": Key("float", 0.0, "low-pass on the differentiated gap [Hz] (0: none)", _ge(0)),
-    },
-    "safety": {
-        "position_m": Key("float", INF, "host interlock on |y_exp| [m]", _gt(0)),
-        "force_n": Key("float", INF, "host interlock on |lambda| [N]", _gt(0)),
-        "velocity_m_s": Key("float", INF, "host interlock on |gap_rate| and rod speed estimate [m/s]", _gt(0)),
-        "energy_out_j": Key("float", INF, "host interlock on the energy the transfer system puts out, -E_in [J]", _gt(0)),
-    },
-    "realtime": {
-        "spin_s": Key("float", 200e-6, "spin this long before each deadline [s]", _ge(0)),
-        "max_consecutive_overruns": Key("int", 50, "stop safely after this many late ticks in a row", _ge(1)),
-    },
-    "log": {
-        "enabled": Key("bool", True, "write the MCAP log"),
-    },
-}
+#: the form of a HIL target's address
+HIL_URL = re.compile(r"udp://[^:/\s]+:\d{1,5}")
 
 
-def defaults(schema: dict | None = None) -> dict:
-    """The configuration made of the schema's defaults."""
-    schema = SCHEMA if schema is None else schema
-    out = {}
-    for k, v in schema.items():
-        out[k] = defaults(v) if isinstance(v, dict) else copy.deepcopy(v.default)
-    return out
+# --------------------------------------------------------------------------- [run]
+@dataclass(frozen=True, kw_only=True)
+class Run(Section):
+    name: str = param("run", "name of the run (file names)")
+    dt: float = param(1e-4, "control period", unit="s", gt=0, le=0.01)
+    duration_s: float = param(30.0, "length of the adaptation phase", unit="s", gt=0)
+    seed: int = param(0, "seed of every random source of the run", ge=0)
+    divergence_gap_m: float = param(0.05, "|gap| above which the run is stopped as diverged", unit="m", gt=0)
 
 
-def _merge(base: dict, new: dict, schema: dict, prefix: str) -> None:
-    for k, v in new.items():
-        path = f"{prefix}{k}"
-        if k not in schema:
-            hint = difflib.get_close_matches(k, list(schema), n=1)
-            more = f" (did you mean '{prefix}{hint[0]}'?)" if hint else f" (known: {', '.join(schema)})"
-            raise ConfigError(f"{path}: unknown key{more}")
-        spec = schema[k]
-        if isinstance(spec, dict):
-            if not isinstance(v, dict):
-                raise ConfigError(f"{path}: must be a table, got {v!r}")
-            _merge(base.setdefault(k, {}), v, spec, path + ".")
-        else:
-            base[k] = v
+# --------------------------------------------------------------------------- [rig]
+@dataclass(frozen=True, kw_only=True)
+class SensorParams(Section):
+    """One sensor channel's model (units of the measured quantity, s, Hz); all zero: ideal."""
+
+    noise_std: float = param(0.0, "white noise standard deviation (unit of the quantity)", ge=0)
+    resolution: float = param(0.0, "quantization step (0: continuous)", ge=0)
+    offset: float = param(0.0, "constant offset")
+    bandwidth_hz: float = param(0.0, "first-order bandwidth (0: infinite)", unit="Hz", ge=0)
+    delay_s: float = param(0.0, "transport delay, whole samples", unit="s", ge=0)
+
+    @property
+    def ideal(self) -> bool:
+        """No noise, quantization, offset, bandwidth or delay."""
+        return (self.noise_std == 0 and self.resolution == 0 and self.offset == 0
+                and self.bandwidth_hz == 0 and self.delay_s == 0)
 
 
-def _number(path: str, v: Any, integer: bool = False) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        raise ConfigError(f"{path}: must be {'an integer' if integer else 'a number'}, got {v!r}")
-    if integer and not isinstance(v, int):
-        raise ConfigError(f"{path}: must be an integer, got {v!r}")
-    if not math.isfinite(v) and not (v == INF):
-        raise ConfigError(f"{path}: must be a finite number, got {v!r}")
-    if v == -INF:
-        raise ConfigError(f"{path}: must be a finite number, got {v!r}")
-    return v
+@dataclass(frozen=True, kw_only=True)
+class Sensors(Section):
+    force: SensorParams = section(SensorParams, "the load cell (N)")
+    position: SensorParams = section(SensorParams, "the encoder as the host reads it (m)")
 
 
-def _check_value(path: str, spec: Key, v: Any) -> Any:
-    kind = spec.kind
-    if kind == "float":
-        v = float(_number(path, v))
-    elif kind == "int":
-        v = _number(path, v, integer=True)
-    elif kind == "bool":
-        if not isinstance(v, bool):
-            raise ConfigError(f"{path}: must be true or false, got {v!r}")
-    elif kind == "str":
-        if not isinstance(v, str):
-            raise ConfigError(f"{path}: must be a string, got {v!r}")
-        if spec.choices and v not in spec.choices:
-            raise ConfigError(f"{path}: must be one of {list(spec.choices)}, got {v!r}")
-    elif kind == "floats":
-        if not isinstance(v, list) or not v:
-            raise ConfigError(f"{path}: must be a non-empty list of numbers, got {v!r}")
-        v = [float(_number(f"{path}[{i}]", x)) for i, x in enumerate(v)]
-        bad = [x for x in v if not math.isfinite(x)]
-        if bad:
-            raise ConfigError(f"{path}: must be finite, got {bad[0]!r}")
-    elif kind == "matrix":
-        if not isinstance(v, list) or any(not isinstance(r, list) for r in v):
-            raise ConfigError(f"{path}: must be a list of rows (list of lists of numbers), got {v!r}")
-        rows = [[float(_number(f"{path}[{i}][{j}]", x)) for j, x in enumerate(r)] for i, r in enumerate(v)]
-        if rows and len({len(r) for r in rows}) != 1:
-            raise ConfigError(f"{path}: rows must have equal length, got lengths {[len(r) for r in rows]}")
-        if any(not math.isfinite(x) for r in rows for x in r):
-            raise ConfigError(f"{path}: must be finite")
-        v = rows
-    elif kind == "table":
-        if not isinstance(v, dict):
-            raise ConfigError(f"{path}: must be a table, got {v!r}")
-    elif kind == "events":
-        if not isinstance(v, list):
-            raise ConfigError(f"{path}: must be an array of tables [[{path}]], got {v!r}")
-        out = []
-        for i, e in enumerate(v):
-            p = f"{path}[{i}]"
-            if not isinstance(e, dict):
-                raise ConfigError(f"{p}: must be a table with t_s, target, value")
-            unknown = set(e) - {"t_s", "target", "value"}
-            if unknown:
-                raise ConfigError(f"{p}.{sorted(unknown)[0]}: unknown key (known: t_s, target, value)")
-            for req in ("t_s", "target", "value"):
-                if req not in e:
-                    raise ConfigError(f"{p}.{req}: missing")
-            t = float(_number(f"{p}.t_s", e["t_s"]))
-            if not (t >= 0 and math.isfinite(t)):
-                raise ConfigError(f"{p}.t_s: must be a finite time >= 0, got {t!r}")
-            if not isinstance(e["target"], str) or e["target"].count(".") < 1:
-                raise ConfigError(f"{p}.target: must be 'kind.name.param' or 'drive.param', got {e['target']!r}")
-            val = float(_number(f"{p}.value", e["value"]))
-            if not math.isfinite(val):
-                raise ConfigError(f"{p}.value: must be finite, got {val!r}")
-            out.append({"t_s": t, "target": e["target"], "value": val})
-        v = sorted(out, key=lambda e: e["t_s"])
-    if spec.check is not None and kind in ("float", "int"):
-        msg = spec.check(v)
-        if msg:
-            raise ConfigError(f"{path}: {msg}")
-    return v
+@dataclass(frozen=True, kw_only=True)
+class RigLimits(Section):
+    position_m: float = param(INF, "|y_exp| the rig never exceeds: demand clipped, interlock beyond",
+                              unit="m", gt=0, inf_ok=True)
+    force_n: float = param(INF, "|lambda| interlock", unit="N", gt=0, inf_ok=True)
+    velocity_m_s: float = param(INF, "|rod velocity| interlock", unit="m/s", gt=0, inf_ok=True)
 
 
-def _validate_tree(cfg: dict, schema: dict, prefix: str) -> None:
-    for k, spec in schema.items():
-        path = f"{prefix}{k}"
-        if isinstance(spec, dict):
-            _validate_tree(cfg[k], spec, path + ".")
-        else:
-            cfg[k] = _check_value(path, spec, cfg[k])
+@dataclass(frozen=True, kw_only=True)
+class ScenarioEvent(Section):
+    """A change of a named rig parameter during the run (``[[rig.events]]``)."""
+
+    t_s: float = param(doc="rig time of the change", unit="s", ge=0)
+    target: str = param(doc="'kind.name.param' (joint, actuator, tendon, body, sensor) or 'drive.param'")
+    value: float = param(doc="the new value (SI)")
+
+    def check(self) -> None:
+        if self.target.count(".") < 1:
+            raise ConfigError("target", f"must be 'kind.name.param' or 'drive.param', got {self.target!r}")
 
 
-def _validate_cross(cfg: dict) -> None:
-    v = cfg["virtual"]
-    M, D, K, G = (np.asarray(v[n], dtype=float) for n in "MDKG")
-    n = M.shape[0] if M.ndim == 2 else 0
-    for name, A in (("M", M), ("D", D), ("K", K)):
-        if A.ndim != 2 or A.shape != (n, n) or n == 0:
-            raise ConfigError(f"virtual.{name}: must be a square {n}x{n} matrix, got shape {A.shape}")
-    if not np.allclose(M, M.T) or np.any(np.linalg.eigvalsh(0.5 * (M + M.T)) <= 0):
-        raise ConfigError(f"virtual.M: must be symmetric positive definite (masses > 0), got {v['M']!r}")
-    if np.any(np.linalg.eigvalsh(0.5 * (D + D.T)) < -1e-12):
-        raise ConfigError(f"virtual.D: must be positive semi-definite (damping >= 0), got {v['D']!r}")
-    if np.any(np.linalg.eigvalsh(0.5 * (K + K.T)) < -1e-12):
-        raise ConfigError(f"virtual.K: must be positive semi-definite (stiffness >= 0), got {v['K']!r}")
-    if G.ndim != 2 or G.shape[1] != n:
-        raise ConfigError(f"virtual.G: must be n_iface x {n}, got shape {G.shape}")
-    if len(cfg["excitation"]["amplitude_n"]) != n:
-        raise ConfigError(f"excitation.amplitude_n: needs {n} entries (one per virtual DOF), "
-                          f"got {len(cfg['excitation']['amplitude_n'])}")
-    ident = cfg["identification"]
-    if ident["source"] == "file" and not ident["file"]:
-        raise ConfigError("identification.file: required when identification.source = 'file'")
-    if ident["source"] == "file" and not pathlib.Path(ident["file"]).is_file():
-        raise ConfigError(f"identification.file: no such file '{ident['file']}'")
-    if ident["source"] == "config":
-        n_theta = 2 * cfg["adaptation"]["n_harmonics"] * G.shape[0]
-        P = np.asarray(ident["p_gu"], dtype=float)
-        if P.shape != (n_theta, n_theta):
-            raise ConfigError(f"identification.p_gu: must be {n_theta}x{n_theta} for "
-                              f"{cfg['adaptation']['n_harmonics']} harmonic(s), got shape {P.shape}")
-    dt = cfg["run"]["dt"]
-    f_max = cfg["excitation"]["frequency_hz"] * cfg["adaptation"]["n_harmonics"]
-    if f_max >= 0.5 / dt:
-        raise ConfigError(f"excitation.frequency_hz: highest harmonic {f_max} Hz is above the "
-                          f"Nyquist frequency {0.5 / dt} Hz of run.dt = {dt}")
+@dataclass(frozen=True, kw_only=True)
+class DirectDriveParams(Section):
+    """The demand goes straight to a MuJoCo position actuator (the numerical case)."""
+
+    actuator: str = param("actuator", "name of the position actuator in the model")
 
 
-def validate(cfg: dict, schema: dict | None = None) -> dict:
-    """Return a validated, completed copy of ``cfg`` (defaults filled in).
+@dataclass(frozen=True, kw_only=True)
+class CascadedDriveParams(Section):
+    """Cascaded P (position) / PI (velocity) / PI (current) drive of a dcmotor (section 5).
 
-    Raises
-    ------
-    ConfigError
-        naming the first offending key.
+    Defaults: the datasheet class of a Copley ST2508S on a Copley servo drive
+    (docs/rig.md, models_mjcf/linear_rig/README.md).
     """
-    schema = SCHEMA if schema is None else schema
-    out = defaults(schema)
-    _merge(out, cfg, schema, "")
-    _validate_tree(out, schema, "")
-    if schema is SCHEMA or "virtual" in schema:
-        _validate_cross(out)
-    return out
+
+    actuator: str = param("motor", "the dcmotor actuator driven")
+    joint: str = param("stroke", "the slide joint whose position the encoder reads")
+    loop_hz: float = param(10000.0, "position/velocity loop rate", unit="Hz", gt=0)
+    kp_pos: float = param(190.0, "position loop: v_ref = kp_pos (x_d - x)", unit="1/s", ge=0)
+    vel_ff: float = param(0.0, "velocity feedforward fraction (the paper: none)", ge=0)
+    kp_vel: float = param(700.0, "velocity loop P: 0.55 kg * 1273 rad/s, a 200 Hz loop", unit="N s/m", ge=0)
+    ki_vel: float = param(7.0e4, "velocity loop I: PI zero at ki/kp = 100 rad/s", unit="N/m", ge=0)
+    vel_filter_hz: float = param(1500.0, "first-order low pass on the differenced encoder", unit="Hz", gt=0)
+    kp_cur: float = param(14.1, "current loop P: L wc = 1.5e-3 H * 2 pi 1.5 kHz", unit="V/A", ge=0)
+    ki_cur: float = param(3.39e4, "current loop I: R wc = 3.6 Ohm * 2 pi 1.5 kHz", unit="V/(A s)", ge=0)
+    kf_n_per_a: float = param(11.6, "the drive's force constant estimate", unit="N/A", gt=0)
+    ke_v_s_per_m: float = param(11.6, "back-EMF estimate for the feedforward (0: off)", unit="V s/m", ge=0)
+    bus_voltage_v: float = param(72.0, "bus voltage", unit="V", gt=0)
+    current_limit_a: float = param(14.0, "peak current", unit="A", gt=0)
+    force_limit_n: float = param(160.0, "force demand limit", unit="N", gt=0)
+    velocity_limit_m_s: float = param(2.0, "velocity reference clamp", unit="m/s", gt=0)
+    stroke_limit_m: float = param(0.025, "demand saturation around center_m (paper: 2.5e-2 m)", unit="m", gt=0)
+    center_m: float = param(0.0, "the initial position", unit="m")
+    encoder_resolution_m: float = param(1.0e-6, "encoder count (0: continuous)", unit="m", ge=0)
+    friction_comp_n: float = param(3.2, "Coulomb estimate of the friction compensation: 80 % of Fc = 4 N",
+                                   unit="N", ge=0)
+    friction_comp_band_m_s: float = param(0.002, "linear band of the compensation around v = 0", unit="m/s", gt=0)
+    friction_comp_source: Literal["reference", "measured", "off"] = param(
+        "reference", "velocity the compensation's sign follows: v_ref, the filtered measurement, or off")
 
 
-def parse_override(text: str) -> tuple[list[str], Any]:
-    """Parse ``KEY=VALUE``: the value is read as TOML (``1e-3``, ``true``, ``[1, 2]``), else as a string."""
-    if "=" not in text:
-        raise ConfigError(f"--set {text!r}: expected KEY=VALUE")
-    key, raw = text.split("=", 1)
-    key = key.strip()
-    if not key or any(not p for p in key.split(".")):
-        raise ConfigError(f"--set {text!r}: bad key {key!r}")
-    try:
-        value = tomllib.loads(f"v = {raw}")["v"]
-    except tomllib.TOMLDecodeError:
-        value = raw.strip()
-    return key.split("."), value
+#: the parameter record of each drive kind (``rig.drive``)
+DRIVE_PARAMS = {"direct": DirectDriveParams, "cascaded": CascadedDriveParams}
 
 
-def _nest(parts: list[str], value: Any) -> dict:
-    d: dict = {}
-    cur = d
-    for p in parts[:-1]:
-        cur = cur.setdefault(p, {})
-    cur[parts[-1]] = value
-    return d
+@dataclass(frozen=True, kw_only=True)
+class RigConfig(Section):
+    kind: Literal["sim", "udp"] = param("sim", "which rig: the embedded simulated rig, or a HIL target over UDP")
+    url: str = param("", "udp://HOST:PORT of the target (kind = 'udp')")
+    model: str = param("numerical_case", "models_mjcf assembly name or path of an MJCF file")
+    drive: Literal["direct", "cascaded"] = param("direct", "drive model")
+    drive_params: DirectDriveParams | CascadedDriveParams = param(
+        doc="parameters of the drive (the table of rig.drive's kind)", variants=DRIVE_PARAMS, by="drive")
+    sensors: Sensors = section(Sensors, "sensor models")
+    limits: RigLimits = section(RigLimits, "the rig's own interlocks")
+    events: tuple[ScenarioEvent, ...] = param((), "scenario events: [[rig.events]] t_s, target, value")
+
+    def check(self) -> None:
+        if self.kind == "udp" and not HIL_URL.fullmatch(self.url):
+            raise ConfigError("url", f"expected udp://HOST:PORT for kind = 'udp', got {self.url!r}")
+        object.__setattr__(self, "events", tuple(sorted(self.events, key=lambda e: e.t_s)))
 
 
-def _deep_update(base: dict, new: dict) -> None:
-    for k, v in new.items():
-        if isinstance(v, dict) and isinstance(base.get(k), dict) and k != "drive_params":
-            _deep_update(base[k], v)
-        elif isinstance(v, dict) and isinstance(base.get(k), dict):
-            base[k].update(v)
-        else:
-            base[k] = v
+# --------------------------------------------------------------------------- the virtual component
+def _rows(m: Matrix) -> list:
+    return [list(r) for r in m]
 
 
-def load_config(path: str | pathlib.Path | None = None, overrides: list[str] | tuple = (),
-                base: dict | None = None, schema: dict | None = None) -> dict:
-    """Read a TOML file (optional), apply ``base`` then the file then ``--set`` overrides, validate.
+@dataclass(frozen=True, kw_only=True)
+class Virtual(Section):
+    M: Matrix = param(((0.1,),), "mass matrix", unit="kg")
+    D: Matrix = param(((0.05,),), "damping matrix", unit="N s/m")
+    K: Matrix = param(((1000.0,),), "stiffness matrix", unit="N/m")
+    G: Matrix = param(((1.0,),), "interface map (n_iface x n_dof)")
 
-    Parameters
-    ----------
-    path : path of the TOML file, or None for the defaults alone.
-    overrides : ``KEY=VALUE`` strings, applied in order.
-    base : a partial configuration applied under the file (an experiment's own defaults).
+    def check(self) -> None:
+        M, D, K, G = (np.asarray(getattr(self, n), dtype=float) for n in "MDKG")
+        n = M.shape[0] if M.ndim == 2 else 0
+        for name, A in (("M", M), ("D", D), ("K", K)):
+            if A.ndim != 2 or A.shape != (n, n) or n == 0:
+                raise ConfigError(name, f"must be a square {n}x{n} matrix, got shape {A.shape}")
+        if not np.allclose(M, M.T) or np.any(np.linalg.eigvalsh(0.5 * (M + M.T)) <= 0):
+            raise ConfigError("M", f"must be symmetric positive definite (masses > 0), got {_rows(self.M)}")
+        if np.any(np.linalg.eigvalsh(0.5 * (D + D.T)) < -1e-12):
+            raise ConfigError("D", f"must be positive semi-definite (damping >= 0), got {_rows(self.D)}")
+        if np.any(np.linalg.eigvalsh(0.5 * (K + K.T)) < -1e-12):
+            raise ConfigError("K", f"must be positive semi-definite (stiffness >= 0), got {_rows(self.K)}")
+        if G.ndim != 2 or G.shape[1] != n:
+            raise ConfigError("G", f"must be n_iface x {n}, got shape {G.shape}")
+
+    @property
+    def n_dof(self) -> int:
+        return len(self.M)
+
+    @property
+    def n_iface(self) -> int:
+        return len(self.G)
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``(M, D, K, G)`` as float arrays."""
+        return tuple(np.array(getattr(self, n), dtype=float) for n in "MDKG")
+
+
+@dataclass(frozen=True, kw_only=True)
+class Excitation(Section):
+    amplitude_n: tuple[float, ...] = param((10.0,), "harmonic force amplitude per virtual DOF", unit="N")
+    frequency_hz: float = param(50.0, "excitation frequency Omega_0 / 2 pi", unit="Hz", gt=0)
+    ramp_s: float = param(0.0, "linear ramp-up of the excitation", unit="s", ge=0)
+
+
+# --------------------------------------------------------------------------- the algorithm
+@dataclass(frozen=True, kw_only=True)
+class Identification(Section):
+    source: Literal["identify", "file", "config"] = param("identify", "where P_gu comes from")
+    file: str = param("", "P_gu JSON or an earlier run's MCAP (source = 'file')")
+    p_gu: Matrix = param((), "P_gu given directly (source = 'config')")
+    amplitude_m: float = param(1e-3, "probe amplitude of the actuator demand", unit="m", gt=0)
+    settle_s: float = param(30.0, "settling time before recording, per input", unit="s", ge=0)
+    record_s: float = param(20.0, "recording time, per input", unit="s", gt=0)
+
+    def check(self) -> None:
+        if self.source == "file" and not self.file:
+            raise ConfigError("file", "required when identification.source = 'file'")
+        if self.source == "file" and not pathlib.Path(self.file).is_file():
+            raise ConfigError("file", f"no such file '{self.file}'")
+
+
+@dataclass(frozen=True, kw_only=True)
+class Adaptation(Section):
+    n_harmonics: int = param(1, "harmonics in the basis, Omega_k = k Omega_0", ge=1)
+    mu_init: float = param(10.0, "initial normalized adaptation gain", unit="1/s", gt=0)
+    hold_after_glitch_s: float = param(0.0, "after a glitch of the link (rig samples without a measurement, a "
+                                       "target that held its demand) hold theta, a_mu and a_gamma this long "
+                                       "(0: never, the paper's algorithm)", unit="s", ge=0)
+    hold_share_max: float = param(0.5, "largest long-run share of held ticks", ge=0, lt=1)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Algorithm1(Section):
+    """The step sizes, exponents and limit of Algorithm 1 (names as in Table 2)."""
+
+    da_mu_down: float = param(0.001, "step of a_mu down on a violation", ge=0, le=1)
+    b_mu: float = param(10.0, "exponent b_mu (Eq. 14)", gt=0)
+    da_gamma_up: float = param(0.01, "step of a_gamma up on a violation", ge=0, le=1)
+    da_gamma_down: float = param(0.001, "step of a_gamma down when passive", ge=0, le=1)
+    gamma_max: float = param(1.0, "maximum regularization factor (Eq. 15)", ge=0)
+    b_gamma: float = param(2.0, "exponent b_gamma (Eq. 15)", ge=1)
+    p_lim: float = param(-1.0, "power-generation limit P_lim (Eq. 13)", unit="W", lt=0)
+
+
+@dataclass(frozen=True, kw_only=True)
+class SupervisorParams(Algorithm1):
+    """Parameters of Algorithm 1 with the initial gain (Eq. 14): what :mod:`controller.supervisor` takes.
+
+    Table 2 of the paper: ``SupervisorParams(mu_init=10, b_mu=10,
+    da_mu_down=0.001, da_gamma_up=0.01, da_gamma_down=0.001, gamma_max=1,
+    b_gamma=2, p_lim=-1)``.
     """
-    raw: dict = copy.deepcopy(base) if base else {}
-    if path is not None:
-        p = pathlib.Path(path)
-        if not p.is_file():
-            raise ConfigError(f"--config {path}: no such file")
-        try:
-            _deep_update(raw, tomllib.loads(p.read_text()))
-        except tomllib.TOMLDecodeError as e:
-            raise ConfigError(f"--config {path}: not valid TOML: {e}") from None
-    for text in overrides:
-        parts, value = parse_override(text)
-        _deep_update(raw, _nest(parts, value))
-    return validate(raw, schema)
+
+    mu_init: float = param(10.0, "initial (and largest) normalized adaptation gain (Eq. 14)", unit="1/s", gt=0)
 
 
-def _tomlable(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {k: _tomlable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_tomlable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return _tomlable(obj.tolist())
-    if isinstance(obj, (np.floating, np.integer)):
-        return obj.item()
-    return obj
+@dataclass(frozen=True, kw_only=True)
+class Supervisor(Algorithm1):
+    enabled: bool = param(True, "power-flow supervision (Algorithm 1) on/off")
+
+    def params(self, mu_init: float) -> SupervisorParams:
+        """The supervisor's parameter record with ``mu_init`` [1/s] from ``[adaptation]``."""
+        return SupervisorParams(mu_init=mu_init, **{k: getattr(self, k) for k in _ALGORITHM1})
 
 
-def dump_toml(cfg: dict) -> str:
-    """The configuration as TOML text (for the log and for re-running a run)."""
-    return tomli_w.dumps(_tomlable(cfg))
+_ALGORITHM1 = tuple(Algorithm1.__dataclass_fields__)
+
+
+@dataclass(frozen=True, kw_only=True)
+class PeakFilter(Section):
+    enabled: bool = param(True, "peak filter at the actuator input (section 4)")
+    q: float = param(10.0, "quality factor of each band", gt=0)
+
+
+@dataclass(frozen=True, kw_only=True)
+class GapRate(Section):
+    cutoff_hz: float = param(0.0, "low pass on the differentiated gap (0: none)", unit="Hz", ge=0)
+
+
+# --------------------------------------------------------------------------- safety, time, log
+@dataclass(frozen=True, kw_only=True)
+class Safety(Section):
+    position_m: float = param(INF, "host interlock on |y_exp|", unit="m", gt=0, inf_ok=True)
+    force_n: float = param(INF, "host interlock on |lambda|", unit="N", gt=0, inf_ok=True)
+    velocity_m_s: float = param(INF, "host interlock on |gap_rate|", unit="m/s", gt=0, inf_ok=True)
+    energy_out_j: float = param(INF, "host interlock on the energy the transfer system puts out, -E_in",
+                                unit="J", gt=0, inf_ok=True)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Realtime(Section):
+    spin_s: float = param(200e-6, "spin this long before each deadline", unit="s", ge=0)
+    max_consecutive_overruns: int = param(50, "stop safely after this many late ticks in a row", ge=1)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Log(Section):
+    enabled: bool = param(True, "write the MCAP log")
+
+
+# --------------------------------------------------------------------------- [target]: rig serve
+@dataclass(frozen=True, kw_only=True)
+class TargetFaults(Section):
+    """Faults the emulated target injects into its link (for tests). Probabilities per packet."""
+
+    seed: int = param(0, "seed of the fault injection", ge=0)
+    drop: float = param(0.0, "drop outgoing packets", ge=0, le=1)
+    drop_in: float = param(0.0, "drop incoming packets", ge=0, le=1)
+    dup: float = param(0.0, "send outgoing packets twice", ge=0, le=1)
+    reorder: float = param(0.0, "hold an outgoing measurement back and send it after the next one", ge=0, le=1)
+    late: float = param(0.0, "delay an outgoing measurement by late_s", ge=0, le=1)
+    late_s: float = param(0.002, "delay of a late measurement", unit="s", ge=0)
+    garbage: float = param(0.0, "after a measurement, also send a garbage datagram", ge=0, le=1)
+    foreign: float = param(0.0, "after a measurement, also send one of another session", ge=0, le=1)
+    outages: Matrix = param((), "[[start_s, duration_s], ...] after the session's first ENABLE: nothing "
+                                "sent or received (a pulled cable)", unit="s")
+
+    def check(self) -> None:
+        for i, row in enumerate(self.outages):
+            if len(row) != 2 or not (row[0] >= 0 and row[1] > 0):
+                raise ConfigError(f"outages[{i}]", f"must be [start_s >= 0, duration_s > 0], got {list(row)!r}")
+
+    @property
+    def active(self) -> bool:
+        return bool(self.drop or self.drop_in or self.dup or self.reorder or self.late or self.garbage
+                    or self.foreign or self.outages)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Target(Section):
+    """The HIL target's own settings (``rig serve``): watchdog, ramps, limits, faults.
+
+    Its limits are the tighter of these and the rig's own ``[rig.limits]``.
+    """
+
+    watchdog_s: float = param(0.020, "no valid command for this long while enabled: ramp to the hold "
+                                     "position and disable (a host may ask for less)", unit="s", gt=0)
+    ramp_s: float = param(0.1, "ramp time to the hold position (DISABLE, BYE, trips)", unit="s", gt=0)
+    session_timeout_s: float = param(5.0, "end a session after this long without a packet from the host",
+                                     unit="s", gt=0)
+    extrapolate_s: float = param(0.005, "project a late or missing command along the slope of the last two "
+                                        "for at most this long (0: never)", unit="s", ge=0)
+    spin_s: float = param(200e-6, "pacer spin before each deadline", unit="s", ge=0)
+    max_consecutive_overruns: int = param(100, "trip after this many late samples in a row", ge=1)
+    position_m: float = param(0.05, "|position| limit", unit="m", gt=0, inf_ok=True)
+    velocity_m_s: float = param(5.0, "|velocity| limit (differenced position)", unit="m/s", gt=0, inf_ok=True)
+    force_n: float = param(5000.0, "|force| limit", unit="N", gt=0, inf_ok=True)
+    demand_rate_m_s: float = param(10.0, "|demand step| / dt limit", unit="m/s", gt=0, inf_ok=True)
+    faults: TargetFaults = section(TargetFaults, "fault injection (tests)")
+
+
+# --------------------------------------------------------------------------- the whole test
+@dataclass(frozen=True, kw_only=True)
+class TestConfig(Section):
+    """A hybrid test: every table of the TOML file."""
+
+    __test__ = False     # not a pytest test class
+
+    run: Run = section(Run)
+    rig: RigConfig = section(RigConfig)
+    virtual: Virtual = section(Virtual)
+    excitation: Excitation = section(Excitation)
+    identification: Identification = section(Identification)
+    adaptation: Adaptation = section(Adaptation)
+    supervisor: Supervisor = section(Supervisor)
+    peak_filter: PeakFilter = section(PeakFilter)
+    gap_rate: GapRate = section(GapRate)
+    safety: Safety = section(Safety)
+    realtime: Realtime = section(Realtime)
+    log: Log = section(Log)
+    target: Target = section(Target)
+
+    def check(self) -> None:
+        n = self.virtual.n_dof
+        if len(self.excitation.amplitude_n) != n:
+            raise ConfigError("excitation.amplitude_n", f"needs {n} entries (one per virtual DOF), "
+                                                         f"got {len(self.excitation.amplitude_n)}")
+        ident = self.identification
+        if ident.source == "config":
+            n_theta = self.n_theta
+            P = np.asarray(ident.p_gu, dtype=float)
+            if P.shape != (n_theta, n_theta):
+                raise ConfigError("identification.p_gu", f"must be {n_theta}x{n_theta} for "
+                                  f"{self.adaptation.n_harmonics} harmonic(s), got shape {P.shape}")
+        dt = self.run.dt
+        f_max = self.excitation.frequency_hz * self.adaptation.n_harmonics
+        if f_max >= 0.5 / dt:
+            raise ConfigError("excitation.frequency_hz", f"highest harmonic {f_max} Hz is above the "
+                                                          f"Nyquist frequency {0.5 / dt} Hz of run.dt = {dt}")
+
+    @property
+    def n_theta(self) -> int:
+        """Length of the filter's parameter vector, 2 n_harmonics n_iface."""
+        return 2 * self.adaptation.n_harmonics * self.virtual.n_iface
+
+    @property
+    def omega0(self) -> float:
+        """Excitation angular frequency [rad/s]."""
+        return 2 * math.pi * self.excitation.frequency_hz

@@ -12,7 +12,7 @@ ROOT = pathlib.Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from testconfig.schema import load_config  # noqa: E402
+from testconfig import load_config  # noqa: E402
 
 
 @pytest.fixture(scope="session")

@@ -7,7 +7,7 @@ import sys
 
 import pytest
 
-from testconfig.schema import ConfigError, dump_toml, load_config, parse_override
+from testconfig import ConfigError, dump_toml, load_config, parse_override
 from tests.conftest import ROOT
 
 
@@ -37,13 +37,13 @@ def test_bad_values_name_the_key(numerical_cfg, override, key):
 
 def test_overrides_and_round_trip(numerical_cfg, tmp_path):
     cfg = numerical_cfg("supervisor.p_lim=-2", "rig.model=numerical_case", "virtual.K=[[900.0]]")
-    assert cfg["supervisor"]["p_lim"] == -2.0
-    assert cfg["virtual"]["K"] == [[900.0]]
+    assert cfg.supervisor.p_lim == -2.0
+    assert cfg.virtual.K == ((900.0,),)
     f = tmp_path / "c.toml"
     f.write_text(dump_toml(cfg))
     again = load_config(f)
     assert again == cfg
-    assert math.isinf(load_config()["safety"]["force_n"])
+    assert math.isinf(load_config().safety.force_n)
 
 
 def test_parse_override():
