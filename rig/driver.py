@@ -193,6 +193,10 @@ class RigDriver(ABC):
         """Static facts for the log: the kind of rig, its model, limits."""
         return {"driver": type(self).__name__}
 
+    def attachments(self) -> dict[str, bytes]:
+        """Files that describe this rig (e.g. its MJCF model), for the log: name -> content."""
+        return {}
+
     def _require(self, state: Lifecycle, what: str) -> None:
         if self.state is not state:
             raise LifecycleError(

@@ -272,7 +272,7 @@ def test_drive_parameters_are_checked():
 
 
 def test_make_drive_builds_the_cascaded_drive():
-    from rig.sim.drives.base import make_drive
+    from rig.sim.drives import make_drive
     drive = make_drive("cascaded", {"kp_pos": 100.0, "encoder_resolution_m": 5e-7})
     assert isinstance(drive, CascadedDrive) and drive.encoder_resolution_m == 5e-7
 

@@ -6,7 +6,7 @@ import copy
 import numpy as np
 import pytest
 
-from testconfig.schema import load_config
+from testconfig import load_config
 from rig.driver import Command, LifecycleError, SafetyStop, Status
 from rig.sim.rig import SimRig, make_sim_rig
 
@@ -123,7 +123,7 @@ def test_model_must_have_the_named_sensors(tmp_path):
                    '<geom size="0.01" mass="1"/></body></worldbody>'
                    '<actuator><position name="actuator" joint="stroke" kp="1"/></actuator></mujoco>')
     with pytest.raises(ValueError, match="has no sensor 'load_cell'"):
-        SimRig(load_config(overrides=[f"rig.model='{xml}'"])["rig"], dt=1e-4)
+        SimRig(load_config(overrides=[f"rig.model='{xml}'"]).rig, dt=1e-4)
 
 
 def test_the_drive_saturation_sets_the_status_flag():

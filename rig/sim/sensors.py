@@ -9,45 +9,14 @@ is quantized to the resolution of the converter.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
-from dataclasses import dataclass, fields
 
 import numpy as np
 
+from testconfig.schema import SensorParams   # the parameter record; its ranges are written there once
+
 __all__ = ["SensorParams", "SensorModel"]
-
-
-@dataclass(frozen=True)
-class SensorParams:
-    """Parameters of one sensor channel (all SI: unit of the measured quantity, s, Hz).
-
-    Attributes
-    ----------
-    noise_std : standard deviation of the additive white noise (0: none).
-    resolution : quantization step (0: continuous).
-    offset : constant offset added to the reading.
-    bandwidth_hz : first-order low-pass corner [Hz] (0: infinite bandwidth).
-    delay_s : transport delay [s], rounded to whole samples of the sampling period.
-    """
-
-    noise_std: float = 0.0
-    resolution: float = 0.0
-    offset: float = 0.0
-    bandwidth_hz: float = 0.0
-    delay_s: float = 0.0
-
-    def __post_init__(self):
-        for f in fields(self):
-            v = getattr(self, f.name)
-            if not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise ValueError(f"{f.name}: must be a finite number, got {v!r}")
-            if f.name != "offset" and v < 0:
-                raise ValueError(f"{f.name}: must be >= 0, got {v!r}")
-
-    @property
-    def ideal(self) -> bool:
-        return (self.noise_std == 0 and self.resolution == 0 and self.offset == 0
-                and self.bandwidth_hz == 0 and self.delay_s == 0)
 
 
 class SensorModel:
@@ -83,10 +52,8 @@ class SensorModel:
 
     def set_delay(self, delay_s: float) -> None:
         """Change the transport delay during a run (scenario events)."""
-        if delay_s < 0 or not math.isfinite(delay_s):
-            raise ValueError(f"delay_s: must be a finite number >= 0, got {delay_s!r}")
         last = self._line[(self._head - 1) % len(self._line)] if self._line else 0.0
-        self.params = SensorParams(**{**self.params.__dict__, "delay_s": delay_s})
+        self.params = dataclasses.replace(self.params, delay_s=delay_s)
         self.delay_steps = int(round(delay_s / self.dt))
         self._line = [last] * (self.delay_steps + 1)
         self._head = 0

@@ -37,48 +37,16 @@ constant ``kf_n_per_a``.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import mujoco
 
 from rig.sim.drives.base import Drive
+from testconfig.schema import CascadedDriveParams   # every parameter with its unit and range
 
 __all__ = ["CascadedDrive"]
 
-_DEFAULTS = {
-    # names of the model elements
-    "actuator": "motor",
-    "joint": "stroke",
-    # rates
-    "loop_hz": 10000.0,            # position/velocity loop rate [Hz]
-    # position loop: v_ref = kp_pos (x_d - x) + vel_ff * dx_d/dt
-    "kp_pos": 190.0,               # [1/s]
-    "vel_ff": 0.0,                 # velocity feedforward fraction [-] (the paper: none)
-    # velocity loop: F = kp_vel e_v + ki_vel int(e_v)
-    "kp_vel": 700.0,               # [N s/m]   0.55 kg * 1273 rad/s: 200 Hz velocity loop
-    "ki_vel": 7.0e4,               # [N/m]     PI zero at ki/kp = 100 rad/s (16 Hz)
-    "vel_filter_hz": 1500.0,       # first-order low pass on the differenced encoder [Hz]
-    # current loop: V = kp_cur e_i + ki_cur int(e_i) + ke v
-    "kp_cur": 14.1,                # [V/A]     L * wc = 1.5e-3 H * 2 pi 1.5 kHz
-    "ki_cur": 3.39e4,              # [V/(A s)] R * wc = 3.6 Ohm * 2 pi 1.5 kHz (zero cancels the R/L pole)
-    "kf_n_per_a": 11.6,            # drive's force constant estimate [N/A]
-    "ke_v_s_per_m": 11.6,          # drive's back-EMF estimate for the feedforward [V s/m] (0: off)
-    # limits
-    "bus_voltage_v": 72.0,         # [V]
-    "current_limit_a": 14.0,       # peak current [A]
-    "force_limit_n": 160.0,        # [N]
-    "velocity_limit_m_s": 2.0,     # [m/s]
-    "stroke_limit_m": 0.025,       # demand saturation around center_m [m] (paper: 2.5e-2 m)
-    "center_m": 0.0,               # the initial position [m]
-    # encoder
-    "encoder_resolution_m": 1.0e-6,  # [m] (0: continuous)
-    # friction compensation (ref. [15] style model-based feedforward)
-    "friction_comp_n": 3.2,        # Coulomb estimate [N]: 80 % of the model's Fc = 4 N
-    "friction_comp_band_m_s": 0.002,  # linear band around v = 0 [m/s]
-    "friction_comp_source": "reference",  # "reference" (v_ref), "measured" (filtered v) or "off"
-}
-
-_STRINGS = {"actuator", "joint", "friction_comp_source"}
 _SOURCES = ("reference", "measured", "off")
 
 
@@ -87,9 +55,12 @@ class CascadedDrive(Drive):
 
     Parameters
     ----------
-    All keyword-only, SI; see the module's ``_DEFAULTS`` for units and the
-    default values (datasheet class). Unknown names raise ``TypeError``,
-    impossible values ``ValueError``.
+    params : CascadedDriveParams, optional
+        The drive's parameters (SI; :class:`testconfig.schema.CascadedDriveParams`
+        lists each with its unit, default and range).
+    **values
+        Parameters by name, instead of or on top of ``params``. Unknown names
+        raise ``TypeError``, impossible values ``ConfigError`` (a ValueError).
 
     Notes
     -----
@@ -102,50 +73,27 @@ class CascadedDrive(Drive):
                "friction_comp_band_m_s", "encoder_resolution_m", "force_limit_n",
                "velocity_limit_m_s", "kf_n_per_a")
 
-    def __init__(self, **params):
-        unknown = sorted(set(params) - set(_DEFAULTS))
-        if unknown:
-            raise TypeError(f"CascadedDrive: unknown parameter(s) {unknown} "
-                            f"(known: {sorted(_DEFAULTS)})")
-        for name, default in _DEFAULTS.items():
-            v = params.get(name, default)
-            if name in _STRINGS:
-                if not isinstance(v, str):
-                    raise ValueError(f"drive.{name}: must be a string, got {v!r}")
-            else:
-                if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                    raise ValueError(f"drive.{name}: must be a finite number, got {v!r}")
-                v = float(v)
-            setattr(self, name, v)
-        self._validate()
+    def __init__(self, params: CascadedDriveParams | None = None, **values):
+        if params is None:
+            params = CascadedDriveParams(**values)      # unknown names: TypeError; bad values: ConfigError
+        elif values:
+            params = dataclasses.replace(params, **values)
+        self._use(params)
         self.saturated = False
         self.model = self.data = None
 
-    # -- configuration -------------------------------------------------------
-    def _validate(self) -> None:
-        positive = ("loop_hz", "kf_n_per_a", "bus_voltage_v", "current_limit_a", "force_limit_n",
-                    "velocity_limit_m_s", "stroke_limit_m", "vel_filter_hz", "friction_comp_band_m_s")
-        for name in positive:
-            if not getattr(self, name) > 0:
-                raise ValueError(f"drive.{name}: must be > 0, got {getattr(self, name)!r}")
-        nonneg = ("kp_pos", "kp_vel", "ki_vel", "kp_cur", "ki_cur", "ke_v_s_per_m",
-                  "encoder_resolution_m", "friction_comp_n", "vel_ff")
-        for name in nonneg:
-            if getattr(self, name) < 0:
-                raise ValueError(f"drive.{name}: must be >= 0, got {getattr(self, name)!r}")
-        if self.friction_comp_source not in _SOURCES:
-            raise ValueError(f"drive.friction_comp_source: must be one of {_SOURCES}, "
-                             f"got {self.friction_comp_source!r}")
+    def _use(self, params: CascadedDriveParams) -> None:
+        self.params = params
+        for f in dataclasses.fields(params):
+            setattr(self, f.name, getattr(params, f.name))
 
+    # -- configuration -------------------------------------------------------
     def set_param(self, name: str, value: float) -> None:
         """Change a tunable parameter (scenario events); takes effect at the next loop tick."""
-        old = getattr(self, name, None)
-        super().set_param(name, value)
-        try:
-            self._validate()
-        except ValueError:
-            setattr(self, name, old)
-            raise
+        if name not in self.tunable:
+            raise ValueError(f"drive CascadedDrive has no tunable parameter '{name}' "
+                             f"(tunable: {list(self.tunable)})")
+        self._use(dataclasses.replace(self.params, **{name: value}))   # checked like the configuration
         if self.model is not None:
             self._derive()
 
@@ -286,6 +234,6 @@ class CascadedDrive(Drive):
     def describe(self) -> dict:
         """All parameters, for the log."""
         out = {"drive": type(self).__name__}
-        out.update({k: getattr(self, k) for k in _DEFAULTS})
+        out.update(dataclasses.asdict(self.params))
         out["tunable"] = list(self.tunable)
         return out
