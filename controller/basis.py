@@ -217,6 +217,16 @@ class HarmonicBasis:
             out[0] = c * t0 + s * t1
             return out
         W = self.matrix(t)
+        if self._scalar and isinstance(theta, np.ndarray):     # Python floats, sums in index order
+            if out is None:
+                out = np.empty(self.n_iface)
+            th = theta.tolist()
+            for r, row in enumerate(W.tolist()):
+                u = 0.0
+                for wj, tj in zip(row, th):
+                    u += wj * tj
+                out[r] = u
+            return out
         if out is None:
             return W @ theta
         return np.dot(W, theta, out=out)

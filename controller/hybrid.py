@@ -29,12 +29,11 @@ from controller.basis import HarmonicBasis
 from controller.filters import Differentiator, PeakFilter
 from controller.identification import HarmonicIdentifier
 from controller.lms import LMSFilter
+from controller.record import ADAPTATION, IDENTIFICATION, STOPPED, TickLayout
 from controller.supervisor import PowerFlowSupervisor, PowerMonitor, SupervisorParams
 from controller.virtual import VirtualSubstructure
 
 __all__ = ["HybridController", "IDENTIFICATION", "ADAPTATION", "STOPPED"]
-
-IDENTIFICATION, ADAPTATION, STOPPED = 0, 1, 2
 
 
 class HybridController:
@@ -106,6 +105,7 @@ class HybridController:
         self.gap = np.zeros(n)
         self.gap_rate = np.zeros(n)
         self.u_ff = np.zeros(n)
+        self._u_ff = np.zeros(n)
         self.u = np.zeros(n)
         self.p_in = 0.0
         self.e_in = 0.0
@@ -116,22 +116,9 @@ class HybridController:
         self.k = 0
         self._y_exp = np.zeros(n)
         self._force = np.zeros(n)
-        # constants of the scalar path (step_siso)
-        self._scalar = False
-        self._om_list = self.omegas.tolist()
-        self._w = [0.0] * (2 * len(self._om_list))
-        self._g1 = np.zeros(1)
-        if self.siso:
-            self._g0 = float(virtual.G[0, 0])
-            self._famp = float(self.f_ext_amp[0])
-            self._ad = virtual.Ad.tolist()
-            self._bd = virtual.Bd.tolist()
-
-    def use_scalar(self, on: bool = True) -> None:
-        """Declare which step the loop calls (for :meth:`row`); scalar needs :attr:`siso`."""
-        if on and not self.siso:
-            raise ValueError("step_siso needs one interface DOF and one virtual DOF")
-        self._scalar = on
+        #: where the controller's signals go in a tick's row (controller.record)
+        self.layout = TickLayout(virtual.n_dof, n, len(self.omegas))
+        self._fill = self._row_writer()
 
     # -- phases --------------------------------------------------------------
     def start_identification(self, amplitude: float, settle_s: float, record_s: float,
@@ -178,20 +165,37 @@ class HybridController:
     # -- the tick ------------------------------------------------------------
     @property
     def siso(self) -> bool:
-        """True when :meth:`step_siso` applies (one interface DOF, one virtual DOF)."""
+        """True for one interface DOF and one virtual DOF."""
         return self.n_iface == 1 and self.virtual.n_dof == 1
 
-    def row(self) -> tuple:
-        """The tick's signals in the order of the log's fields ``f_ext`` ... ``theta``."""
+    def _row_writer(self):
+        """A function writing this tick's signals into a row at :attr:`layout`'s offsets."""
+        ofs = self.layout.offset
+        scalars = [(ofs[k], k) for k in ("power_in", "energy_in", "mu", "mu_bar", "gamma", "nu")]
+        o_amu, o_agam, o_viol = ofs["a_mu"], ofs["a_gamma"], ofs["violation"]
+        vectors = [(self.layout.slice(k), k) for k in ("f_ext", "y_vir", "y_exp", "gap", "gap_rate", "force",
+                                                       "u", "u_ff")]
+        s_theta = self.layout.slice("theta")
+        attr = {"power_in": "p_in", "energy_in": "e_in", "y_exp": "_y_exp", "force": "_force"}
+        names = [(o, attr.get(k, k)) for o, k in scalars]
+        vnames = [(s, attr.get(k, k)) for s, k in vectors]
         sup = self.supervisor
-        if self._scalar:
-            head = (self.f_ext, self.y_vir, self._y_exp, self.gap, self.gap_rate, self._force,
-                    self.u, self.u_ff)
-        else:
-            head = (*self.f_ext, *self.y_vir, *self._y_exp, *self.gap, *self.gap_rate, *self._force,
-                    *self.u, *self.u_ff)
-        return (*head, self.p_in, self.e_in, self.mu, self.mu_bar, self.gamma, self.nu, sup.a_mu,
-                sup.a_gamma, float(sup.violated), *self.theta.tolist())
+
+        def fill(row: np.ndarray) -> None:
+            for o, a in names:
+                row[o] = getattr(self, a)
+            row[o_amu] = sup.a_mu
+            row[o_agam] = sup.a_gamma
+            row[o_viol] = 1.0 if sup.violated else 0.0
+            for s, a in vnames:
+                row[s] = getattr(self, a)
+            row[s_theta] = self.theta
+
+        return fill
+
+    def fill_row(self, row: np.ndarray) -> None:
+        """Write the last tick's signals (``f_ext`` ... ``theta``) into ``row`` (:attr:`layout`)."""
+        self._fill(row)
 
     def skip(self, n: int, force) -> None:
         """Advance ``n`` ticks for which no measurement came (the rig's clock ran ahead).
@@ -219,9 +223,9 @@ class HybridController:
             t = k * self.dt
             if self.phase == ADAPTATION:
                 ramp = 1.0 if t >= self.ramp_s else t / self.ramp_s
-                np.multiply(self.f_ext_amp, ramp * math.cos(self.omega0 * t), out=f_ext)
+                np.multiply(self.f_ext_amp * ramp, math.cos(self.omega0 * t), out=f_ext)
                 if peak is not None:
-                    peak.step(self.basis.matrix(t) @ self.lms.theta)
+                    peak.step(self.basis.output(t, self.lms.theta, out=self._u_ff))
             elif peak is not None:
                 peak.step(self.identifier.demand(k))
             self.virtual.step(f_b, f_ext)
@@ -240,69 +244,19 @@ class HybridController:
         if self.phase == ADAPTATION and self.hold_ticks:
             self.supervisor.hold(self.hold_ticks)
 
-    def step_siso(self, y_exp: float, force: float) -> float:
-        """:meth:`step` for one interface and one virtual DOF, on Python floats.
-
-        The same arithmetic as :meth:`step` (and the same component objects
-        hold the state: ``lms.theta``, ``virtual.x``, the filters and the
-        supervisor), without numpy's per-call overhead; the test suite checks
-        that both give the same trajectory. After it, the signal attributes
-        (``gap``, ``u``, ...) are floats.
-        """
-        k = self.k
-        dt = self.dt
-        t = k * dt
-        vx = self.virtual.x
-        q, v = vx.tolist()
-        y_vir = self._g0 * q
-        gap = y_vir - y_exp
-        gr = self.rate.step(gap)
-        p_in, self.e_in = self.monitor.step(force, gr)
-        if self.phase == ADAPTATION:
-            mu, gamma = self.supervisor.step(p_in)
-            mu_bar = 0.0 if self.supervisor.held else dt * mu / (self._lam_max + gamma)
-            nu = 1.0 - mu_bar * gamma
-            w = self._w
-            for i, om in enumerate(self._om_list):
-                ph = om * t
-                w[2 * i] = math.cos(ph)
-                w[2 * i + 1] = -math.sin(ph)
-            th = self.lms.theta
-            tl = th.tolist()
-            u_ff = 0.0
-            for j, col in enumerate(self._pt):          # theta_j := nu theta_j - mu_bar g (P^T w)_j
-                z = 0.0
-                for pij, wi in zip(col, w):
-                    z += pij * wi
-                tj = nu * tl[j] - mu_bar * gap * z
-                th[j] = tj
-                u_ff += w[j] * tj
-            self.mu, self.gamma, self.mu_bar, self.nu = mu, gamma, mu_bar, nu
-            ramp = 1.0 if t >= self.ramp_s else t / self.ramp_s
-            f_ext = self._famp * ramp * math.cos(self.omega0 * t)
-        else:
-            g1 = self._g1
-            g1[0] = gap
-            self.identifier.record(k, g1)
-            u_ff = float(self.identifier.demand(k)[0])
-            f_ext = 0.0
-        u = self.peak.step(u_ff) if self.peak is not None else u_ff
-        (a00, a01), (a10, a11) = self._ad
-        (b0, c0), (b1, c1) = self._bd
-        vx[0] = a00 * q + a01 * v - b0 * force + c0 * f_ext
-        vx[1] = a10 * q + a11 * v - b1 * force + c1 * f_ext
-        self.y_vir, self.gap, self.gap_rate, self.p_in = y_vir, gap, gr, p_in
-        self._y_exp, self._force, self.f_ext, self.u_ff, self.u = y_exp, force, f_ext, u_ff, u
-        self.k = k + 1
-        return u
-
-    def step(self, y_exp: np.ndarray, force: np.ndarray) -> np.ndarray:
+    def step(self, y_exp: np.ndarray, force: np.ndarray, row: np.ndarray | None = None) -> np.ndarray:
         """Process one tick's measurement; return the actuator demand ``u`` [m].
 
         Parameters
         ----------
         y_exp : (n_iface,) measured interface displacement [m]
         force : (n_iface,) measured interface force lambda [N]
+        row : optional tick row (:attr:`layout`) that receives this tick's signals
+
+        Returns
+        -------
+        numpy.ndarray
+            ``u``, (n_iface,), a buffer reused by the next call.
         """
         k = self.k
         t = k * self.dt
@@ -318,9 +272,9 @@ class HybridController:
             W = self.basis.matrix(t)
             self.mu_bar, self.nu = self.lms.update(W, gap, 0.0 if self.supervisor.held else mu, gamma)
             self.mu, self.gamma = mu, gamma
-            u_ff = W @ self.lms.theta
+            u_ff = self.basis.output(t, self.lms.theta, out=self._u_ff)
             ramp = 1.0 if t >= self.ramp_s else t / self.ramp_s
-            np.multiply(self.f_ext_amp, ramp * math.cos(self.omega0 * t), out=self.f_ext)
+            np.multiply(self.f_ext_amp * ramp, math.cos(self.omega0 * t), out=self.f_ext)
         else:  # identification: probe the plant, excitation off
             self.identifier.record(k, gap)
             u_ff = self.identifier.demand(k)
@@ -330,4 +284,6 @@ class HybridController:
         vir.step(-force, self.f_ext)
         self._y_exp, self._force = y_exp, force
         self.k = k + 1
+        if row is not None:
+            self._fill(row)
         return self.u

@@ -23,6 +23,9 @@ import numpy as np
 
 __all__ = ["LMSFilter"]
 
+#: up to this many coefficients the update runs on Python floats, sums in index order
+_SMALL_LIMIT = 16
+
 
 class LMSFilter:
     """Normalized leaky LMS filter of Eqs. (10)-(11).
@@ -91,6 +94,9 @@ class LMSFilter:
         # 1 harmonic, 1 interface DOF: scalar arithmetic is ~3x faster.
         self._tiny = n == 2
         self._p = [float(v) for v in P.ravel()] if self._tiny else None
+        # small parameter vectors: Python floats, each sum taken in index order
+        self._small = n <= _SMALL_LIMIT
+        self._pt = P.T.tolist() if self._small else None
 
     def __repr__(self):
         return f"LMSFilter(n_theta={self.n_theta}, lambda_max={self.lambda_max!r}, dt={self.dt!r})"
@@ -167,15 +173,36 @@ class LMSFilter:
         mb = self.dt * mu / den
         nu = 1.0 - mb * gamma
         th = self._theta
-        if self._tiny:
-            g0 = float(g[0])
+        if self._tiny:      # theta_j := nu theta_j - (mu_bar g) (P^T w)_j
+            mg = mb * float(g[0])
             w0, w1 = W[0].tolist()
             t0, t1 = th.tolist()
             p00, p01, p10, p11 = self._p
-            a = g0 * w0
-            b = g0 * w1
-            th[0] = nu * t0 - mb * (p00 * a + p10 * b)
-            th[1] = nu * t1 - mb * (p01 * a + p11 * b)
+            th[0] = nu * t0 - mg * (p00 * w0 + p10 * w1)
+            th[1] = nu * t1 - mg * (p01 * w0 + p11 * w1)
+            return mb, nu
+        if self._small:
+            tl = th.tolist()
+            if len(g) == 1:     # one interface DOF: theta_j := nu theta_j - (mu_bar g) (P^T w)_j
+                mg = mb * float(g[0])
+                w = W[0].tolist()
+                for j, col in enumerate(self._pt):
+                    z = 0.0
+                    for pij, wi in zip(col, w):
+                        z += pij * wi
+                    th[j] = nu * tl[j] - mg * z
+                return mb, nu
+            gl = g.tolist()
+            Wl = W.tolist()
+            wg = [0.0] * self.n_theta          # (W^T g)_i
+            for gr, row in zip(gl, Wl):
+                for i, wri in enumerate(row):
+                    wg[i] += wri * gr
+            for j, col in enumerate(self._pt):
+                z = 0.0
+                for pij, x in zip(col, wg):
+                    z += pij * x
+                th[j] = nu * tl[j] - mb * z
             return mb, nu
         b1 = self._b1
         b2 = self._b2

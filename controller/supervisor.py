@@ -9,86 +9,12 @@ regularization ``gamma`` (Eq. 15), i.e. lowers the leakage factor
 """
 
 import math
-from dataclasses import dataclass, fields
 
 import numpy as np
 
+from testconfig.schema import SupervisorParams   # the parameter record; each range is written there once
+
 __all__ = ["SupervisorParams", "PowerFlowSupervisor", "PowerMonitor"]
-
-
-@dataclass(frozen=True)
-class SupervisorParams:
-    """Parameters of Algorithm 1 (names as in Table 2).
-
-    Parameters
-    ----------
-    mu_init : float
-        Initial (and largest) normalized adaptation gain ``mu_init`` in 1/s,
-        > 0 (Eq. 14).
-    b_mu : float
-        Exponent ``b_mu`` of Eq. (14), > 0.
-    da_mu_down : float
-        Step ``Delta_down a_mu`` per violating tick, in [0, 1].
-    da_gamma_up : float
-        Step ``Delta_up a_gamma`` per violating tick, in [0, 1].
-    da_gamma_down : float
-        Step ``Delta_down a_gamma`` per passive tick, in [0, 1].
-    gamma_max : float
-        Largest regularization factor ``gamma_max`` (Eq. 15), >= 0.
-    b_gamma : float
-        Exponent ``b_gamma`` of Eq. (15), >= 1.
-    p_lim : float
-        Power-inflow limit ``P_lim`` in W, < 0 (Eq. 13).
-
-    Raises
-    ------
-    ValueError
-        If a field is not a finite real number or out of range; the message
-        names the field and its value.
-
-    Notes
-    -----
-    All fields are stored as Python floats. Table 2 of the paper:
-    ``SupervisorParams(mu_init=10, b_mu=10, da_mu_down=0.001,
-    da_gamma_up=0.01, da_gamma_down=0.001, gamma_max=1, b_gamma=2,
-    p_lim=-1)``.
-    """
-
-    mu_init: float
-    b_mu: float
-    da_mu_down: float
-    da_gamma_up: float
-    da_gamma_down: float
-    gamma_max: float
-    b_gamma: float
-    p_lim: float
-
-    def __post_init__(self):
-        for f in fields(self):
-            v = getattr(self, f.name)
-            if isinstance(v, (bool, np.bool_)):
-                raise ValueError(f"{f.name} must be a real number, got {v!r}")
-            try:
-                x = float(v)
-            except (TypeError, ValueError):
-                raise ValueError(f"{f.name} must be a real number, got {v!r}") from None
-            if not math.isfinite(x):
-                raise ValueError(f"{f.name} must be finite, got {v!r}")
-            object.__setattr__(self, f.name, x)
-        if not self.mu_init > 0.0:
-            raise ValueError(f"mu_init must be > 0, got {self.mu_init!r}")
-        if not self.b_mu > 0.0:
-            raise ValueError(f"b_mu must be > 0, got {self.b_mu!r}")
-        for name in ("da_mu_down", "da_gamma_up", "da_gamma_down"):
-            v = getattr(self, name)
-            if not 0.0 <= v <= 1.0:
-                raise ValueError(f"{name} must be in [0, 1], got {v!r}")
-        if not self.gamma_max >= 0.0:
-            raise ValueError(f"gamma_max must be >= 0, got {self.gamma_max!r}")
-        if not self.b_gamma >= 1.0:
-            raise ValueError(f"b_gamma must be >= 1, got {self.b_gamma!r}")
-        if not self.p_lim < 0.0:
-            raise ValueError(f"p_lim must be < 0 W, got {self.p_lim!r}")
 
 
 class PowerFlowSupervisor:
