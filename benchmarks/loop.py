@@ -30,7 +30,7 @@ import numpy as np  # noqa: E402
 from controller.identification import p_gu_from_response  # noqa: E402
 from controller.plants import lumped_mass_gap_response  # noqa: E402
 from models_mjcf import model_path  # noqa: E402
-from testconfig.schema import load_config  # noqa: E402
+from testconfig import load_config  # noqa: E402
 from runner.loop import run_hybrid_test  # noqa: E402
 
 
@@ -64,7 +64,7 @@ def main() -> int:
             t0 = time.perf_counter()
             res = run_hybrid_test(cfg, None if args.no_log else tmp, p_gu=p_gu)
             wall.append(1e6 * (time.perf_counter() - t0) / n)
-            loop.append(res.metrics["loop_us_per_tick"])
+            loop.append(res.stats["loop_us_per_tick"])
             assert res.stop_reason == "completed", res.message
     out = {
         "model": "numerical_case", "ticks_per_repeat": n, "repeats": args.repeats,

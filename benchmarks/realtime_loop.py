@@ -27,7 +27,7 @@ import numpy as np  # noqa: E402
 
 from controller.identification import p_gu_from_response  # noqa: E402
 from controller.plants import lumped_mass_gap_response  # noqa: E402
-from testconfig.schema import load_config  # noqa: E402
+from testconfig import load_config  # noqa: E402
 from runner.loop import run_hybrid_test  # noqa: E402
 from runlog import read_json_channel, read_ticks  # noqa: E402
 
@@ -46,7 +46,7 @@ def main() -> int:
         res = run_hybrid_test(cfg, tmp, p_gu=p_gu_from_response(H.reshape(1, 1, 1)), realtime=True)
         d = read_ticks(res.log_path)
         skips = [m for _, m in read_json_channel(res.log_path, "/events") if m["kind"] == "overrun"]
-    pacing = res.metrics["pacing"]
+    pacing = res.stats["pacing"]
     lat = d["lateness"] * 1e6
     t = d["t"]
     expected = int(round(args.seconds / args.dt))

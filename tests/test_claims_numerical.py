@@ -25,7 +25,7 @@ def _trace(cfg, p_gu, seconds):
     rig.activate()
     ctrl.start_adaptation(p_gu)
     cmd = Command(position_demand=np.zeros(1))
-    n = int(round(seconds / cfg["run"]["dt"]))
+    n = int(round(seconds / cfg.run.dt))
     out = {k: np.empty(n) for k in ("mu", "nu", "p_in", "gap", "a_gamma", "sgap")}
     for i in range(n):
         m = rig.read()
@@ -51,7 +51,7 @@ def test_unsupervised_small_gains_are_stable(numerical_cfg, numerical_p_gu):
     cfg = numerical_cfg("supervisor.enabled=false", "adaptation.mu_init=1", "run.duration_s=12")
     res = run_hybrid_test(cfg, None, p_gu=numerical_p_gu)
     assert res.stop_reason == "completed"
-    assert res.metrics["final_gap"] < 0.3 * res.metrics["peak_gap"]
+    assert res.metrics["final_gap_m"] < 0.3 * res.metrics["peak_gap_m"]
 
 
 @pytest.fixture(scope="module")
@@ -62,7 +62,7 @@ def supervised(numerical_cfg, numerical_p_gu):
 
 def test_supervised_mu10_stays_bounded_and_synchronizes(supervised):
     cfg, tr = supervised
-    dt = cfg["run"]["dt"]
+    dt = cfg.run.dt
     gap = tr["gap"]
     # bounded: the gap never leaves 15 y_amp^REF (y_amp^REF is about 1e-3 m) ...
     assert gap.max() < 0.015
@@ -78,8 +78,8 @@ def test_supervised_mu10_stays_bounded_and_synchronizes(supervised):
 
 def test_supervised_mu_settles_inside_the_open_interval(supervised):
     cfg, tr = supervised
-    mu_init = cfg["adaptation"]["mu_init"]
-    n_last = int(2.0 / cfg["run"]["dt"])
+    mu_init = cfg.adaptation.mu_init
+    n_last = int(2.0 / cfg.run.dt)
     final = tr["mu"][-n_last:]
     assert 0.0 < final.min() and final.max() < mu_init
     assert np.ptp(final) == 0.0          # settled: no violation in the last 2 s
@@ -88,8 +88,8 @@ def test_supervised_mu_settles_inside_the_open_interval(supervised):
 
 def test_supervised_power_returns_above_p_lim(supervised):
     cfg, tr = supervised
-    p_lim = cfg["supervisor"]["p_lim"]
-    n_last = int(2.0 / cfg["run"]["dt"])
+    p_lim = cfg.supervisor.p_lim
+    n_last = int(2.0 / cfg.run.dt)
     assert tr["p_in"].min() < p_lim                 # the supervisor had something to do
     assert tr["p_in"][-n_last:].min() > p_lim       # and restored the passivity constraint
 
@@ -99,7 +99,7 @@ def test_leakage_stays_in_its_bounds(supervised):
     # nu = 1 - mu_bar gamma with mu_bar = dt mu / (lambda_max + gamma) <= dt mu_init / gamma
     nu = tr["nu"]
     assert nu.max() <= 1.0
-    assert nu.min() >= 1.0 - cfg["run"]["dt"] * cfg["adaptation"]["mu_init"]
+    assert nu.min() >= 1.0 - cfg.run.dt * cfg.adaptation.mu_init
     assert nu.min() < 1.0                            # the leakage did act
 
 

@@ -1,4 +1,4 @@
-"""The per-tick hybrid controller: the scalar path equals the general one; the log has every field."""
+"""The per-tick hybrid controller: it is the paper's equations in order; the log has every field."""
 from __future__ import annotations
 
 import math
@@ -7,36 +7,116 @@ import numpy as np
 import pytest
 
 from controller.hybrid import HybridController
-from runner.loop import build_controller, run_hybrid_test, tick_fields
+from controller.record import ADAPTATION, TickLayout
+from runner.build import build_controller, tick_fields
+from runner.loop import run_hybrid_test
+
+
+class _Transcription:
+    """The tick of one interface and one virtual DOF written out from the paper, on Python floats.
+
+    Eq. (4) gap, a backward difference (low-passed) for g', Eq. (12) P_in and its integral,
+    Algorithm 1, Eqs. (10)-(11) with the basis of Eq. (7), the peak filter, and the exact
+    ZOH step of Eq. (1); it shares no code with the controller but the filters' coefficients.
+    """
+
+    def __init__(self, c: HybridController, P: np.ndarray):
+        self.c, self.dt = c, c.dt
+        self.P = P.tolist()
+        self.lam = float(np.linalg.eigvalsh(P.T @ P)[-1])
+        self.theta = [0.0] * len(P)
+        self.x = [0.0, 0.0]
+        self.prev = None
+        self.lp = 0.0
+        self.e = 0.0
+        self.a_mu, self.a_g = 1.0, 0.0
+        self.s = [[0.0, 0.0] for _ in c.peak.sections]
+        (self.a00, self.a01, self.b0, self.c0), (self.a10, self.a11, self.b1, self.c1) = c.virtual._phi.tolist()
+        p = c.params
+        self.p = p
+
+    def step(self, k, y_exp, force):
+        c, dt, p = self.c, self.dt, self.p
+        t = k * dt
+        q, v = self.x
+        gap = float(c.virtual.G[0, 0]) * q - y_exp
+        d = 0.0 if self.prev is None else (gap - self.prev) / dt
+        self.prev = gap
+        if c.rate.cutoff_hz:
+            al = math.exp(-2 * math.pi * c.rate.cutoff_hz * dt)
+            self.lp = al * self.lp + (1 - al) * d
+            d = self.lp
+        p_in = force * d
+        self.e += p_in * dt
+        viol = p_in < p.p_lim or p_in != p_in          # P_in == P_lim changes nothing
+        if c.supervisor.enabled:
+            if viol:
+                self.a_g = min(self.a_g + p.da_gamma_up, 1.0)
+                self.a_mu = max(self.a_mu - p.da_mu_down, 0.0)
+            elif p_in > p.p_lim:
+                self.a_g = max(self.a_g - p.da_gamma_down, 0.0)
+            mu, gamma = p.mu_init * self.a_mu ** p.b_mu, p.gamma_max * self.a_g ** p.b_gamma
+        else:
+            mu, gamma = p.mu_init, 0.0
+        mu_bar = dt * mu / (self.lam + gamma)
+        nu = 1.0 - mu_bar * gamma
+        w = []
+        for om in c.omegas.tolist():
+            w += [math.cos(om * t), -math.sin(om * t)]
+        z = [sum(self.P[i][j] * w[i] for i in range(len(w))) for j in range(len(w))]
+        self.theta = [nu * th - mu_bar * gap * zj for th, zj in zip(self.theta, z)]
+        u_ff = sum(wi * th for wi, th in zip(w, self.theta))
+        if len(self.s) == 1:
+            (b0, b1, b2, a1, a2), = c.peak.sections
+            st = self.s[0]
+            u = b0 * u_ff + st[0]
+            st[0], st[1] = b1 * u_ff - a1 * u + st[1], b2 * u_ff - a2 * u
+        else:                       # H = 1 - prod(notches)
+            x = u_ff
+            for (b0, b1, b2, a1, a2), st in zip(c.peak.sections, self.s):
+                y = b0 * x + st[0]
+                st[0], st[1] = b1 * x - a1 * y + st[1], b2 * x - a2 * y
+                x = y
+            u = u_ff - x
+        ramp = 1.0 if t >= c.ramp_s else t / c.ramp_s
+        f_ext = float(c.f_ext_amp[0]) * ramp * math.cos(c.omega0 * t)
+        self.x = [self.a00 * q + self.a01 * v - self.b0 * force + self.c0 * f_ext,
+                  self.a10 * q + self.a11 * v - self.b1 * force + self.c1 * f_ext]
+        return u, {"gap": gap, "gap_rate": d, "power_in": p_in, "energy_in": self.e, "mu": mu,
+                   "gamma": gamma, "mu_bar": mu_bar, "nu": nu, "a_mu": self.a_mu, "a_gamma": self.a_g,
+                   "violation": float(viol), "f_ext": f_ext, "u_ff": u_ff, "u": u}
 
 
 @pytest.mark.parametrize("supervised", [True, False])
 @pytest.mark.parametrize("n_harmonics", [1, 3])
-def test_scalar_path_equals_general_path(numerical_cfg, supervised, n_harmonics):
+def test_the_tick_is_the_papers_equations_in_order(numerical_cfg, supervised, n_harmonics):
+    """HybridController.step against a plain transcription of Eqs. (1), (4), (7), (10)-(12) and Algorithm 1."""
     cfg = numerical_cfg(f"supervisor.enabled={str(supervised).lower()}",
                         f"adaptation.n_harmonics={n_harmonics}", "gap_rate.cutoff_hz=500",
                         "excitation.ramp_s=0.01", "supervisor.p_lim=-0.001")
-    a, b = build_controller(cfg), build_controller(cfg)
+    a = build_controller(cfg)
     rng = np.random.default_rng(1)
     n_theta = 2 * n_harmonics
     P = np.eye(n_theta) * 0.01 + 0.002 * rng.standard_normal((n_theta, n_theta))
     a.start_adaptation(P)
-    b.start_adaptation(P)
-    b.use_scalar(True)
+    b = _Transcription(a, P)
+    row = a.layout.new_row()
     y = np.zeros(1)
     f = np.zeros(1)
     for k in range(3000):
         # a synthetic plant response: some harmonic content plus noise
         y[0] = 1e-3 * math.sin(314.159 * k * 1e-4 + 0.3) + 1e-5 * rng.standard_normal()
         f[0] = 0.5 * math.cos(314.159 * k * 1e-4) + 0.01 * rng.standard_normal()
-        ua = a.step(y, f)[0]
-        ub = b.step_siso(float(y[0]), float(f[0]))
+        ua = a.step(y, f, row)[0]
+        ub, sig = b.step(k, float(y[0]), float(f[0]))
         assert ub == pytest.approx(ua, rel=1e-9, abs=1e-15)
     np.testing.assert_allclose(b.theta, a.theta, rtol=1e-9, atol=1e-15)
-    np.testing.assert_allclose(b.virtual.x, a.virtual.x, rtol=1e-9, atol=1e-15)
-    assert b.e_in == pytest.approx(a.e_in, rel=1e-9)
-    assert b.supervisor.a_mu == a.supervisor.a_mu and b.supervisor.a_gamma == a.supervisor.a_gamma
-    assert np.array(b.row()) == pytest.approx(np.array(a.row()), rel=1e-9, abs=1e-15)
+    np.testing.assert_allclose(b.x, a.virtual.x, rtol=1e-9, atol=1e-15)
+    assert b.e == pytest.approx(a.e_in, rel=1e-9)
+    assert b.a_mu == a.supervisor.a_mu and b.a_g == a.supervisor.a_gamma
+    for name, v in sig.items():       # the row holds the tick's signals (controller.record)
+        assert row[a.layout.offset[name]] == pytest.approx(v, rel=1e-9, abs=1e-15), name
+    np.testing.assert_allclose(row[a.layout.slice("theta")], b.theta, rtol=1e-9, atol=1e-15)
     assert a.supervisor.violations > 0 or not supervised
 
 
@@ -65,7 +145,7 @@ def test_log_holds_every_field_of_every_tick(numerical_cfg, numerical_p_gu, tmp_
 
 
 def test_fields_match_the_record():
-    f = tick_fields(n_dof=1, n_iface=1, n_theta=2)
+    f = tick_fields(TickLayout(n_vir=1, n_iface=1, n_omega=1))
     assert sum(x.size for x in f) == 24
     assert [x.name for x in f][:2] == ["t", "phase"]
 
@@ -107,12 +187,12 @@ def test_host_energy_interlock_stops_the_test(numerical_cfg, numerical_p_gu):
     cfg = numerical_cfg("supervisor.enabled=false", "run.duration_s=10", "safety.energy_out_j=0.01")
     res = run_hybrid_test(cfg, None, p_gu=numerical_p_gu)
     assert res.stop_reason == "safety" and "energy" in res.message
-    assert res.metrics["energy_out"] == pytest.approx(0.01, rel=0.05)
+    assert res.metrics["energy_outflow_j"] == pytest.approx(0.01, rel=0.05)
 
 
 def test_p_gu_from_an_earlier_run_or_the_configuration(numerical_cfg, tmp_path):
     """identification.source = 'file' (an MCAP log or a JSON) and 'config' reuse a P_gu."""
-    from runner.loop import load_p_gu, save_p_gu
+    from runner.build import load_p_gu, save_p_gu
     cfg = numerical_cfg("identification.settle_s=1", "identification.record_s=1", "run.name=ident")
     ident = run_hybrid_test(cfg, tmp_path, identify_only=True)
     P = np.array(ident.p_gu)
@@ -159,8 +239,7 @@ def test_skip_keeps_the_virtual_time_locked_to_the_rig(numerical_cfg):
     assert b.gap_rate[0] == 0.0        # the rate estimate restarted: no false power spike
 
 
-@pytest.mark.parametrize("siso", [True, False])
-def test_skip_keeps_the_peak_filter_locked_to_the_rig(numerical_cfg, siso):
+def test_skip_keeps_the_peak_filter_locked_to_the_rig(numerical_cfg):
     """Missed samples do not shift the demand: the peak filter runs on through them.
 
     ``a`` gets every tick; ``b`` misses three of them (the same held force).
@@ -169,16 +248,15 @@ def test_skip_keeps_the_peak_filter_locked_to_the_rig(numerical_cfg, siso):
     stood still over the miss would lag by three samples (16 deg at 50 Hz).
     """
     cfg = numerical_cfg("adaptation.mu_init=1e-12", "supervisor.enabled=false")
-    assert cfg["peak_filter"]["enabled"]
+    assert cfg.peak_filter.enabled
     a, b = build_controller(cfg), build_controller(cfg)
     P = np.array([[0.5, -0.2], [0.2, 0.5]])
     for c in (a, b):
-        c.use_scalar(siso)
         c.start_adaptation(P)
         c.lms.theta[:] = [1e-3, 4e-4]
     y, f = 1e-4, 0.2
     def tick(c):
-        return c.step_siso(y, f) if siso else float(c.step(np.full(1, y), np.full(1, f))[0])
+        return float(c.step(np.full(1, y), np.full(1, f))[0])
     for _ in range(2000):
         tick(a), tick(b)
     for _ in range(3):
@@ -190,8 +268,7 @@ def test_skip_keeps_the_peak_filter_locked_to_the_rig(numerical_cfg, siso):
     assert max(map(abs, ua)) > 1e-4          # the demand is not trivially zero
 
 
-@pytest.mark.parametrize("siso", [True, False])
-def test_a_glitch_holds_theta_and_the_supervisor(numerical_cfg, siso):
+def test_a_glitch_holds_theta_and_the_supervisor(numerical_cfg):
     """After a skip (or a target that held its demand) theta and a_mu / a_gamma stay put for
     adaptation.hold_after_glitch_s, then the adaptation resumes; without it nothing is held."""
     c = build_controller(numerical_cfg("adaptation.hold_after_glitch_s=0.002", "supervisor.p_lim=-1e-6"))
@@ -199,12 +276,11 @@ def test_a_glitch_holds_theta_and_the_supervisor(numerical_cfg, siso):
     assert c.hold_ticks == 20 and r.hold_ticks == 0                     # 2 ms at 10 kHz
     f = 0.3
     for x in (c, r):
-        x.use_scalar(siso)
         x.start_adaptation(np.array([[0.5, -0.2], [0.2, 0.5]]))
 
     def tick(x, k):
         y = 1e-3 * math.sin(300.0 * k * x.dt)
-        return x.step_siso(y, f) if siso else x.step(np.full(1, y), np.full(1, f))
+        return x.step(np.full(1, y), np.full(1, f))
 
     def state(x):
         return x.theta.copy(), (x.supervisor.a_mu, x.supervisor.a_gamma)

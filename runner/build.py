@@ -1,0 +1,141 @@
+"""From a test's configuration to its parts: the controller, the rig, P_gu; and the checks before the first tick.
+
+:func:`preflight` checks everything that can be checked before a run starts,
+in the calling process: the model (it exists, loads and compiles), the
+control period against the physics step, the drive's parameters and its
+binding to the model, every scenario event's target, the controller's
+construction (identification timing, filters) and P_gu's source and shape.
+A failure is a :class:`~testconfig.spec.ConfigError`: one line naming the
+key or the file.
+"""
+from __future__ import annotations
+
+import json
+import pathlib
+
+import numpy as np
+
+from controller.hybrid import HybridController
+from controller.virtual import VirtualSubstructure
+from rig.driver import RigDriver
+from rig.make import make_driver
+from testconfig import ConfigError, TestConfig
+
+__all__ = ["build_controller", "make_rig", "p_gu_of", "load_p_gu", "save_p_gu", "preflight", "tick_fields"]
+
+
+def build_controller(cfg: TestConfig) -> HybridController:
+    """The controller of a configuration (phase STOPPED: start identification or adaptation next)."""
+    M, D, K, G = cfg.virtual.arrays()
+    dt = cfg.run.dt
+    virtual = VirtualSubstructure(M, D, K, G, dt)
+    pf = cfg.peak_filter
+    return HybridController(
+        virtual, omega0=cfg.omega0, f_ext_amp=cfg.excitation.amplitude_n, dt=dt,
+        supervisor=cfg.supervisor.params(cfg.adaptation.mu_init), supervised=cfg.supervisor.enabled,
+        n_harmonics=cfg.adaptation.n_harmonics, peak_q=pf.q if pf.enabled else None,
+        gap_rate_cutoff_hz=cfg.gap_rate.cutoff_hz, ramp_s=cfg.excitation.ramp_s,
+        hold_after_glitch_s=cfg.adaptation.hold_after_glitch_s, hold_share_max=cfg.adaptation.hold_share_max)
+
+
+def make_rig(cfg: TestConfig) -> RigDriver:
+    """The rig ``rig.kind`` names: the embedded simulated rig or the HIL target at ``rig.url``."""
+    return make_driver(cfg)
+
+
+def tick_fields(cfg_or_layout):
+    """The log's fields of the tick channel (``runlog.Field``), from the tick record's layout."""
+    from runlog import Field
+    layout = cfg_or_layout if hasattr(cfg_or_layout, "fields") else build_controller(cfg_or_layout).layout
+    return [Field(name, size, unit, doc) for name, size, unit, doc in layout.fields()]
+
+
+def save_p_gu(path: str | pathlib.Path, p_gu: np.ndarray, meta: dict) -> None:
+    """Write P_gu with its context as JSON."""
+    pathlib.Path(path).write_text(json.dumps({"p_gu": np.asarray(p_gu).tolist(), **meta}, indent=1))
+
+
+def load_p_gu(path: str | pathlib.Path) -> np.ndarray:
+    """P_gu from a JSON file written by :func:`save_p_gu` or from an earlier run's MCAP log.
+
+    Raises
+    ------
+    ConfigError
+        ``identification.file: ...`` when the file is missing or holds no P_gu.
+    """
+    p = pathlib.Path(path)
+    if not p.is_file():
+        raise ConfigError("identification.file", f"no such file '{path}'")
+    if p.suffix == ".mcap":
+        from runlog import read_json_channel
+        try:
+            msgs = read_json_channel(p, "/identification")
+        except Exception as e:      # noqa: BLE001 - a damaged log is the file's fault: one line
+            raise ConfigError("identification.file", f"'{path}' cannot be read: {e}") from None
+        if not msgs:
+            raise ConfigError("identification.file", f"'{path}' has no /identification message")
+        return np.asarray(msgs[-1][1]["p_gu"], dtype=float)
+    try:
+        return np.asarray(json.loads(p.read_text())["p_gu"], dtype=float)
+    except (KeyError, TypeError, ValueError) as e:
+        raise ConfigError("identification.file", f"'{path}' is not a P_gu JSON file ({e})") from None
+
+
+def p_gu_of(cfg: TestConfig) -> np.ndarray | None:
+    """P_gu as ``identification.source`` gives it (None: identify it in the run), shape-checked."""
+    ident = cfg.identification
+    if ident.source == "identify":
+        return None
+    if ident.source == "config":
+        p_gu = np.asarray(ident.p_gu, dtype=float)
+    else:
+        p_gu = load_p_gu(ident.file)
+    n = cfg.n_theta
+    if p_gu.shape != (n, n):
+        key = "identification.p_gu" if ident.source == "config" else "identification.file"
+        raise ConfigError(key, f"P_gu must be {n}x{n} for {cfg.adaptation.n_harmonics} harmonic(s) and "
+                               f"{cfg.virtual.n_iface} interface DOF, got shape {p_gu.shape}")
+    if not np.all(np.isfinite(p_gu)):
+        raise ConfigError("identification.file" if ident.source == "file" else "identification.p_gu",
+                          "P_gu must be finite")
+    return p_gu
+
+
+def _as_config_error(e: Exception, default_key: str) -> ConfigError:
+    """A component's ValueError as the configuration's one-line error."""
+    if isinstance(e, ConfigError):
+        return e
+    text = " ".join(str(e).split())
+    head = text.split(":", 1)[0].split(" ", 1)[0]
+    if "." in head and head.split(".")[0] in TestConfig.__dataclass_fields__:
+        return ConfigError("", text)                 # the message already names its key
+    return ConfigError(default_key, text)
+
+
+def preflight(cfg: TestConfig) -> np.ndarray | None:
+    """Check everything that can be checked before the first tick; return P_gu from its source (or None).
+
+    Raises
+    ------
+    ConfigError
+        One line naming the key (or the file) at fault.
+    """
+    try:
+        controller = build_controller(cfg)
+        if cfg.identification.source == "identify":
+            ident = cfg.identification
+            controller.start_identification(ident.amplitude_m, ident.settle_s, ident.record_s)
+    except (ValueError, TypeError) as e:
+        raise _as_config_error(e, "identification") from None
+    p_gu = p_gu_of(cfg)
+    if p_gu is not None:
+        try:
+            controller.start_adaptation(p_gu)
+        except ValueError as e:
+            raise _as_config_error(e, "identification") from None
+    if cfg.rig.kind == "sim":
+        try:
+            make_driver(cfg)           # loads and compiles the model, binds the drive, resolves the events
+        except (ValueError, TypeError) as e:
+            raise _as_config_error(e, "rig") from None
+    return p_gu
