@@ -28,11 +28,9 @@ if str(ROOT) not in sys.path:
 import numpy as np  # noqa: E402
 
 from controller.identification import fit_harmonics  # noqa: E402
-from testconfig.schema import ConfigError, load_config  # noqa: E402
-from experiments.lib import (Progress, experiment_parser, experiment_setup, fail, n_jobs_for,  # noqa: E402
-                                report, run_parallel, save_figure, write_summary)
+from experiments.lib import (Progress, RunSpec, experiment_parser, experiment_setup, make_config,  # noqa: E402
+                             n_jobs_for, report, run_all, save_figure, write_summary)
 from experiments.lib import adaptation_ticks as _adaptation_ticks  # noqa: E402
-from runner.loop import run_hybrid_test  # noqa: E402
 
 BASE_CONFIG = ROOT / "configs" / "harmonics.toml"
 N_HARMONICS = (1, 2, 3)
@@ -40,22 +38,6 @@ N_SPECTRUM = 5           # harmonics of the gap reported
 SPECTRUM_PERIODS = 2     # excitation periods at the end of the run that are analysed
 QUICK = {"identification": {"settle_s": 2.0, "record_s": 2.0},
          "run": {"duration_s": 12.0}, "excitation": {"ramp_s": 4.0}}
-
-
-def make_config(args, base: dict, n: int) -> dict:
-    try:
-        cfg = load_config(args.config, [f"adaptation.n_harmonics={n}", *args.overrides], base=base)
-    except ConfigError as e:
-        fail(str(e))
-    cfg["run"]["name"] = f"harmonics_n{n}"
-    return cfg
-
-
-def _worker(job):
-    n, cfg, out, hil, realtime = job
-    t0 = time.perf_counter()
-    res = run_hybrid_test(cfg, out, hil=hil, realtime=realtime)
-    return f"harmonics_n{n}", res, time.perf_counter() - t0
 
 
 def adaptation_ticks(path) -> dict:
@@ -69,8 +51,8 @@ def spectrum(d: dict, cfg: dict, periods: int = SPECTRUM_PERIODS, n_harm: int = 
     Least-squares (lock-in) fit of an offset and the harmonics on the global
     time of the samples (controller.identification.fit_harmonics).
     """
-    f0 = cfg["excitation"]["frequency_hz"]
-    n = int(round(periods / (f0 * cfg["run"]["dt"])))
+    f0 = cfg.excitation.frequency_hz
+    n = int(round(periods / (f0 * cfg.run.dt)))
     t = d["t"][-n:]
     om = 2 * math.pi * f0 * np.arange(1, n_harm + 1)
     out = {k: np.abs(fit_harmonics(t, d[k][-n:], om)).tolist() for k in ("gap", "y_vir", "y_exp")}
@@ -91,8 +73,8 @@ def make_figures(out: pathlib.Path, data: dict) -> list[pathlib.Path]:
                              gridspec_kw={"width_ratios": [1.6, 1]})
     for i, n in enumerate(ns):
         d, cfg, sp = data[n]
-        f0 = cfg["excitation"]["frequency_hz"]
-        m = int(round(SPECTRUM_PERIODS / (f0 * cfg["run"]["dt"])))
+        f0 = cfg.excitation.frequency_hz
+        m = int(round(SPECTRUM_PERIODS / (f0 * cfg.run.dt)))
         t = d["t"][-m:] - d["t"][-m]
         ax = axes[i][0]
         ax.plot(t, 1e3 * d["y_vir"][-m:], label=r"$y^{VIR}$")
@@ -139,25 +121,22 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     t_start = time.perf_counter()
     base, _, out = experiment_setup(args, BASE_CONFIG, QUICK)
-    jobs = [(n, make_config(args, base, n), out, args.hil, args.realtime) for n in N_HARMONICS]
-    progress = Progress(len(jobs))
-    n_jobs = n_jobs_for(args)
-    for n, *_ in jobs:
-        progress.start(f"harmonics_n{n}")
-    by_name = run_parallel(_worker, jobs, n_jobs, progress)
-    results = {int(name.rsplit("n", 1)[1]): res for name, res in by_name.items()}
+    specs = [RunSpec(f"harmonics_n{n}", make_config(args, base, f"adaptation.n_harmonics={n}"), out,
+                     realtime=args.realtime, tags={"n": n}) for n in N_HARMONICS]
+    by_name = run_all(specs, n_jobs_for(args), Progress(len(specs)))
+    results = {s.tags["n"]: by_name[s.name] for s in specs}
+    cfgs = {s.tags["n"]: s.cfg for s in specs}
 
     data, rows = {}, []
-    cfgs = {n: cfg for n, cfg, *_ in jobs}
     for n in N_HARMONICS:
         r, cfg = results[n], cfgs[n]
         row = {"n_harmonics": n, "stop_reason": r.stop_reason, "message": r.message,
                "violations": r.metrics.get("violations"),
-               "min_power_in_w": r.metrics.get("min_power_in"),
+               "min_power_in_w": r.metrics.get("min_power_in_w"),
                "log": pathlib.Path(r.log_path).name if r.log_path else None}
         if r.log_path:
             d = adaptation_ticks(r.log_path)
-            if len(d["t"]) >= int(round(SPECTRUM_PERIODS / (cfg["excitation"]["frequency_hz"] * cfg["run"]["dt"]))):
+            if len(d["t"]) >= int(round(SPECTRUM_PERIODS / (cfg.excitation.frequency_hz * cfg.run.dt))):
                 sp = spectrum(d, cfg)
                 data[n] = (d, cfg, sp)
                 row.update({f"gap_h{k + 1}_um": 1e6 * a for k, a in enumerate(sp["gap"])})
@@ -178,10 +157,10 @@ def main(argv=None) -> int:
             ("gap_max_abs_um", "max abs gap [µm]"), ("y_vir_h3_um", "y_vir h3 [µm]"),
             ("y_exp_h3_um", "y_exp h3 [µm]"), ("violations", "ticks P_in<P_lim")]
     c0 = cfgs[N_HARMONICS[0]]
-    notes = (f"Excitation {c0['excitation']['amplitude_n'][0]:g} N at {c0['excitation']['frequency_hz']:g} Hz "
-             f"(ramped over {c0['excitation']['ramp_s']:g} s), run.dt = {c0['run']['dt']:g} s, adaptation "
-             f"{c0['run']['duration_s']:g} s with μ = {c0['adaptation']['mu_init']:g}/s, supervisor "
-             f"{'on' if c0['supervisor']['enabled'] else 'off'}, peak filter Q = {c0['peak_filter']['q']:g}. "
+    notes = (f"Excitation {c0.excitation.amplitude_n[0]:g} N at {c0.excitation.frequency_hz:g} Hz "
+             f"(ramped over {c0.excitation.ramp_s:g} s), run.dt = {c0.run.dt:g} s, adaptation "
+             f"{c0.run.duration_s:g} s with μ = {c0.adaptation.mu_init:g}/s, supervisor "
+             f"{'on' if c0.supervisor.enabled else 'off'}, peak filter Q = {c0.peak_filter.q:g}. "
              f"Harmonic amplitudes: least-squares fit over the last {SPECTRUM_PERIODS} excitation periods. "
              "Ticks P_in<P_lim are counted by the loop even without supervision.")
     figs = make_figures(out, data) if data else []

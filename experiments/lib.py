@@ -1,27 +1,44 @@
-"""What every experiment script shares: its command line, its configuration, its output folder.
+"""What every experiment script shares: its command line, its runs, its summary.
 
 Every script takes ``--config FILE``, repeated ``--set KEY=VALUE``,
-``--out DIR``, ``--quick``, ``--realtime`` and ``--hil udp://HOST:PORT``.
-A bad configuration prints one line naming the key and exits with status 2,
-before anything runs or any file is written.
+``--out DIR``, ``--quick``, ``--realtime``, ``--hil udp://HOST:PORT`` (the
+shorthand of ``--set rig.kind="udp" --set rig.url=...``) and ``--jobs N``.
+
+A script describes its runs as :class:`RunSpec` and hands them to
+:func:`run_all`, which checks every configuration before the first tick
+(:func:`runner.build.preflight`) and runs them in worker processes. A bad
+configuration, found in the script or in a worker, prints one line naming
+the key and exits with status 2, before anything runs or any file is
+written; a worker that dies ends the script with one line too, never a
+hang.
 """
 from __future__ import annotations
 
 import argparse
+import concurrent.futures as cf
 import json
 import math
+import multiprocessing as mp
+import os
 import pathlib
-import re
 import sys
 import time
 import tomllib
+from dataclasses import dataclass, field
 
-from testconfig.schema import ConfigError, load_config
+import numpy as np
 
-__all__ = ["experiment_parser", "experiment_config", "experiment_setup", "Progress", "write_summary", "md_table", "report", "fail",
-           "check_hil_url", "n_jobs_for", "run_parallel", "first_dof", "adaptation_ticks"]
+from runner.build import preflight
+from runner.loop import RunResult, run_hybrid_test
+from testconfig import ConfigError, TestConfig, config_hash, load_config
+from testconfig.schema import HIL_URL
+
+__all__ = ["experiment_parser", "experiment_setup", "make_config", "RunSpec", "run_all", "Progress",
+           "write_summary", "md_table", "report", "fail", "n_jobs_for", "adaptation_ticks", "block_reduce",
+           "save_figure", "rel"]
 
 
+# --------------------------------------------------------------------------- command line and configuration
 def experiment_parser(description: str, default_out: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=description)
     p.add_argument("--config", metavar="FILE", help="TOML file describing the experiment")
@@ -31,33 +48,43 @@ def experiment_parser(description: str, default_out: str) -> argparse.ArgumentPa
     p.add_argument("--quick", action="store_true", help="a short version (for tests)")
     p.add_argument("--realtime", action="store_true", help="pace every tick against the wall clock")
     p.add_argument("--hil", metavar="udp://HOST:PORT", default=None,
-                   help="run against a hardware target (or `rig serve`) instead of the embedded rig")
+                   help="run against a hardware target (or `rig serve`) instead of the embedded rig "
+                        "(shorthand of --set rig.kind='udp' --set rig.url=...)")
     p.add_argument("--jobs", type=int, default=None, help="parallel runs (default: CPU count; 1 with --hil/--realtime)")
     return p
 
 
 def fail(message: str, code: int = 2):
     """Print one line to stderr and exit (no traceback)."""
-    print(f"error: {message}", file=sys.stderr)
+    print(f"error: {' '.join(str(message).split())}", file=sys.stderr)
     raise SystemExit(code)
 
 
-def check_hil_url(url: str | None) -> None:
-    if url is not None and not re.fullmatch(r"udp://[^:/\s]+:\d{1,5}", url):
+def hil_overrides(url: str | None) -> list[str]:
+    """``--hil URL`` as the ``--set`` strings it stands for (exits on a malformed URL)."""
+    if url is None:
+        return []
+    if not HIL_URL.fullmatch(url):
         fail(f"--hil {url!r}: expected udp://HOST:PORT")
+    return ['rig.kind="udp"', f'rig.url="{url}"']
 
 
-def experiment_config(args, base: dict) -> dict:
-    """Load and validate the configuration, or exit with a one-line error."""
-    check_hil_url(args.hil)
+def make_config(args, base: dict, *extra: str, name: str | None = None) -> TestConfig:
+    """``base``, then ``--config``, then ``extra`` (the script's own), then the user's ``--set`` and ``--hil``.
+
+    Exits with a one-line error naming the key when the result is not a valid configuration.
+    """
     try:
-        return load_config(args.config, args.overrides, base=base)
+        over = [*extra, *args.overrides, *hil_overrides(args.hil)]
+        if name is not None:
+            over.append(f'run.name="{name}"')
+        return load_config(args.config, over, base=base)
     except ConfigError as e:
         fail(str(e))
 
 
-def experiment_setup(args, base_config: pathlib.Path, quick: dict) -> tuple[dict, dict, pathlib.Path]:
-    """An experiment's start: its base configuration, the validated configuration, the output folder.
+def experiment_setup(args, base_config: pathlib.Path, quick: dict) -> tuple[dict, TestConfig, pathlib.Path]:
+    """An experiment's start: its base table, the validated configuration, the output folder.
 
     Reads ``base_config`` (TOML), merges ``quick`` into it section by section
     with ``--quick``, validates ``--config`` / ``--set`` on top (exits with a
@@ -67,10 +94,127 @@ def experiment_setup(args, base_config: pathlib.Path, quick: dict) -> tuple[dict
     if args.quick:
         for sec, vals in quick.items():
             base.setdefault(sec, {}).update(vals)
-    cfg = experiment_config(args, base)
+    cfg = make_config(args, base)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     return base, cfg, out
+
+
+def n_jobs_for(args) -> int:
+    """Parallel runs: ``--jobs``, else the CPU count; one at a time with ``--hil`` or ``--realtime``."""
+    return args.jobs or (1 if (args.hil or args.realtime) else (os.cpu_count() or 1))
+
+
+# --------------------------------------------------------------------------- runs
+@dataclass
+class RunSpec:
+    """One run of an experiment.
+
+    Attributes
+    ----------
+    name : the run's name (its log is ``<out>/<name>.mcap``).
+    cfg : its configuration (``run.name`` is set to ``name``).
+    out : the folder of its log (None: no log).
+    p_gu : P_gu to use (None: by ``identification.source``).
+    identify_only : stop after the identification phase.
+    realtime : pace the run against the wall clock.
+    meta : extra entries of the log's ``run`` metadata.
+    y_amp : normalization of the ``*_rel`` metrics [m] (None: the virtual component's own amplitude).
+    tags : whatever the script wants to find the run by later.
+    """
+
+    name: str
+    cfg: TestConfig
+    out: pathlib.Path | None = None
+    p_gu: np.ndarray | None = None
+    identify_only: bool = False
+    realtime: bool = False
+    meta: dict = field(default_factory=dict)
+    y_amp: float | None = None
+    tags: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        if self.cfg.run.name != self.name:
+            from testconfig import replace
+            self.cfg = replace(self.cfg, **{"run.name": self.name})
+
+
+class RunFailed(Exception):
+    """A run raised in its worker: the one line to print and the exit status."""
+
+    def __init__(self, line: str, code: int):
+        super().__init__(line)
+        self.line, self.code = line, code
+
+
+def _run_one(spec: RunSpec) -> tuple[str, RunResult, float]:
+    """A worker's job: one run; any exception comes back as a :class:`RunFailed` line."""
+    t0 = time.perf_counter()
+    try:
+        res = run_hybrid_test(spec.cfg, spec.out, p_gu=spec.p_gu, realtime=spec.realtime,
+                              identify_only=spec.identify_only, meta=spec.meta, y_amp=spec.y_amp)
+    except ConfigError as e:
+        raise RunFailed(str(e), 2) from None
+    except KeyboardInterrupt:
+        raise
+    except Exception as e:      # noqa: BLE001 - one line back to the parent, not a pool traceback
+        raise RunFailed(f"run {spec.name}: {type(e).__name__}: {' '.join(str(e).split())}", 1) from None
+    return spec.name, res, time.perf_counter() - t0
+
+
+def run_all(specs: list[RunSpec], n_jobs: int, progress: "Progress | None" = None) -> dict[str, RunResult]:
+    """Run ``specs`` (in worker processes when ``n_jobs > 1``); return ``{name: RunResult}``.
+
+    Every distinct configuration passes :func:`runner.build.preflight` here, in
+    this process, before any run starts; a failure exits with its one line and
+    status 2. A run that raises in its worker exits likewise (status 2 for a
+    configuration error, 1 otherwise); a worker process that dies (killed,
+    out of memory) ends the script with one line, not a hang.
+    """
+    names = [s.name for s in specs]
+    dup = sorted({n for n in names if names.count(n) > 1})
+    if dup:
+        raise ValueError(f"run names must be unique, got {dup} twice")
+    seen = set()
+    for s in specs:
+        h = config_hash(s.cfg)
+        if h not in seen:
+            seen.add(h)
+            try:
+                preflight(s.cfg)
+            except ConfigError as e:
+                fail(str(e))
+    results: dict[str, RunResult] = {}
+    for s in specs:
+        if progress is not None:
+            progress.start(s.name)
+
+    def done(name, res, el):
+        results[name] = res
+        if progress is not None:
+            progress.finish(name, f"{res.stop_reason} in {el:.1f} s")
+
+    try:
+        if n_jobs > 1 and len(specs) > 1:
+            pool = cf.ProcessPoolExecutor(min(n_jobs, len(specs)), mp_context=mp.get_context("fork"))
+            try:
+                for fut in cf.as_completed([pool.submit(_run_one, s) for s in specs]):
+                    done(*fut.result())
+            except BaseException:
+                # stop now: queued runs are cancelled, running ones killed (their logs close on their own)
+                pool.shutdown(wait=False, cancel_futures=True)
+                for p in mp.active_children():
+                    p.terminate()
+                raise
+            pool.shutdown()
+        else:
+            for s in specs:
+                done(*_run_one(s))
+    except RunFailed as e:
+        fail(e.line, e.code)
+    except cf.process.BrokenProcessPool:
+        fail("a worker process died (killed or out of memory) before its run finished", 1)
+    return results
 
 
 class Progress:
@@ -92,6 +236,41 @@ class Progress:
         print(f"[{self.done:2d}/{self.total}] {el:6.1f} s  {text}", file=self.stream, flush=True)
 
 
+# --------------------------------------------------------------------------- logs and arrays
+def rel(value, y_amp: float):
+    """``value / y_amp``, None for None."""
+    return None if value is None else value / y_amp
+
+
+def block_reduce(t: np.ndarray, x: np.ndarray, n: int, how=np.max) -> tuple[np.ndarray, np.ndarray]:
+    """Reduce ``x`` over consecutive blocks of ``n`` samples with ``how``: (block start times, values)."""
+    m = (len(x) // n) * n
+    if m == 0:
+        return t[:1], how(x[:1], keepdims=True) if len(x) else np.zeros(1)
+    return t[:m:n], how(x[:m].reshape(-1, n), axis=1)
+
+
+def first_dof(d: dict, key: str):
+    """A logged tick field as a 1-D array (its first element per tick)."""
+    x = np.asarray(d[key])
+    return x.reshape(len(x), -1)[:, 0]
+
+
+def adaptation_ticks(path, keys, rebase: bool = True) -> dict:
+    """The adaptation phase (``phase == 1``) of a log: ``keys`` as 1-D arrays.
+
+    With ``rebase`` the time ``t`` starts at 0 at the phase's first tick.
+    """
+    from runlog import read_ticks
+    d = read_ticks(path)
+    sel = first_dof(d, "phase") == 1
+    out = {k: first_dof(d, k)[sel] for k in ("t", *keys) if k in d}
+    if rebase and out["t"].size:
+        out["t"] = out["t"] - out["t"][0]
+    return out
+
+
+# --------------------------------------------------------------------------- summaries and figures
 def _fmt(v) -> str:
     if v is None:
         return "–"
@@ -140,54 +319,6 @@ def report(paths, t_start: float | None = None) -> None:
         print(f"wrote {f}")
     if t_start is not None:
         print(f"wall time {time.perf_counter() - t_start:.1f} s")
-
-
-def n_jobs_for(args) -> int:
-    """Parallel runs: ``--jobs``, else the CPU count; one at a time with ``--hil`` or ``--realtime``."""
-    import os
-    return args.jobs or (1 if (args.hil or args.realtime) else (os.cpu_count() or 1))
-
-
-def run_parallel(worker, jobs: list, n_jobs: int, progress: Progress) -> dict:
-    """Run ``worker(job) -> (key, result, seconds)`` over ``jobs``; a fork pool when ``n_jobs > 1``.
-
-    Returns ``{key: result}``; each finished job is reported on ``progress``.
-    """
-    results = {}
-    if n_jobs > 1 and len(jobs) > 1:
-        import multiprocessing as mp
-        with mp.get_context("fork").Pool(min(n_jobs, len(jobs))) as pool:
-            done = pool.imap_unordered(worker, jobs)
-            for key, res, el in done:
-                results[key] = res
-                progress.finish(str(key), f"{res.stop_reason} in {el:.1f} s")
-    else:
-        for job in jobs:
-            key, res, el = worker(job)
-            results[key] = res
-            progress.finish(str(key), f"{res.stop_reason} in {el:.1f} s")
-    return results
-
-
-def first_dof(d: dict, key: str):
-    """A logged tick field as a 1-D array (its first element per tick)."""
-    import numpy as np
-    x = np.asarray(d[key])
-    return x.reshape(len(x), -1)[:, 0]
-
-
-def adaptation_ticks(path, keys, rebase: bool = True) -> dict:
-    """The adaptation phase (``phase == 1``) of a log: ``keys`` as 1-D arrays.
-
-    With ``rebase`` the time ``t`` starts at 0 at the phase's first tick.
-    """
-    from runlog import read_ticks
-    d = read_ticks(path)
-    sel = first_dof(d, "phase") == 1
-    out = {k: first_dof(d, k)[sel] for k in ("t", *keys) if k in d}
-    if rebase and out["t"].size:
-        out["t"] = out["t"] - out["t"][0]
-    return out
 
 
 def save_figure(fig, path: pathlib.Path, dpi: int = 100) -> pathlib.Path:

@@ -17,11 +17,9 @@ Runs go in parallel (``--jobs``, default the CPU count); with ``--hil`` or
 """
 from __future__ import annotations
 
-import copy
 import math
 import pathlib
 import sys
-import time
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
@@ -32,9 +30,10 @@ import numpy as np  # noqa: E402
 from controller.identification import response_from_p_gu  # noqa: E402
 from controller.plants import lumped_mass_gap_response  # noqa: E402
 from controller.reference import reference_metrics_joined  # noqa: E402
-from experiments.lib import (Progress, experiment_parser, experiment_setup, n_jobs_for,  # noqa: E402
-                                report, run_parallel, save_figure, write_summary)
-from runner.loop import run_hybrid_test, save_p_gu  # noqa: E402
+from experiments.lib import (Progress, RunSpec, block_reduce, experiment_parser, experiment_setup,  # noqa: E402
+                             fail, make_config, n_jobs_for, report, run_all, save_figure, write_summary)
+from runner.build import p_gu_of, save_p_gu  # noqa: E402
+from runner.metrics import FINAL_PERIODS  # noqa: E402
 
 BASE_CONFIG = ROOT / "configs" / "numerical_study.toml"
 
@@ -47,11 +46,11 @@ SWEEPS = {
 QUICK = {"identification": {"settle_s": 3.0, "record_s": 2.0}, "run": {"duration_s": 8.0}}
 
 
-def plant_parameters(cfg: dict) -> dict:
+def plant_parameters(cfg) -> dict:
     """Table 1's actuator and experimental values, read from the MJCF the run uses."""
     import mujoco
     from models_mjcf import model_path
-    m = mujoco.MjModel.from_xml_path(str(model_path(cfg["rig"]["model"])))
+    m = mujoco.MjModel.from_xml_path(str(model_path(cfg.rig.model)))
     body = lambda n: m.body(n).mass[0]  # noqa: E731
     ten = m.tendon("exp_spring").id
     return {"m_act": float(body("actuator")), "m_exp": float(body("load_cell")),
@@ -60,23 +59,21 @@ def plant_parameters(cfg: dict) -> dict:
             "d_exp": float(m.tendon_damping[ten]), "k_exp": float(m.tendon_stiffness[ten])}
 
 
-def reference(cfg: dict, plant: dict):
+def reference(cfg, plant: dict):
     """The monolithic reference system: virtual and experimental joined, no actuator."""
-    v = cfg["virtual"]
+    M, D, K, G = cfg.virtual.arrays()
     return reference_metrics_joined(
-        virtual=(np.array(v["M"]), np.array(v["D"]), np.array(v["K"]), np.array(v["G"])),
-        experimental=([plant["m_exp"]], [plant["d_exp"]], [plant["k_exp"]]),
-        f_ext_amp=np.array(cfg["excitation"]["amplitude_n"]),
-        omega=2 * math.pi * cfg["excitation"]["frequency_hz"])
+        virtual=(M, D, K, G), experimental=([plant["m_exp"]], [plant["d_exp"]], [plant["k_exp"]]),
+        f_ext_amp=np.array(cfg.excitation.amplitude_n), omega=cfg.omega0)
 
 
-def run_plan(cfg: dict) -> list[tuple[str, dict, dict]]:
-    """(name, overrides, labels) of every run: the unsupervised one and the sweeps."""
-    plan = [("unsupervised", {"supervisor": {"enabled": False}}, {"sweep": "unsupervised"})]
+def run_plan(cfg) -> list[tuple[str, dict, dict]]:
+    """(name, supervisor overrides, labels) of every run: the unsupervised one and the sweeps."""
+    plan = [("unsupervised", {"enabled": False}, {"sweep": "unsupervised"})]
     seen = {}
     for key, values in SWEEPS.items():
         for val in values:
-            params = {k: cfg["supervisor"][k] for k in SWEEPS}
+            params = {k: getattr(cfg.supervisor, k) for k in SWEEPS}
             params[key] = val
             name = "sup_" + "_".join(f"{k}={params[k]:g}" for k in SWEEPS)
             if name in seen:
@@ -84,31 +81,8 @@ def run_plan(cfg: dict) -> list[tuple[str, dict, dict]]:
                 continue
             labels = {"sweeps": [key]}
             seen[name] = labels
-            plan.append((name, {"supervisor": dict(params)}, labels))
+            plan.append((name, dict(params), labels))
     return plan
-
-
-def _merge(cfg: dict, over: dict) -> dict:
-    out = copy.deepcopy(cfg)
-    for sec, vals in over.items():
-        out[sec].update(vals)
-    return out
-
-
-def _worker(job):
-    name, cfg, out, p_gu, hil, realtime, meta = job
-    print(f"         start  {name}", file=sys.stderr, flush=True)
-    t0 = time.perf_counter()
-    res = run_hybrid_test(cfg, out, p_gu=p_gu, hil=hil, realtime=realtime, meta=meta)
-    return name, res, time.perf_counter() - t0
-
-
-def envelope(t: np.ndarray, x: np.ndarray, n: int, how=np.max):
-    """Block-wise reduction over ``n`` samples (one excitation period): (t, value)."""
-    m = (len(x) // n) * n
-    if m == 0:
-        return t[:1], how(x[:1], keepdims=True)
-    return t[:m:n], how(x[:m].reshape(-1, n), axis=1)
 
 
 def make_figures(out: pathlib.Path, results: dict, plan, ref, cfg: dict) -> list[pathlib.Path]:
@@ -117,7 +91,7 @@ def make_figures(out: pathlib.Path, results: dict, plan, ref, cfg: dict) -> list
     import matplotlib.pyplot as plt
     from runlog import read_ticks
 
-    period = int(round(1.0 / (cfg["excitation"]["frequency_hz"] * cfg["run"]["dt"])))
+    period = int(round(1.0 / (cfg.excitation.frequency_hz * cfg.run.dt)))
     data = {}
     for name, _, _ in plan:
         r = results[name]
@@ -132,7 +106,7 @@ def make_figures(out: pathlib.Path, results: dict, plan, ref, cfg: dict) -> list
         rows = []
         for name, over, labels in plan:
             if key in labels.get("sweeps", []):
-                rows.append((over["supervisor"][key], name))
+                rows.append((over[key], name))
         return sorted(rows)
 
     sym = {"da_mu_down": r"$\Delta_\downarrow a_\mu$", "da_gamma_up": r"$\Delta_\uparrow a_\gamma$",
@@ -142,7 +116,7 @@ def make_figures(out: pathlib.Path, results: dict, plan, ref, cfg: dict) -> list
     for ax, key in zip(axes, SWEEPS):
         for val, name in runs_of(key):
             if name in data:
-                tt, mu = envelope(data[name]["t"], data[name]["mu"], period, np.min)
+                tt, mu = block_reduce(data[name]["t"], data[name]["mu"], period, np.min)
                 ax.plot(tt, np.maximum(mu, 1e-6), label=f"{sym[key]} = {val:g}")
         ax.set_ylabel(r"$\mu$ [1/s] (floor 1e-6)")
         ax.set_yscale("log")
@@ -158,18 +132,18 @@ def make_figures(out: pathlib.Path, results: dict, plan, ref, cfg: dict) -> list
             continue
         d = data[name]
         lab = f"{sym['da_mu_down']} = {val:g}"
-        axes[0].plot(*envelope(d["t"], d["nu"], period, np.min), label=lab)
-        axes[1].plot(*envelope(d["t"], d["power_in"] / ref.p_max, period, np.min), label=lab)
+        axes[0].plot(*block_reduce(d["t"], d["nu"], period, np.min), label=lab)
+        axes[1].plot(*block_reduce(d["t"], d["power_in"] / ref.p_max, period, np.min), label=lab)
         axes[2].plot(d["t"][::period], d["energy_in"][::period] / ref.e_max, label=lab)
-        axes[3].semilogy(*envelope(d["t"], np.abs(d["gap"].reshape(len(d["t"]), -1)[:, 0]) / ref.y_amp,
+        axes[3].semilogy(*block_reduce(d["t"], np.abs(d["gap"].reshape(len(d["t"]), -1)[:, 0]) / ref.y_amp,
                                    period, np.max), label=lab)
     if "unsupervised" in data:
         d = data["unsupervised"]
-        axes[3].semilogy(*envelope(d["t"], np.abs(d["gap"].reshape(len(d["t"]), -1)[:, 0]) / ref.y_amp,
+        axes[3].semilogy(*block_reduce(d["t"], np.abs(d["gap"].reshape(len(d["t"]), -1)[:, 0]) / ref.y_amp,
                                    period, np.max), "k--", label="unsupervised")
     axes[0].set_ylabel(r"leakage $\nu$ (min per period)")
     axes[1].set_ylabel(r"$P_{in}^{ACT} / P^{REF}_{in,max}$")
-    axes[1].axhline(cfg["supervisor"]["p_lim"] / ref.p_max, color="r", lw=0.8, ls=":", label=r"$P_{lim}$")
+    axes[1].axhline(cfg.supervisor.p_lim / ref.p_max, color="r", lw=0.8, ls=":", label=r"$P_{lim}$")
     axes[2].set_ylabel(r"$E_{in}^{ACT} / E^{REF}_{max}$")
     axes[3].set_ylabel(r"envelope $|g| / y^{REF}_{amp}$")
     axes[3].set_xlabel("time in adaptation phase [s]")
@@ -180,52 +154,47 @@ def make_figures(out: pathlib.Path, results: dict, plan, ref, cfg: dict) -> list
     return figs
 
 
+def identify(args, base: dict, cfg, out: pathlib.Path, progress: Progress) -> np.ndarray:
+    """P_gu for every run: identified in one run of its own (or as ``identification.source`` gives it)."""
+    if cfg.identification.source != "identify":
+        return p_gu_of(cfg)
+    spec = RunSpec("identification", cfg, out, identify_only=True, realtime=args.realtime)
+    res = run_all([spec], 1, progress)["identification"]
+    if res.p_gu is None:
+        fail(f"identification stopped: {res.stop_reason}: {res.message}", 1)
+    return np.array(res.p_gu)
+
+
 def main(argv=None) -> int:
     parser = experiment_parser(__doc__.splitlines()[1], default_out="out/numerical_study")
     args = parser.parse_args(argv)
-    _, cfg, out = experiment_setup(args, BASE_CONFIG, QUICK)
+    base, cfg, out = experiment_setup(args, BASE_CONFIG, QUICK)
     plan = run_plan(cfg)
     progress = Progress(len(plan) + 1)
     plant = plant_parameters(cfg)
     ref = reference(cfg, plant)
 
     # 1. identification, shared by all runs
-    progress.start("identification")
-    icfg = copy.deepcopy(cfg)
-    icfg["run"]["name"] = "identification"
-    if cfg["identification"]["source"] == "identify":
-        ires = run_hybrid_test(icfg, out, hil=args.hil, realtime=args.realtime, identify_only=True)
-        if ires.p_gu is None:
-            print(f"error: identification stopped: {ires.stop_reason}: {ires.message}", file=sys.stderr)
-            return 1
-        p_gu = np.array(ires.p_gu)
-    else:
-        from runner.loop import load_p_gu
-        p_gu = (np.array(cfg["identification"]["p_gu"]) if cfg["identification"]["source"] == "config"
-                else load_p_gu(cfg["identification"]["file"]))
-    omega = 2 * math.pi * cfg["excitation"]["frequency_hz"]
-    H_id = response_from_p_gu(p_gu, cfg["adaptation"]["n_harmonics"], 1)[0, 0, 0]
-    v = cfg["virtual"]
-    H_an = lumped_mass_gap_response(np.array(v["M"]), np.array(v["D"]), np.array(v["K"]), np.array(v["G"]),
-                                    plant, omega)[0, 0]
+    p_gu = identify(args, base, cfg, out, progress)
+    H_id = response_from_p_gu(p_gu, cfg.adaptation.n_harmonics, 1)[0, 0, 0]
+    M, D, K, G = cfg.virtual.arrays()
+    H_an = lumped_mass_gap_response(M, D, K, G, plant, cfg.omega0)[0, 0]
     ident = {"H_identified": [H_id.real, H_id.imag], "H_analytic": [H_an.real, H_an.imag],
              "magnitude_error": abs(H_id) / abs(H_an) - 1,
              "phase_error_deg": math.degrees(np.angle(H_id / H_an))}
     save_p_gu(out / "identification.json", p_gu, {"source": "identification run", **ident,
-                                                   "plant": plant, "omega_rad_s": omega})
-    progress.finish("identification", f"|H| error {100 * ident['magnitude_error']:+.3f} %, "
-                                      f"phase error {ident['phase_error_deg']:+.3f} deg")
+                                                   "plant": plant, "omega_rad_s": cfg.omega0})
+    print(f"identification: |H| error {100 * ident['magnitude_error']:+.3f} %, "
+          f"phase error {ident['phase_error_deg']:+.3f} deg", file=sys.stderr)
 
-    # 2. the runs
-    jobs = []
+    # 2. the runs, all from the identified P_gu, normalized by the reference system
+    specs = []
     for name, over, _ in plan:
-        rcfg = _merge(cfg, over)
-        rcfg["run"]["name"] = name
-        rcfg["identification"]["source"] = "file"
-        rcfg["identification"]["file"] = str(out / "identification.json")
-        jobs.append((name, rcfg, out, p_gu, args.hil, args.realtime, {"y_amp_ref": ref.y_amp}))
-    n_jobs = n_jobs_for(args)
-    results = run_parallel(_worker, jobs, n_jobs, progress)
+        rcfg = make_config(args, base, *[f"supervisor.{k}={str(v).lower()}" for k, v in over.items()],
+                           f'identification.source="file"', f'identification.file="{out / "identification.json"}"')
+        specs.append(RunSpec(name, rcfg, out, p_gu=p_gu, realtime=args.realtime,
+                             meta={"y_amp_ref": ref.y_amp}, y_amp=ref.y_amp))
+    results = run_all(specs, n_jobs_for(args), progress)
 
     # 3. summary and figures
     rows = []
@@ -233,13 +202,12 @@ def main(argv=None) -> int:
         r = results[name]
         m = r.metrics
         rows.append({
-            "run": name, "supervised": over.get("supervisor", {}).get("enabled", True),
-            **{k: (over["supervisor"].get(k) if "supervisor" in over and k in over["supervisor"] else None)
-               for k in SWEEPS},
+            "run": name, "supervised": over.get("enabled", True),
+            **{k: over.get(k) for k in SWEEPS},
             "stop_reason": r.stop_reason, "diverged": r.diverged,
-            "peak_gap_rel": m["peak_gap"] / ref.y_amp, "final_gap_rel": m["final_gap"] / ref.y_amp,
-            "final_mu": m["final_mu"], "min_nu": m["min_nu"], "min_power_in_w": m["min_power_in"],
-            "energy_out_j": m["energy_out"], "violations": m["violations"], "t_end_s": r.t_end,
+            "peak_gap_rel": m.get("peak_gap_rel"), "final_gap_rel": m.get("final_gap_rel"),
+            "final_mu": m.get("final_mu"), "min_nu": m.get("min_nu"), "min_power_in_w": m.get("min_power_in_w"),
+            "energy_out_j": m.get("energy_outflow_j"), "violations": m.get("violations"), "t_end_s": r.t_end,
             "log": pathlib.Path(r.log_path).name if r.log_path else None,
         })
     cols = [("run", "run"), ("da_mu_down", "Δ↓a_μ"), ("da_gamma_up", "Δ↑a_γ"), ("p_lim", "P_lim [W]"),
@@ -251,8 +219,9 @@ def main(argv=None) -> int:
              f"{ref.y_amp:.4e} m, P^REF_in,max = {ref.p_max:.4g} W, E^REF_max = {ref.e_max:.4g} J. "
              f"Identification: |H_u| error {100 * ident['magnitude_error']:+.3f} %, phase error "
              f"{ident['phase_error_deg']:+.3f} deg against the analytic Table 1 plant. "
-             f"Adaptation phase {cfg['run']['duration_s']} s per run; final gap = largest |gap| over the "
-             f"last 4 excitation periods; energy outflow = -min E_in.")
+             f"Adaptation phase {cfg.run.duration_s} s per run; peak gap = largest |gap| of the phase, "
+             f"final gap = half the peak-to-peak gap over the last {FINAL_PERIODS} excitation periods "
+             "(runner.metrics); energy outflow = -min E_in.")
     figs = make_figures(out, results, plan, ref, cfg)
     md, js = write_summary(out, rows, cols, "Numerical study (paper section 4, Tables 1-2)", notes, extra={
         "reference": {"y_amp_m": ref.y_amp, "p_max_w": ref.p_max, "e_max_j": ref.e_max},

@@ -18,7 +18,7 @@ import pytest
 
 from experiments import harmonics as harm
 from experiments import validation as val
-from testconfig.schema import load_config
+from testconfig import load_config
 from runner.loop import run_hybrid_test
 
 pytestmark = pytest.mark.slow
@@ -52,11 +52,10 @@ def p_gu():
 
 
 def _run(case, p, tmp, supervised, seconds):
-    cfg = _cfg(case, f"supervisor.enabled={'true' if supervised else 'false'}", f"run.duration_s={seconds}")
-    cfg["run"]["name"] = f"{'sup' if supervised else 'unsup'}_{val.fhz(case['frequency_hz'])}"
+    cfg = _cfg(case, f"supervisor.enabled={'true' if supervised else 'false'}", f"run.duration_s={seconds}",
+               f"run.name={'sup' if supervised else 'unsup'}_{val.fhz(case['frequency_hz'])}")
     res = run_hybrid_test(cfg, tmp, p_gu=p)
-    m = val.analyze(val.adaptation_ticks(res.log_path), cfg)
-    return res, m
+    return res, res.metrics
 
 
 @pytest.fixture(scope="module")
@@ -120,8 +119,8 @@ def test_supervised_adaptation_goes_on_and_synchronizes(runs, f):
     # the remaining mean gap is the load-cell offset acting on the virtual spring (-0.05 N / 1000 N/m):
     # the peak filter keeps DC out of the demand, so the rig does not follow it
     cfg = _cfg(_case(f))
-    offset = -cfg["rig"]["sensors"]["force"]["offset"] / cfg["virtual"]["K"][0][0]
-    assert m["final_gap_offset_rel"] * m["y_amp_vir_m"] == pytest.approx(offset, abs=2e-5)
+    offset = -cfg.rig.sensors.force.offset / cfg.virtual.K[0][0]
+    assert m["final_gap_offset_rel"] * m["y_amp_m"] == pytest.approx(offset, abs=2e-5)
 
 
 # -- Fig. 8: harmonics in the basis ---------------------------------------------------------
@@ -131,8 +130,7 @@ def harmonic_spectra(tmp_path_factory):
     base = tomllib.loads(harm.BASE_CONFIG.read_text())
     out = {}
     for n in (1, 3):
-        cfg = load_config(base=base, overrides=[f"adaptation.n_harmonics={n}"])
-        cfg["run"]["name"] = f"harmonics_n{n}"
+        cfg = load_config(base=base, overrides=[f"adaptation.n_harmonics={n}", f"run.name=harmonics_n{n}"])
         res = run_hybrid_test(cfg, tmp)
         assert res.stop_reason == "completed", res.message
         out[n] = harm.spectrum(harm.adaptation_ticks(res.log_path), cfg)
@@ -192,13 +190,13 @@ def test_missed_samples_do_not_stop_the_synchronization(tmp_path):
 
     case = {**_case(10.0), "mu_init": 30.0}
     cfg = _cfg(case, "run.name=missed", dt=5e-4)
-    ident = cfg["identification"]
-    n_ident = int(round((ident["settle_s"] + ident["record_s"]) / cfg["run"]["dt"]))
+    ident = cfg.identification
+    n_ident = int(round((ident.settle_s + ident.record_s) / cfg.run.dt))
     rig = _MissingSamplesRig(make_sim_rig(cfg), 0.02, seed=1, after=n_ident)
     res = run_hybrid_test(cfg, tmp_path, rig=rig)
     assert res.stop_reason == "completed", res.message
     assert rig.missed > 300
-    m = val.analyze(val.adaptation_ticks(res.log_path), cfg)
+    m = res.metrics
     print(f"{rig.missed} samples missed: final gap {m['final_gap_rel']:.4f} y_amp^VIR, final mu {m['final_mu']:.3g}/s")
     assert m["final_gap_rel"] <= 0.05
     assert 0.0 < m["final_mu"] < case["mu_init"]

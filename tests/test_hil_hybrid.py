@@ -52,22 +52,22 @@ def test_numerical_case_over_hil_matches_the_embedded_plant_and_stays_bounded(nu
     # the numerical case needs large, fast demands (its actuator is a soft spring above resonance):
     # 34 m/s at most embedded; over the link the demand is larger and the step after a held
     # sample (a late command) is two periods' worth: 103 m/s seen, so the target allows 200 m/s
-    with emulator(tmp_path, "--set", "run.dt=1e-3", "--limits", "position=0.5,rate=200",
-                  watchdog_ms=200, max_seconds=60) as (url, proc, log):
-        cfg = numerical_cfg(*NUMERICAL_1KHZ, "run.name=hil")
-        hil = run_hybrid_test(cfg, tmp_path, hil=url, realtime=True)
+    with emulator(tmp_path, "--set", "run.dt=1e-3", "--set", "target.position_m=0.5",
+                  "--set", "target.demand_rate_m_s=200", watchdog_ms=200, max_seconds=60) as (url, proc, log):
+        cfg = numerical_cfg(*NUMERICAL_1KHZ, "run.name=hil", 'rig.kind="udp"', f'rig.url="{url}"')
+        hil = run_hybrid_test(cfg, tmp_path, realtime=True)
     assert hil.stop_reason == "completed", hil.message
     He = response_from_p_gu(np.array(emb.p_gu), 1, 1)[0, 0, 0]
     Hh = response_from_p_gu(np.array(hil.p_gu), 1, 1)[0, 0, 0]
     lag_samples = -math.degrees(np.angle(Hh / He)) / (360 * 50 * 1e-3)
     print(f"|H| ratio {abs(Hh) / abs(He):.4f}, extra lag {lag_samples:.2f} samples; peak gap "
-          f"embedded {emb.metrics['peak_gap']:.3e} m, HIL {hil.metrics['peak_gap']:.3e} m")
+          f"embedded {emb.metrics['peak_gap_m']:.3e} m, HIL {hil.metrics['peak_gap_m']:.3e} m")
     assert abs(abs(Hh) / abs(He) - 1) < 0.15        # the link jitters: measured 0.93 to 1.01
     assert 0.5 < lag_samples < 2.5
     e0, e1 = _harmonic_gap(emb.log_path, 50.0)
     assert e1 < 0.05 * e0                        # the embedded run synchronizes
     # over the link the gap stays bounded (the supervisor steps in if it must) and the run completes
-    assert hil.metrics["peak_gap"] < 0.05
+    assert hil.metrics["peak_gap_m"] < 0.05
     assert hil.metrics["final_mu"] > 0.0
     d = read_ticks(hil.log_path)
     assert np.all(np.isfinite(d["lateness"])) and np.all(np.isfinite(d["gap"]))
@@ -106,8 +106,8 @@ def test_supervised_10hz_validation_over_hil_synchronizes_like_the_embedded_run(
     for attempt in range(3):
         with emulator(tmp_path, "--config", str(val.BASE_CONFIG), "--set", f"run.dt={dt}",
                       watchdog_ms=50, max_seconds=90) as (url, proc, log):
-            cfg = _cfg(case, f"run.name=hil{attempt}", dt=dt)
-            hil = run_hybrid_test(cfg, tmp_path, hil=url, realtime=True)
+            cfg = _cfg(case, f"run.name=hil{attempt}", 'rig.kind="udp"', f'rig.url="{url}"', dt=dt)
+            hil = run_hybrid_test(cfg, tmp_path, realtime=True)
             proc.wait(15)                                # --once: gone after BYE, its summary written
         target = session_summary(log)
         held = target["counters"]["samples_without_command"] / target["samples"]
@@ -117,9 +117,8 @@ def test_supervised_10hz_validation_over_hil_synchronizes_like_the_embedded_run(
         if hil.stop_reason == "completed" and held <= LINK_MAX_HELD:
             break
     assert hil.stop_reason == "completed" and held <= LINK_MAX_HELD, results
-    me = val.analyze(val.adaptation_ticks(emb.log_path), cfg)
-    mh = val.analyze(val.adaptation_ticks(hil.log_path), cfg)
-    x = hil.metrics
+    me, mh = emb.metrics, hil.metrics
+    x = {**hil.stats, **hil.metrics}
     print(f"final gap embedded {me['final_gap_rel']:.4f}, HIL {mh['final_gap_rel']:.4f} y_amp^VIR; "
           f"final mu embedded {me['final_mu']:.3g}, HIL {mh['final_mu']:.3g}/s; HIL: "
           f"{x['demand_held_ticks']} samples the target held, {x['held_ticks']} ticks held, "
