@@ -124,6 +124,29 @@ def summarize(log) -> dict[str, Any]:
         return _summarize(log)
 
 
+def _run_metrics(log, run: dict) -> tuple[dict[str, Any], str]:
+    """The run metrics of :mod:`runner.metrics`, from the ticks and the configuration attached to the log."""
+    if not log.ticks or not len(log.ticks.get("t", ())):
+        return {}, "no tick channel"
+    text = log.attachments.get("config.toml")
+    if text is None:
+        return {}, "no config.toml attached: the run metrics need the run's configuration"
+    from runner.metrics import metrics_of_ticks
+    from testconfig import ConfigError, loads_config
+    try:
+        cfg = loads_config(text)
+    except ConfigError as e:
+        return {}, f"the attached config.toml is not a valid configuration ({e})"
+    try:
+        y_amp = float(run["y_amp_m"]) if "y_amp_m" in run else None
+    except ValueError:
+        y_amp = None
+    if y_amp is None:
+        from runner.metrics import y_amp_vir
+        y_amp = y_amp_vir(cfg)
+    return metrics_of_ticks(log.ticks, cfg, y_amp=y_amp), ""
+
+
 def _summarize(log) -> dict[str, Any]:
     ticks = log.ticks
     t = ticks.get("t")
@@ -153,52 +176,7 @@ def _summarize(log) -> dict[str, Any]:
         s["software"] = log.metadata["software"]
     s["attachments"] = sorted(log.attachments)
 
-    m: dict[str, Any] = {}
-    if t is not None and len(t):
-        n = len(t)
-        if "gap" in ticks:
-            g = np.abs(ticks["gap"])
-            g = g if g.ndim == 1 else g.max(axis=1)
-            win = min(1.0, 0.1 * (t[-1] - t[0])) if math.isfinite(t[-1] - t[0]) else 0.0
-            last = t >= t[-1] - win
-            if not last.any():
-                last[-1] = True
-            m["gap_peak_m"] = _f(np.nanmax(g))
-            m["gap_final_m"] = _f(np.nanmax(g[last]))
-            m["gap_final_window_s"] = float(win)
-            try:
-                ref = float(run.get("y_amp_ref", "nan"))
-            except ValueError:
-                ref = math.nan
-            if math.isfinite(ref) and ref > 0:
-                m["y_amp_ref_m"] = ref
-                m["gap_peak_rel"] = _f(m["gap_peak_m"] / ref) if m["gap_peak_m"] is not None else None
-                m["gap_final_rel"] = _f(m["gap_final_m"] / ref) if m["gap_final_m"] is not None else None
-        if "mu" in ticks:
-            m["mu_final"] = _f(ticks["mu"][-1])
-            m["mu_max"] = _f(np.nanmax(ticks["mu"]))
-        if "nu" in ticks:
-            m["nu_min"] = _f(np.nanmin(ticks["nu"]))
-        if "power_in" in ticks:
-            p = ticks["power_in"]
-            m["power_in_min_W"] = _f(np.nanmin(p))
-            if n > 1:
-                neg = np.minimum(np.nan_to_num(p), 0.0)
-                m["negative_power_integral_J"] = _f(-np.sum(0.5 * (neg[1:] + neg[:-1]) * np.diff(t)) + 0.0)
-        if "energy_in" in ticks:
-            m["energy_in_min_J"] = _f(np.nanmin(ticks["energy_in"]))
-            m["energy_in_final_J"] = _f(ticks["energy_in"][-1])
-        if "energy_in_min_J" in m and m["energy_in_min_J"] is not None:
-            m["energy_outflow_J"] = max(0.0, -m["energy_in_min_J"])
-        elif "negative_power_integral_J" in m:
-            m["energy_outflow_J"] = m["negative_power_integral_J"]
-        if "violation" in ticks:
-            v = ticks["violation"] > 0.5
-            m["violation_ticks"] = int(v.sum())
-            m["violation_fraction"] = float(v.mean())
-        if "phase" in ticks:
-            m["phase_final"] = _f(ticks["phase"][-1])
-    s["metrics"] = m
+    s["metrics"], s["metrics_note"] = _run_metrics(log, run)
 
     ev: dict[str, int] = {}
     for _, obj in log.json.get("/events", []):
@@ -245,9 +223,11 @@ def _print_summary(s: dict[str, Any], out) -> None:
         for k, v in s["run"].items():
             w(f"  {k} = {v}\n")
     if s["metrics"]:
-        w("metrics\n")
+        w("metrics (adaptation phase; runner.metrics)\n")
         for k, v in s["metrics"].items():
             w(f"  {k:<28} {_fmt(v)}\n")
+    elif s.get("metrics_note"):
+        w(f"metrics     none: {s['metrics_note']}\n")
     if s["events"]:
         w("events      " + ", ".join(f"{k} {v}" for k, v in s["events"].items()) + "\n")
     if s["timing"]:
