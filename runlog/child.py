@@ -71,6 +71,10 @@ class FrameReader:
     non-blocking, and when it is empty the child sleeps ``poll`` seconds. A
     full pipe still wakes a blocked parent as soon as the child reads.
 
+    It reads at most 64 KiB (about one batch) at a time: after a 1 MiB read
+    the child spent ~20 ms writing those ticks before it read again, and a
+    parent that had filled the pipe meanwhile waited that long.
+
     Parameters
     ----------
     fd : int
@@ -111,7 +115,7 @@ class FrameReader:
                 del self.buf[: self.pos]
                 self.pos = 0
             try:
-                data = os.read(self.fd, 1 << 20)
+                data = os.read(self.fd, 1 << 16)
             except BlockingIOError:
                 time.sleep(self.poll)
                 continue
