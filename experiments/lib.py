@@ -87,14 +87,19 @@ def experiment_setup(args, base_config: pathlib.Path, quick: dict) -> tuple[dict
     """An experiment's start: its base table, the validated configuration, the output folder.
 
     Reads ``base_config`` (TOML), merges ``quick`` into it section by section
-    with ``--quick``, validates ``--config`` / ``--set`` on top (exits with a
-    one-line error, before anything runs) and creates ``--out``.
+    with ``--quick``, validates ``--config`` / ``--set`` on top and runs
+    :func:`runner.build.preflight` on the result (exits with a one-line
+    error, before anything runs), then creates ``--out``.
     """
     base = tomllib.loads(pathlib.Path(base_config).read_text())
     if args.quick:
         for sec, vals in quick.items():
             base.setdefault(sec, {}).update(vals)
     cfg = make_config(args, base)
+    try:
+        preflight(cfg)
+    except ConfigError as e:
+        fail(str(e))
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     return base, cfg, out
@@ -143,7 +148,7 @@ class RunFailed(Exception):
     """A run raised in its worker: the one line to print and the exit status."""
 
     def __init__(self, line: str, code: int):
-        super().__init__(line)
+        super().__init__(line, code)          # both in args: the exception crosses the process boundary
         self.line, self.code = line, code
 
 

@@ -101,15 +101,22 @@ def p_gu_of(cfg: TestConfig) -> np.ndarray | None:
     return p_gu
 
 
-def _as_config_error(e: Exception, default_key: str) -> ConfigError:
-    """A component's ValueError as the configuration's one-line error."""
+def _as_config_error(e: Exception, section: str) -> ConfigError:
+    """A component's ValueError as the configuration's one-line error, naming the key where it can.
+
+    A message that starts with a key path (``rig.model: ...``) is kept; one that starts with the
+    name of a key of ``section`` (``settle_s must cover ...``) gets the section's path.
+    """
     if isinstance(e, ConfigError):
         return e
     text = " ".join(str(e).split())
     head = text.split(":", 1)[0].split(" ", 1)[0]
     if "." in head and head.split(".")[0] in TestConfig.__dataclass_fields__:
         return ConfigError("", text)                 # the message already names its key
-    return ConfigError(default_key, text)
+    names = getattr(getattr(TestConfig(), section, None), "__dataclass_fields__", {})
+    if head in names:
+        return ConfigError(f"{section}.{head}", text[len(head):].lstrip(" :"))
+    return ConfigError(section, text)
 
 
 def preflight(cfg: TestConfig) -> np.ndarray | None:

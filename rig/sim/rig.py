@@ -49,7 +49,10 @@ def mjcf_files(path: str | pathlib.Path) -> dict[str, bytes]:
 
 def load_model(name: str) -> tuple[pathlib.Path, mujoco.MjModel]:
     """Path and compiled model of assembly ``name`` (or an MJCF path); ``ValueError`` naming the file."""
-    path = model_path(name)
+    try:
+        path = model_path(name)
+    except ValueError as e:
+        raise ValueError(f"rig.model: {e}") from None
     try:
         return path, mujoco.MjModel.from_xml_path(str(path))
     except Exception as e:          # noqa: BLE001 - MuJoCo's own parse/compile message, on one line

@@ -103,18 +103,18 @@ class CascadedDrive(Drive):
         aid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, self.actuator)
         if aid < 0:
             names = [model.actuator(i).name for i in range(model.nactuator)]
-            raise ValueError(f"drive.actuator: no actuator named '{self.actuator}' in the model "
+            raise ValueError(f"rig.drive_params.actuator: no actuator named '{self.actuator}' in the model "
                              f"(actuators: {names})")
         if model.actuator_dyntype[aid] != mujoco.mjtDyn.mjDYN_DCMOTOR or model.actuator_actnum[aid] < 1:
-            raise ValueError(f"drive.actuator: '{self.actuator}' must be a dcmotor with inductance "
+            raise ValueError(f"rig.drive_params.actuator: '{self.actuator}' must be a dcmotor with inductance "
                              "(the current loop reads the coil current from its activation)")
         if model.actuator_ctrlnum[aid] != 1:
-            raise ValueError(f"drive.actuator: '{self.actuator}' must take exactly one control "
+            raise ValueError(f"rig.drive_params.actuator: '{self.actuator}' must take exactly one control "
                              f"(the terminal voltage), it takes {int(model.actuator_ctrlnum[aid])}")
         jid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, self.joint)
         if jid < 0:
             names = [model.joint(i).name for i in range(model.njnt)]
-            raise ValueError(f"drive.joint: no joint named '{self.joint}' in the model (joints: {names})")
+            raise ValueError(f"rig.drive_params.joint: no joint named '{self.joint}' in the model (joints: {names})")
         self._ia = int(model.actuator_ctrladr[aid])
         self._iact = int(model.actuator_actadr[aid])   # first activation of a dcmotor = coil current
         self._iq = int(model.jnt_qposadr[jid])
@@ -122,7 +122,7 @@ class CascadedDrive(Drive):
         h = float(model.opt.timestep)
         n = 1.0 / (self.loop_hz * h)
         if abs(n - round(n)) > 1e-6 or round(n) < 1:
-            raise ValueError(f"drive.loop_hz = {self.loop_hz} Hz: its period {1 / self.loop_hz} s is not "
+            raise ValueError(f"rig.drive_params.loop_hz = {self.loop_hz} Hz: its period {1 / self.loop_hz} s is not "
                              f"an integer multiple of the physics step {h} s")
         self._h = h
         self._n_dec = int(round(n))

@@ -31,7 +31,7 @@ class DirectDrive(Drive):
         aid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, self.actuator)
         if aid < 0:
             names = [model.actuator(i).name for i in range(model.nu)]
-            raise ValueError(f"drive.actuator: no actuator named '{self.actuator}' in the model "
+            raise ValueError(f"rig.drive_params.actuator: no actuator named '{self.actuator}' in the model "
                              f"(actuators: {names})")
         self._ctrl = data.ctrl
         self._ia = int(model.actuator_ctrladr[aid])  # MuJoCo 4: passive actuators take no ctrl slot

@@ -1,0 +1,92 @@
+"""Everything that can be checked before the first tick is, in the parent, as one line naming the key."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from experiments import lib
+from runner.build import preflight
+from testconfig import ConfigError, load_config
+from tests.conftest import ROOT
+
+
+@pytest.mark.parametrize("overrides,key", [
+    (["rig.model='no_such_assembly'"], "rig.model"),
+    (["run.dt=1.5e-4"], "run.dt"),                                                 # not a multiple of 1e-4
+    (['rig.events=[{t_s=1.0, target="joint.nope.damping", value=1.0}]'], "rig.events[0].target"),
+    (['rig.events=[{t_s=1.0, target="drive.kp_pos", value=1.0}]'], "rig.events[0].target"),   # direct drive
+    (["rig.drive_params.actuator='nope'"], "rig.drive_params.actuator"),
+    (["identification.source='config'", "identification.p_gu=[[1.0, 0.0], [0.0, 1.0]]",
+      "adaptation.n_harmonics=2"], "identification.p_gu"),
+    (["identification.settle_s=0.001"], "identification.settle_s"),               # shorter than the probe ramp
+])
+def test_preflight_names_the_key(numerical_cfg, overrides, key):
+    with pytest.raises(ConfigError) as e:
+        preflight(numerical_cfg(*overrides))
+    assert key in str(e.value) and "\n" not in str(e.value), str(e.value)
+
+
+def test_preflight_of_the_linear_rig_checks_the_drive_binding():
+    base = ["rig.model='linear_rig'", "rig.drive='cascaded'", "run.dt=1e-4"]
+    preflight(load_config(overrides=base))                                         # fine as it is
+    with pytest.raises(ConfigError, match="rig.drive_params.loop_hz.*not an integer multiple"):
+        preflight(load_config(overrides=[*base, "rig.drive_params.loop_hz=3000"]))
+    with pytest.raises(ConfigError, match="rig.drive_params.actuator.*guide_friction"):
+        preflight(load_config(overrides=[*base, "rig.drive_params.actuator='guide_friction'"]))
+
+
+def test_preflight_reads_a_p_gu_file(numerical_cfg, tmp_path):
+    bad = tmp_path / "p.json"
+    bad.write_text('{"p_gu": [[1, 2, 3]]}')
+    with pytest.raises(ConfigError, match=r"identification.file: P_gu must be 2x2"):
+        preflight(numerical_cfg("identification.source='file'", f"identification.file='{bad}'"))
+    bad.write_text("not json")
+    with pytest.raises(ConfigError, match=r"identification.file: .* is not a P_gu JSON file"):
+        preflight(numerical_cfg("identification.source='file'", f"identification.file='{bad}'"))
+
+
+@pytest.mark.parametrize("override,key", [("rig.model='no_such_assembly'", "rig.model"),
+                                          ("rig.drive_params.actuator='nope'", "rig.drive_params.actuator"),
+                                          ('rig.events=[{t_s=1.0, target="tendon.nope.stiffness", value=1.0}]',
+                                           "rig.events[0].target")])
+def test_experiment_script_stops_before_the_first_tick(tmp_path, override, key):
+    """A check that needs the model fails in the script's own process: one line, status 2, no log."""
+    out = tmp_path / "out"
+    p = subprocess.run([sys.executable, str(ROOT / "experiments" / "numerical_study.py"), "--quick",
+                        "--set", override, "--out", str(out)], capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2, p.stderr
+    lines = p.stderr.strip().splitlines()
+    assert len(lines) == 1 and key in lines[0] and "Traceback" not in p.stderr, p.stderr
+    assert not list(out.glob("*.mcap"))
+
+
+def _spec(numerical_cfg, name, *extra):
+    return lib.RunSpec(name, numerical_cfg("run.duration_s=0.05", *extra), None,
+                       p_gu=np.eye(2) * 0.01)
+
+
+def test_a_run_that_raises_in_its_worker_comes_back_as_one_line(numerical_cfg, capsys):
+    good = _spec(numerical_cfg, "good")
+    bad = lib.RunSpec("bad", numerical_cfg("run.duration_s=0.05"), None, p_gu=np.eye(3))   # wrong shape
+    with pytest.raises(SystemExit) as e:
+        lib.run_all([good, bad], n_jobs=2)
+    assert e.value.code == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "run bad" in err[0] and "P_gu must be 2x2" in err[0], err
+
+
+def _die(spec):
+    os._exit(3)
+
+
+def test_a_worker_that_dies_never_leaves_the_script_waiting(numerical_cfg, capsys, monkeypatch):
+    monkeypatch.setattr(lib, "_run_one", _die)        # the forked workers inherit it
+    with pytest.raises(SystemExit) as e:
+        lib.run_all([_spec(numerical_cfg, "a"), _spec(numerical_cfg, "b")], n_jobs=2)
+    assert e.value.code == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "worker process died" in err[0], err
