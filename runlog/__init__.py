@@ -10,11 +10,11 @@ Modules: :mod:`runlog.fields` (tick fields and their ``ros2msg`` schema),
 :mod:`runlog.writer` (the logger, parent side), :mod:`runlog.child` (the
 writer process), :mod:`runlog.reader` (reading logs into numpy).
 """
-from runlog.fields import HYBRID_TICK_FIELDS, Field, hybrid_tick_fields, parse_schema, schema_text
+from runlog.fields import Field, parse_schema, schema_text
 from runlog.reader import (ChannelInfo, LogContents, NotMcapError, read_attachments, read_json_channel, read_log,
                            read_metadata, read_ticks)
 from runlog.writer import McapLogger, McapWriterError
 
-__all__ = ["ChannelInfo", "Field", "HYBRID_TICK_FIELDS", "LogContents", "McapLogger", "McapWriterError",
-           "NotMcapError", "hybrid_tick_fields", "parse_schema", "read_attachments", "read_json_channel",
+__all__ = ["ChannelInfo", "Field", "LogContents", "McapLogger", "McapWriterError",
+           "NotMcapError", "parse_schema", "read_attachments", "read_json_channel",
            "read_log", "read_metadata", "read_ticks", "schema_text"]

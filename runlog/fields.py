@@ -6,9 +6,9 @@ first field being the time ``t`` in s. :func:`schema_text` writes that layout
 as the ``ros2msg`` schema of the tick channel (units and descriptions as
 comments) and :func:`parse_schema` reads it back.
 
-``HYBRID_TICK_FIELDS`` and :func:`hybrid_tick_fields` describe the channel
-that the hybrid-test loop writes; they live here until they move next to the
-loop that fills them.
+Which fields the hybrid-test loop writes is not this package's business: the
+tick record (:mod:`controller.record`) defines them and the runner hands them
+over (:func:`runner.build.tick_fields`).
 """
 from __future__ import annotations
 
@@ -22,8 +22,6 @@ __all__ = [
     "Field",
     "schema_text",
     "parse_schema",
-    "HYBRID_TICK_FIELDS",
-    "hybrid_tick_fields",
 ]
 
 DEFAULT_TOPIC = "/hybrid/tick"
@@ -125,55 +123,3 @@ def parse_schema(text: str) -> list[Field]:
         unit, _, desc = comment.strip().partition(", ")
         fields.append(Field(m.group(2), int(m.group(1) or 1), unit.strip(), desc.strip()))
     return fields
-
-
-# --------------------------------------------------------------------------- the hybrid tick
-# The fields of /hybrid/tick written by the hybrid-test loop, in order. Sizes:
-# "1" scalar, "vir" one per virtual DOF, "iface" one per interface DOF,
-# "theta" 2 * n_omega * n_iface. docs/logging.md lists the same table.
-HYBRID_TICK_FIELDS: tuple[tuple[str, str, str, str], ...] = (
-    ("t", "1", "s", "rig time of the tick; the MCAP log time"),
-    ("phase", "1", "-", "0 identification, 1 adaptation, 2 stopped"),
-    ("f_ext", "vir", "N", "external force on each virtual DOF"),
-    ("y_vir", "iface", "m", "virtual interface displacement G q"),
-    ("y_exp", "iface", "m", "measured experimental interface displacement"),
-    ("gap", "iface", "m", "interface gap y_vir - y_exp (Eq. 4)"),
-    ("gap_rate", "iface", "m/s", "time derivative of the gap (estimate)"),
-    ("force", "iface", "N", "interface force lambda measured by the load cell"),
-    ("u", "iface", "m", "actuator demand after the peak filter"),
-    ("u_ff", "iface", "m", "feedforward W theta before the peak filter"),
-    ("power_in", "1", "W", "power inflow lambda . gap_rate (Eq. 12)"),
-    ("energy_in", "1", "J", "energy inflow, the time integral of power_in"),
-    ("mu", "1", "1/s", "normalized adaptation gain"),
-    ("mu_bar", "1", "-", "per-sample LMS step dt mu / (lambda_max + gamma)"),
-    ("gamma", "1", "-", "regularization factor"),
-    ("nu", "1", "-", "leakage factor 1 - mu_bar gamma"),
-    ("a_mu", "1", "-", "supervisor variable a_mu (Algorithm 1)"),
-    ("a_gamma", "1", "-", "supervisor variable a_gamma (Algorithm 1)"),
-    ("violation", "1", "-", "1 when power_in < P_lim, else 0"),
-    ("theta", "theta", "m", "filter coefficients [cos_1, sin_1, ...], each block n_iface long"),
-    ("status", "1", "-", "rig status flags (rig.driver.Status)"),
-    ("lateness", "1", "s", "tick start minus its deadline (real time only)"),
-    ("compute_time", "1", "s", "time from tick start to command written"),
-)
-
-
-def hybrid_tick_fields(n_iface: int = 1, n_vir: int = 1, n_omega: int = 1) -> list[Field]:
-    """The :class:`Field` list of ``/hybrid/tick`` for the given dimensions.
-
-    Parameters
-    ----------
-    n_iface : int
-        Interface degrees of freedom.
-    n_vir : int
-        Virtual degrees of freedom.
-    n_omega : int
-        Harmonics of the feedforward filter (``theta`` has ``2 n_omega n_iface`` values).
-
-    Returns
-    -------
-    list of Field
-        ``HYBRID_TICK_FIELDS`` with the sizes resolved, ``t`` first.
-    """
-    sizes = {"1": 1, "vir": n_vir, "iface": n_iface, "theta": 2 * n_omega * n_iface}
-    return [Field(n, sizes[k], u, d) for n, k, u, d in HYBRID_TICK_FIELDS]

@@ -12,8 +12,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from controller.record import TickLayout
 from rigcli import main as cli
-from runlog import McapLogger, hybrid_tick_fields
+from runlog import McapLogger
+from runner.build import tick_fields
+from testconfig import dump_toml, load_config
 
 ROOT = Path(__file__).resolve().parents[1]
 N = 4000
@@ -24,7 +27,8 @@ DT = 1e-3
 def run_log(tmp_path_factory):
     """A fake hybrid-test run with known metrics (n_iface = 1, n_Omega = 2)."""
     path = tmp_path_factory.mktemp("run") / "run.mcap"
-    fields = hybrid_tick_fields(n_iface=1, n_vir=1, n_omega=2)
+    fields = tick_fields(TickLayout(n_iface=1, n_vir=1, n_omega=2))
+    cfg = load_config(overrides=["run.dt=1e-3", "excitation.frequency_hz=5.0", "adaptation.n_harmonics=2"])
     names = [f.name for f in fields]
     t = np.arange(N) * DT
     cols = {n: np.zeros(N) for n in names}
@@ -39,8 +43,8 @@ def run_log(tmp_path_factory):
     cols["lateness"] = np.linspace(0.0, 1e-4, N)  # 0 .. 100 us
     cols["compute_time"] = np.full(N, 2e-5)
     theta = np.column_stack([t, -t, 2 * t, 3 * t])
-    with McapLogger(path, fields, metadata={"run": {"experiment": "fake", "y_amp_ref": "0.004"}},
-                    config_toml="mu = 10\n") as lg:
+    with McapLogger(path, fields, metadata={"run": {"experiment": "fake", "y_amp_m": "0.004"}},
+                    config_toml=dump_toml(cfg)) as lg:
         for i in range(N):
             row = []
             for f in fields:
@@ -68,7 +72,7 @@ def test_summary_text(run_log, capsys):
     assert "/hybrid/tick" in out and str(N) in out and "ros2msg/cdr" in out
     assert "/events" in out and "jsonschema/json" in out
     assert "experiment = fake" in out
-    assert "gap_final_rel" in out and "lateness" in out
+    assert "final_gap_rel" in out and "lateness" in out
     assert "phase 2, violation 4" in out
 
 
@@ -82,23 +86,23 @@ def test_summary_json_metrics(run_log, capsys):
     topics = {x["topic"]: x for x in s["topics"]}
     assert topics["/hybrid/tick"]["messages"] == N and topics["/events"]["messages"] == 6
     assert topics["/hybrid/tick"]["schema_encoding"] == "ros2msg"
-    assert s["run"] == {"experiment": "fake", "y_amp_ref": "0.004"}
-    m = s["metrics"]
-    g = np.abs(c["gap"])
-    assert m["gap_peak_m"] == pytest.approx(g.max())
-    win = min(1.0, 0.1 * (c["t"][-1] - c["t"][0]))  # last 10 % of a 4 s run
-    assert m["gap_final_window_s"] == pytest.approx(win)
-    last = c["t"] >= c["t"][-1] - win
-    assert m["gap_final_m"] == pytest.approx(g[last].max())
-    assert m["gap_final_rel"] == pytest.approx(g[last].max() / 0.004)
-    assert m["gap_peak_rel"] == pytest.approx(g.max() / 0.004)
-    assert m["mu_final"] == pytest.approx(c["mu"][-1])
-    assert m["nu_min"] == pytest.approx(c["nu"].min())
-    assert m["power_in_min_W"] == pytest.approx(c["power_in"].min())
-    assert m["energy_outflow_J"] == pytest.approx(-c["energy_in"].min())
-    neg = np.minimum(c["power_in"], 0)
-    assert m["negative_power_integral_J"] == pytest.approx(-np.trapezoid(neg, c["t"]), rel=1e-9)
-    assert m["violation_ticks"] == 40
+    assert s["run"] == {"experiment": "fake", "y_amp_m": "0.004"}
+    m = s["metrics"]                                   # runner.metrics, over the adaptation phase (t >= 1 s)
+    a = c["phase"] == 1
+    g = c["gap"][a]
+    assert m["adaptation_ticks"] == a.sum() == 3000
+    assert m["peak_gap_m"] == pytest.approx(np.abs(g).max())
+    tail = g[-4 * 200:]                                # 4 periods of 5 Hz at 1 kHz
+    assert m["final_gap_m"] == pytest.approx(0.5 * (tail.max() - tail.min()))
+    assert m["final_gap_offset_m"] == pytest.approx(tail.mean())
+    assert m["final_gap_rel"] == pytest.approx(0.5 * (tail.max() - tail.min()) / 0.004)
+    assert m["peak_gap_rel"] == pytest.approx(np.abs(g).max() / 0.004)
+    assert m["final_mu"] == pytest.approx(c["mu"][-1])
+    assert m["min_nu"] == pytest.approx(c["nu"][a].min())
+    assert m["min_power_in_w"] == pytest.approx(c["power_in"][a].min())
+    assert m["energy_outflow_j"] == pytest.approx(max(0.0, -c["energy_in"][a].min()))
+    assert m["violations"] == 30
+    assert m["first_violation_s"] == pytest.approx(0.0)          # tick 1000 is the phase's first
     assert s["events"] == {"phase": 2, "violation": 4}
     lat = s["timing"]["lateness"]
     assert lat["max_us"] == pytest.approx(100.0)
@@ -218,3 +222,17 @@ def test_a_broken_subcommand_does_not_break_the_others(run_log, monkeypatch, cap
     with pytest.raises(SystemExit):
         cli.main(["--help"])
     assert "broken" in capsys.readouterr().out
+
+
+def test_summary_of_a_run_log_agrees_with_the_run_figure_for_figure(numerical_cfg, numerical_p_gu, tmp_path):
+    """`rig log summary` and the run that wrote the log compute the same metrics (runner.metrics)."""
+    from rigcli.log import summarize
+    from runlog import read_json_channel, read_log
+    from runner.loop import run_hybrid_test
+    cfg = numerical_cfg("run.duration_s=0.6", "run.name=agree", "supervisor.p_lim=-0.01")
+    res = run_hybrid_test(cfg, tmp_path, p_gu=numerical_p_gu)
+    s = summarize(read_log(res.log_path))
+    assert s["metrics"] == res.metrics
+    assert res.metrics["violations"] > 0 and res.metrics["final_gap_m"] > 0
+    logged = read_json_channel(res.log_path, "/summary")[-1][1]
+    assert {k: logged[k] for k in res.metrics} == res.metrics

@@ -17,11 +17,9 @@ import numpy as np
 import pytest
 
 from runlog import (
-    HYBRID_TICK_FIELDS,
     Field,
     McapLogger,
     McapWriterError,
-    hybrid_tick_fields,
     parse_schema,
     read_attachments,
     read_json_channel,
@@ -581,27 +579,24 @@ def test_truncated_file_is_read_up_to_the_last_complete_record(tmp_path, full_lo
 
 
 # ---------------------------------------------------------------------------- cost
-def test_record_is_cheap(tmp_path):
-    fields = hybrid_tick_fields()
-    with McapLogger(tmp_path / "cost.mcap", fields, batch=256) as lg:
+def test_record_writes_to_the_pipe_once_per_batch(tmp_path, monkeypatch):
+    """record() only packs; the pipe sees one write per full batch (its cost: benchmarks/log.py)."""
+    import runlog.writer as W
+    with McapLogger(tmp_path / "cost.mcap", FIELDS, batch=256) as lg:
+        calls = []
+        real = W.os.write
+
+        def counting(fd, data):
+            if fd == lg._fd:
+                calls.append(len(data))
+            return real(fd, data)
+        monkeypatch.setattr(W.os, "write", counting)
         row = tuple(float(i) for i in range(lg.width - 1))
-        rec = lg.record
-        best = np.inf
-        for rep in range(5):
-            # windows of 1000 ticks (~200 kB, less than the pipe holds) with a
-            # pause for the writer between them: this times record() and its
-            # pipe writes, not the writer process (~5 us per message), which
-            # a burst of 20k ticks would wait for
-            spent = 0.0
-            for w in range(20):
-                time.sleep(0.02)
-                t0 = time.perf_counter()
-                for i in range(1000):
-                    rec(i * 1e-4, *row)
-                spent += time.perf_counter() - t0
-            best = min(best, spent / 20_000)
-    # ~1 us on the 2-vCPU VM including its pipe writes; a generous bound
-    assert best < 6e-6, f"record() costs {best * 1e6:.2f} us"
+        for i in range(1000):
+            lg.record(i * 1e-4, *row)
+        assert len(calls) == 1000 // 256                 # 3 full batches, 232 rows still packed
+        assert lg.ticks == 1000
+        monkeypatch.setattr(W.os, "write", real)
 
 
 def test_file_size_is_reasonable(tmp_path):
@@ -627,10 +622,11 @@ def test_fields_table_in_docs_matches_the_code():
     table = text.split("<!-- BEGIN FIELDS TABLE")[1].split("<!-- END FIELDS TABLE -->")[0]
     rows = [[c.strip() for c in line.strip().strip("|").split("|")] for line in table.splitlines()
             if line.startswith("| `")]
+    from controller.record import TICK_FIELDS, TickLayout
+    from runner.build import tick_fields
     sizes = {"1": "1", "vir": "n_vir", "iface": "n_iface", "theta": "2 n_Omega n_iface"}
-    assert [(r[0].strip("`"), r[1], r[2]) for r in rows] == [
-        (name, sizes[size], unit) for name, size, unit, _ in HYBRID_TICK_FIELDS]
-    f = hybrid_tick_fields(n_iface=2, n_vir=3, n_omega=4)
+    assert [(r[0].strip("`"), r[1], r[2]) for r in rows] == [(f.name, sizes[f.size], f.unit) for f in TICK_FIELDS]
+    f = tick_fields(TickLayout(n_iface=2, n_vir=3, n_omega=4))
     by = {x.name: x.size for x in f}
     assert by["f_ext"] == 3 and by["gap"] == 2 and by["theta"] == 16 and by["t"] == 1
     assert [x.name for x in f][0] == "t"
