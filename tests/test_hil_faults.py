@@ -24,6 +24,7 @@ import pytest
 from rig.driver import Command, DriverError, Lifecycle, SafetyStop, Status
 from rig.hil import protocol as P
 from rig.hil.target import serve
+from rig.hil.target.link import DRAIN_MAX, FaultyLink, UdpLink
 from rig.hil.udp import UdpRigDriver, parse_url
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -414,3 +415,159 @@ def test_extrapolation_stops_after_its_horizon(tmp_path):
     first = [k for k, run in _flagged(rows) if run == 1 and k + 1 in rows]
     moved = [abs(rows[k + 1][1] - v * (k - 1 - j0) * dt) < 1e-9 for k in first]
     assert sum(moved) >= 0.9 * len(moved)
+
+
+# -- the fault-injecting link on its own: a fake socket, a fake clock ----------------------------
+class FakeSocket:
+    """What a UdpLink needs of a socket: sendto records, recvfrom serves ``inbox``."""
+
+    def __init__(self):
+        self.inbox: list[tuple[bytes, tuple]] = []
+        self.sent: list[tuple[bytes, tuple]] = []
+
+    def sendto(self, data, addr):
+        self.sent.append((bytes(data), addr))
+
+    def recvfrom(self, n):
+        if self.inbox:
+            return self.inbox.pop(0)
+        raise BlockingIOError
+
+    def getsockname(self):
+        return ("127.0.0.1", 4242)
+
+    def close(self):
+        pass
+
+
+class FakeClock:
+    def __init__(self):
+        self.t = 0
+
+    def __call__(self):
+        return self.t
+
+
+PEER = ("127.0.0.1", 5000)
+SID = 0x1234ABCD
+
+
+def faulty(**faults):
+    """A FaultyLink over a FakeSocket with the given [target.faults] keys; (link, socket, clock)."""
+    from testconfig.schema import TargetFaults
+
+    sock, clock = FakeSocket(), FakeClock()
+    return FaultyLink(UdpLink(sock, clock), TargetFaults(**faults)), sock, clock
+
+
+def measurement(seq):
+    return P.pack_measurement(SID, seq, 0, sample=seq, t_sample_ns=0, echo_t_ns=0, echo_dwell_ns=0, echo_seq=0,
+                              status=0, state=P.TargetState.ENABLED, commands_late=0, position=[0.0], force=[0.0],
+                              demand=[0.0])
+
+
+def status(seq, ack_type=0, result=P.Result.OK):
+    return P.pack_status(SID, seq, 0, ack_type=ack_type, result=result, state=P.TargetState.ENABLED, trip=0,
+                         ack_seq=0, status=0, sample=0)
+
+
+def drained(link):
+    got = []
+    link.drain(lambda data, addr, now: got.append((data, now)))
+    return got
+
+
+def test_faulty_link_drop_dup_and_replies_never_faulted():
+    link, sock, _ = faulty(drop=1.0)
+    link.send(measurement(0), PEER)
+    link.send(status(1), PEER)
+    assert sock.sent == []
+    link.reply(b"refused", PEER)                    # an answer outside the session gets through
+    assert sock.sent == [(b"refused", PEER)]
+    link, sock, _ = faulty(dup=1.0)
+    link.send(status(0), PEER)
+    assert sock.sent == [(status(0), PEER)] * 2
+
+
+def test_faulty_link_reorders_and_delays_measurements_only():
+    link, sock, clock = faulty(reorder=1.0)
+    link.send(measurement(0), PEER)                 # held back ...
+    link.send(status(1), PEER)                      # (a STATUS is never held)
+    link.send(measurement(2), PEER)                 # ... and sent after the next measurement
+    assert [P.unpack(d).seq for d, _ in sock.sent] == [1, 2, 0]
+    link, sock, clock = faulty(late=1.0, late_s=0.002)
+    clock.t = 1_000
+    link.send(measurement(0), PEER)
+    link.send(status(1), PEER)
+    assert [P.unpack(d).seq for d, _ in sock.sent] == [1]
+    link.flush(1_000 + 1_999_999)
+    assert len(sock.sent) == 1
+    link.flush(1_000 + 2_000_000)                   # due: sent at the first flush after late_s
+    assert [P.unpack(d).seq for d, _ in sock.sent] == [1, 0]
+
+
+def test_faulty_link_garbage_and_foreign_packets_follow_a_measurement():
+    link, sock, _ = faulty(garbage=1.0, foreign=1.0, seed=4)
+    for seq in range(20):
+        link.send(measurement(seq), PEER)
+    link.send(status(20), PEER)
+    assert len(sock.sent) == 3 * 20 + 1
+    for i in range(20):
+        real, junk, other = (d for d, _ in sock.sent[3 * i: 3 * i + 3])
+        assert P.unpack(real).seq == i
+        with pytest.raises(P.ProtocolError):
+            P.unpack(junk)
+        assert P.unpack(other).session == SID ^ 0x5A5A5A5A and P.unpack(other).msg_type == P.MsgType.STATUS
+    assert P.unpack(sock.sent[-1][0]).seq == 20
+
+
+def test_faulty_link_drops_incoming_only_while_a_session_is_open():
+    link, sock, _ = faulty(drop_in=1.0)
+    sock.inbox.append((b"hello", PEER))
+    assert len(drained(link)) == 1                  # no session yet: the HELLO gets through
+    link.send(status(0), PEER)                      # the session's first packet (its HELLO_ACK)
+    sock.inbox.append((b"command", PEER))
+    assert drained(link) == [] and sock.inbox == []
+    link.reset()                                    # the session is over
+    sock.inbox.append((b"hello", PEER))
+    assert len(drained(link)) == 1
+
+
+def test_faulty_link_outages_start_at_the_first_acknowledged_enable():
+    link, sock, clock = faulty(outages=((0.001, 0.002),))
+    link.send(status(0), PEER)
+    link.send(status(1, P.MsgType.ENABLE, P.Result.BAD_STATE), PEER)   # refused: no time base yet
+    clock.t = 10_000_000
+    link.send(measurement(2), PEER)
+    assert len(sock.sent) == 3
+
+    def enable(data, addr, now):                    # the session acknowledges the ENABLE read at now
+        link.send(status(3, P.MsgType.ENABLE), addr)
+    t0 = 20_000_000
+    sock.inbox.append((b"enable", PEER))
+    clock.t = t0
+    link.drain(enable)
+    assert link.epoch_ns == t0 and len(sock.sent) == 4
+    for t, through in ((t0 + 999_999, True), (t0 + 1_000_000, False), (t0 + 2_999_999, False),
+                       (t0 + 3_000_000, True)):
+        clock.t = t
+        n = len(sock.sent)
+        link.send(measurement(4), PEER)
+        sock.inbox.append((b"command", PEER))
+        assert (len(sock.sent) == n + 1) is through and (len(drained(link)) == 1) is through, t - t0
+        assert link.in_outage(t) is not through
+    link.reset()
+    assert link.epoch_ns is None and not link.in_outage(t0 + 2_000_000)
+
+
+def test_link_drains_with_bounded_reads_and_stamps_each_datagram():
+    sock, clock = FakeSocket(), FakeClock()
+    link = UdpLink(sock, clock)
+    clock.t = 42
+    sock.inbox.extend((bytes([i % 256]), PEER) for i in range(DRAIN_MAX + 10))
+    got = drained(link)
+    assert len(got) == DRAIN_MAX and all(now == 42 for _, now in got)
+    assert len(drained(link)) == 10 and drained(link) == []
+    link.send(b"x", PEER)
+    link.flush(0)                                   # nothing is held back on a plain link
+    assert sock.sent == [(b"x", PEER)] and link.address == ("127.0.0.1", 4242)

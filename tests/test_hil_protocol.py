@@ -1,4 +1,5 @@
-"""The HIL wire codec: round trips, the documented layout, and every rejection class."""
+"""The HIL wire codec: round trips, the documented layout, and every rejection class; the target's
+session state machine and its command shaping, driven without any socket or clock."""
 from __future__ import annotations
 
 import pathlib
@@ -9,9 +10,11 @@ import zlib
 import numpy as np
 import pytest
 
-from rig.driver import Status
+from rig.driver import SafetyStop, Status
 from rig.hil import protocol as P
-from rig.hil.protocol import MsgType, ProtocolError
+from rig.hil.protocol import MsgType, ProtocolError, Result, TargetState, Trip
+from rig.hil.target.session import ANNOUNCE_EVERY, Session, SessionParams, TargetLimits
+from rig.hil.target.shaping import DemandFault, Ramp, Shaper, ramp_samples
 
 SID = 0x1234ABCD
 DOC = pathlib.Path(__file__).resolve().parents[1] / "docs" / "hil-protocol.md"
@@ -233,3 +236,260 @@ def test_packers_refuse_bad_input():
     with pytest.raises(ValueError):
         P.pack_measurement(SID, 0, 0, sample=0, t_sample_ns=0, echo_t_ns=0, echo_dwell_ns=0, echo_seq=0,
                            status=0, state=0, commands_late=0, position=[0.0], force=[0.0, 1.0], demand=[0.0])
+
+
+# -- the target's session: a pure state machine, fed messages and samples with their time --------
+HOST = ("127.0.0.1", 5000)
+MS = 1_000_000                  # ns
+
+
+def new_session(**kw):
+    limits = TargetLimits(position_min=-0.05, position_max=0.05, force_max=100.0, velocity_max=5.0,
+                          demand_rate_max=10.0)
+    p = dict(dt=1e-3, n_iface=1, name="Test:rig", limits=limits, watchdog_ns=20 * MS, ramp_ns=5 * MS,
+             session_timeout_ns=1000 * MS, extrapolate_s=0.005)
+    p.update(kw)
+    return Session(SessionParams(**p))
+
+
+def take(s):
+    """The packets the session queued, decoded: [(message, address, reply)]; the outbox is emptied."""
+    out = [(P.unpack(d), a, r) for d, a, r in s.outbox]
+    s.outbox.clear()
+    return out
+
+
+class Host:
+    """Packets of one host session, with increasing sequence numbers."""
+
+    def __init__(self, sid=SID):
+        self.sid, self.seq = sid, 0
+
+    def __getattr__(self, name):        # host.enable(t) -> P.pack_enable(sid, seq, t)
+        pack = getattr(P, f"pack_{name}")
+
+        def make(*args, **kw):
+            self.seq += 1
+            return pack(self.sid, self.seq, *args, **kw)
+        return make
+
+
+def tick(s, now, pos=0.0, force=0.0, status=0):
+    """One sample at ``now``: (drive enable, its MEASUREMENT, the other packets)."""
+    enable = s.sample([pos], [force], status, now, now)
+    s.end_sample(now)
+    out = take(s)
+    meas = [m for m, _, _ in out if m.msg_type == MsgType.MEASUREMENT]
+    assert len(meas) == 1
+    return enable, meas[0], [m for m, _, _ in out if m.msg_type != MsgType.MEASUREMENT]
+
+
+def opened(**kw):
+    s, h = new_session(**kw), Host()
+    s.datagram(h.hello(0, dt_ns=MS, n_iface=1), HOST, 0)
+    take(s)
+    return s, h
+
+
+def test_session_handshake_refusals_and_foreign_traffic():
+    s, h = new_session(), Host()
+    s.datagram(h.hello(0, dt_ns=2 * MS), HOST, 10)                 # the wrong period
+    (st, addr, reply), = take(s)
+    assert st.result == Result.REFUSED and "period mismatch" in st.reason and reply and addr == HOST
+    assert s.state == TargetState.IDLE and not s.open
+    s.datagram(h.enable(0), HOST, 20)                             # no session: foreign, not answered
+    assert take(s) == [] and s.idle_counters["foreign"] == 1
+    s.datagram(h.hello(0, dt_ns=MS, watchdog_ns=5 * MS, n_iface=1), HOST, 30)
+    (ack, addr, reply), = take(s)
+    assert ack.msg_type == MsgType.HELLO_ACK and not reply and addr == HOST and ack.session == SID
+    assert (ack.dt_ns, ack.watchdog_ns, ack.ramp_ns, ack.n_iface, ack.state, ack.name) == \
+        (MS, 5 * MS, 5 * MS, 1, TargetState.DISABLED, "Test:rig")   # a host may ask for a shorter watchdog
+    assert ack.position_max[0] == 0.05 and ack.force_max[0] == 100.0 and ack.demand_rate_max[0] == 10.0
+    assert s.open and s.last_rx_ns == 30
+    s.datagram(h.hello(0, dt_ns=MS), HOST, 40)                    # our HELLO_ACK was lost: again
+    assert [m.msg_type for m, _, _ in take(s)] == [MsgType.HELLO_ACK]
+    s.datagram(P.pack_hello(SID, h.seq, 0), HOST, 50)             # the same seq: a duplicate
+    assert take(s) == [] and s.counters["duplicate_or_old"] == 1
+    other = ("127.0.0.1", 6000)
+    s.datagram(Host(77).hello(0), other, 60)                      # another host: BUSY, to it
+    (busy, addr, reply), = take(s)
+    assert busy.result == Result.BUSY and busy.session == 77 and addr == other and reply
+    s.datagram(Host().enable(0), other, 70)                       # our session id from elsewhere
+    assert take(s) == [] and s.counters["foreign"] == 2
+    b = bytearray(Host(78).hello(0))
+    b[4] = 2                                                       # protocol version 2
+    s.datagram(reseal(b), other, 80)
+    (v, addr, reply), = take(s)
+    assert v.result == Result.VERSION and v.session == 78 and reply and s.counters["malformed"] == 1
+
+
+def test_session_streams_while_disabled_and_applies_a_command_at_the_next_sample():
+    s, h = opened()
+    for k in range(3):
+        enable, m, _ = tick(s, k * MS, pos=1e-4)
+        assert not enable and m.sample == k and m.state == TargetState.DISABLED and not m.status & Status.ENABLED
+    s.datagram(h.enable(0), HOST, 3 * MS - 10)
+    (ack, _, _), = take(s)
+    assert ack.ack_type == MsgType.ENABLE and ack.result == Result.OK and ack.state == TargetState.ENABLED
+    assert ack.sample == 3                                        # the first sample that shows it
+    enable, m, _ = tick(s, 3 * MS, pos=2e-4)                      # demand := the measured position
+    assert enable and m.status & Status.ENABLED and m.demand[0] == 2e-4 and s.demand == [2e-4]
+    assert not m.status & Status.DEMAND_HELD                      # (the sample of the ENABLE itself)
+    s.datagram(h.command(3 * MS + 200_000, 3, [1e-3]), HOST, 3 * MS + 300_000)   # answers 3, before sample 4
+    enable, m, _ = tick(s, 4 * MS, pos=3e-4)
+    assert m.demand[0] == 2e-4 and not m.status & Status.DEMAND_HELD
+    assert s.demand == [1e-3]                                     # applied over [t_4, t_5)
+    assert (m.echo_seq, m.echo_t_ns, m.echo_dwell_ns) == (h.seq, 3 * MS + 200_000, MS - 300_000)
+    enable, m, _ = tick(s, 5 * MS)                                # no command for sample 4
+    assert m.demand[0] == 1e-3 and m.status & Status.DEMAND_HELD
+    assert s.counters["samples_without_command"] == 1 and s.counters["commands_received"] == 1
+    assert s.demand == [1e-3]                                     # (no slope yet: held)
+
+
+def test_session_projects_a_missing_command_along_the_last_two():
+    s, h = opened()
+    tick(s, 0)
+    s.datagram(h.enable(0), HOST, 10)
+    take(s)
+    for k in range(1, 4):                  # commands answering 1, 2 on time: a ramp of 0.1 mm per sample
+        tick(s, k * MS)
+        if k < 3:
+            s.datagram(h.command(0, k, [1e-4 * k]), HOST, k * MS + 10)
+    assert s.demand == [2e-4]              # sample 3 had the answer to 2
+    tick(s, 4 * MS)                        # none for 3: projected, 1 sample ahead
+    assert s.demand == pytest.approx([3e-4], abs=1e-15)
+    s.datagram(h.command(0, 2, [5e-3]), HOST, 4 * MS + 10)       # late, and not newer than the newest taken:
+    tick(s, 5 * MS)                                               # the slope restarts, used as it is
+    assert s.demand == [5e-3] and s.counters["commands_late"] == 1
+
+
+def test_session_watchdog_trips_by_the_time_given_and_repeats_the_trip_until_answered():
+    s, h = opened()
+    tick(s, 0)
+    s.datagram(h.enable(0), HOST, 1 * MS)
+    take(s)
+    enable, m, other = tick(s, 21 * MS)                           # exactly the watchdog: not yet
+    assert enable and m.state == TargetState.ENABLED and other == []
+    enable, m, other = tick(s, 21 * MS + 1)
+    (st,) = other
+    assert st.trip == Trip.WATCHDOG and "no valid command" in st.reason and st.state == TargetState.RAMPING
+    assert m.status & Status.WATCHDOG and m.state == TargetState.RAMPING and enable
+    k_trip = m.sample
+    seen = []
+    for k in range(1, 2 * ANNOUNCE_EVERY + 1):
+        enable, m, other = tick(s, 21 * MS + 1 + k)
+        seen += [(m.sample, o.state) for o in other if o.reason.startswith("watchdog")]
+    # the ramp ends in TRIPPED (a STATUS), then the trip STATUS is repeated every ANNOUNCE_EVERY samples
+    assert k_trip < seen[0][0] < k_trip + ramp_samples(5 * MS, MS) and seen[0][1] == TargetState.TRIPPED
+    assert seen[1:] == [(k_trip + i * ANNOUNCE_EVERY, TargetState.TRIPPED) for i in (1, 2)]
+    assert not enable and m.state == TargetState.TRIPPED and m.status & Status.WATCHDOG   # latched
+    s.datagram(h.disable(0), HOST, 50 * MS)                       # any request: stop repeating
+    (ack, _, _), = take(s)
+    assert ack.ack_type == MsgType.DISABLE and ack.result == Result.OK and ack.state == TargetState.TRIPPED
+    for k in range(3 * ANNOUNCE_EVERY):
+        assert tick(s, 51 * MS + k)[2] == []
+    s.datagram(h.enable(0), HOST, 60 * MS)                        # latched: RESET first
+    (ack, _, _), = take(s)
+    assert ack.result == Result.BAD_STATE and ack.reason.startswith("tripped: watchdog")
+    s.datagram(h.reset(0), HOST, 61 * MS)
+    (ack, _, _), = take(s)
+    assert ack.result == Result.OK and ack.state == TargetState.DISABLED and ack.trip == Trip.NONE
+
+
+def test_session_reset_is_refused_while_the_cause_is_present():
+    s, h = opened()
+    tick(s, 0)
+    s.datagram(h.enable(0), HOST, 10)
+    take(s)
+    enable, m, (st,) = tick(s, MS, force=150.0)                   # beyond force_max
+    assert st.trip == Trip.FORCE and m.status & Status.FORCE_LIMIT
+    s.datagram(h.estop(0), HOST, MS + 10)                         # ESTOP: drive off at once, latched
+    out = take(s)
+    assert [o.ack_type for o, _, _ in out] == [0, MsgType.ESTOP] and out[-1][0].state == TargetState.TRIPPED
+    assert not tick(s, 2 * MS, force=150.0)[0]
+    s.datagram(h.reset(0), HOST, 2 * MS + 10)
+    (ack, _, _), = take(s)
+    assert ack.result == Result.REFUSED and "force" in ack.reason
+    tick(s, 3 * MS, force=1.0)
+    s.datagram(h.reset(0), HOST, 3 * MS + 10)
+    (ack, _, _), = take(s)
+    assert ack.result == Result.OK and ack.state == TargetState.DISABLED
+
+
+def test_session_bye_ramps_down_then_ends_with_a_last_status():
+    s, h = opened()
+    tick(s, 0)
+    s.datagram(h.enable(0), HOST, 10)
+    take(s)
+    s.datagram(h.command(0, 0, [1e-3]), HOST, 20)
+    tick(s, MS)
+    assert s.demand == [1e-3]
+    s.datagram(h.bye(0), HOST, MS + 10)
+    (ack, _, _), = take(s)
+    assert ack.ack_type == MsgType.BYE and ack.reason == "bye" and ack.state == TargetState.RAMPING
+    assert not s.finished
+    demands = []
+    for k in range(2, 10):
+        enable, m, other = tick(s, k * MS)
+        demands.append(s.demand[0])
+        if s.finished:
+            break
+    # a 5-sample ramp from 1 mm; BYE came between samples 1 and 2, so sample 2's period is its 2nd step
+    assert demands == pytest.approx([1e-3 * (1 - i / 5) for i in range(2, 6)], abs=1e-15)
+    assert other[0].reason == "disabled" and other[0].state == TargetState.DISABLED and s.finished
+    assert s.check(k * MS) is None
+    summary = s.close("bye", 99 * MS)
+    (last, _, _), = take(s)
+    assert last.ack_type == MsgType.BYE and last.reason == "session over"
+    assert last.counter_dict()["commands_received"] == 1
+    assert summary["end"] == "bye" and summary["samples"] == k + 1 and summary["session"] == f"0x{SID:08x}"
+    assert s.state == TargetState.IDLE
+
+
+def test_session_timeout_shutdown_and_rig_failures():
+    s, h = opened(session_timeout_ns=100 * MS)
+    tick(s, 0)
+    assert s.check(100 * MS) is None and s.check(100 * MS + 1).startswith("no packet from the host")
+    s.datagram(h.enable(0), HOST, 10)
+    take(s)
+    assert s.check(200 * MS) is None                              # never while the drive is on
+    assert s.check(1 * MS, stopping=True) is None                 # ENABLED: trip and ramp first
+    (st, _, _), = take(s)
+    assert st.trip == Trip.FAULT and st.reason == "target shutting down"
+    s.rig_failed(SafetyStop("interlock", int(Status.POSITION_LIMIT)), 2 * MS)
+    (st, _, _), = take(s)
+    assert st.state == TargetState.TRIPPED and st.status & Status.POSITION_LIMIT and s.rig_stopped
+    assert s.check(3 * MS, stopping=True) == "shutdown"
+    s.datagram(h.reset(0), HOST, 4 * MS)
+    (ack, _, _), = take(s)
+    assert ack.result == Result.REFUSED and "not resettable" in ack.reason
+
+
+def test_shaper_selects_projects_clips_and_checks_the_rate():
+    sh = Shaper(1e-3, -0.05, 0.05, 10.0, extrapolate_s=0.002)
+    assert sh.horizon == 2 and sh.select(0) is None               # nothing yet: hold
+    sh.offer(0, [0.0], True)
+    sh.offer(1, [1e-3], True)                                     # two in one period: the last read wins
+    assert sh.select(1) == [1e-3] and not sh.pending
+    sh.offer(2, [2e-3], True)
+    assert sh.select(2) == [2e-3]
+    assert sh.select(3) == pytest.approx([3e-3])                  # missing: projected along the slope
+    assert sh.select(4) == pytest.approx([4e-3])
+    assert sh.select(5) is None                                   # beyond the horizon: hold
+    sh.offer(4, [4e-3], True)                                     # late (answers 4, due 5): projected too
+    assert sh.select(6) == pytest.approx([6e-3])
+    sh.offer(6, [6e-3], True)                                     # late beyond the horizon: as it is
+    assert sh.select(10) == [6e-3]
+    sh.offer(11, [0.0], False)                                    # no ENABLE flag: history cleared, hold
+    assert sh.select(11) is None and sh.select(12) is None
+    assert sh.limit([0.06], [0.045]) == ([0.05], True)            # clipped, within the rate
+    assert sh.limit([0.01], [0.005]) == ([0.01], False)
+    with pytest.raises(DemandFault) as ei:
+        sh.limit([0.02], [0.0])                                   # 20 m/s > 10 m/s
+    assert ei.value.trip == Trip.DEMAND_RATE and ei.value.flags == Status.VELOCITY_LIMIT
+    with pytest.raises(DemandFault) as ei:
+        sh.limit([float("nan")], [0.0])
+    assert ei.value.trip == Trip.FAULT and "non-finite" in ei.value.reason
+    r = Ramp([1.0], [0.0], k0=10, n=4)
+    assert [r.at(k) for k in range(10, 14)] == [([0.75], False), ([0.5], False), ([0.25], False), ([0.0], True)]
+    assert ramp_samples(100 * MS, MS) == 100 and ramp_samples(1, MS) == 1

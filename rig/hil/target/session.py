@@ -1,0 +1,561 @@
+"""The target's session: the HIL protocol's state machine, without socket, clock or rig.
+
+One :class:`Session` serves one host session of docs/hil-protocol.md: IDLE
+until a HELLO opens it, then DISABLED / ENABLED / RAMPING / TRIPPED, until
+:meth:`Session.close`. It owns the target's safety (the watchdog, the limits,
+trips and their latching, the trip announcements and their repetition), the
+sequence window, the counters and every packet the target sends.
+
+Inputs (each with the time ``now_ns`` [ns] on the target's monotonic clock,
+which the caller reads; the session never does):
+
+* :meth:`Session.datagram` - a datagram read from the host, with its source
+  address (:meth:`Session.receive` for one already decoded, :meth:`Session.reject`
+  for one the codec refused);
+* :meth:`Session.sample` - each sample's measured position [m], force [N],
+  the rig's status flags and the sample time [ns]; then :meth:`Session.end_sample`
+  once the drive has been written, :meth:`Session.rig_failed` if that failed,
+  :meth:`Session.rig_event` for the rig's own events, :meth:`Session.trip`
+  for the caller's own trips (the pacer's overruns).
+
+Outputs:
+
+* :attr:`Session.outbox` - the packets to send, in order, as
+  ``(data, address, reply)`` tuples; ``reply`` is True for an answer outside
+  the session (a refused, busy or wrong-version HELLO), False for the
+  session's own traffic to its host. The caller sends and clears it.
+* :meth:`Session.sample` returns the drive's enable for the coming period,
+  and :attr:`Session.demand` holds its position demand [m].
+* :meth:`Session.check` says when the session is over, :meth:`Session.close`
+  returns its summary.
+
+Times on the wire are integer nanoseconds; positions m, forces N.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Callable
+
+from rig.driver import SafetyStop, Status
+from rig.hil import protocol as P
+from rig.hil.protocol import MsgType, ProtocolError, Result, TargetState, Trip
+from rig.hil.target.shaping import DemandFault, Ramp, Shaper, ramp_samples
+from rig.limits import FORCE, POSITION, Limits, limit_flags
+
+__all__ = ["Session", "SessionParams", "TargetLimits", "ANNOUNCE_EVERY", "ENABLED_STATES"]
+
+#: the drive is on in these states
+ENABLED_STATES = (TargetState.ENABLED, TargetState.RAMPING)
+#: samples between repetitions of a trip STATUS the host has not reacted to
+ANNOUNCE_EVERY = 10
+_DEMAND_HELD = int(Status.DEMAND_HELD)
+_TRIP_FLAGS = P.TRIP_FLAGS
+_ENABLED = int(Status.ENABLED)
+_SATURATED = int(Status.DEMAND_SATURATED)
+
+
+@dataclass(frozen=True)
+class TargetLimits(Limits):
+    """The limits the target enforces on its own, the same for every DOF (SI).
+
+    Position, force and velocity are checked by :func:`rig.limits.limit_flags`
+    (the one limit check of the project); ``demand_rate_max`` [m/s] bounds
+    |demand step| / dt.
+    """
+
+    demand_rate_max: float = math.inf   # [m/s]
+
+    def describe(self) -> dict:
+        """The limits as a dict (for the log)."""
+        return asdict(self)
+
+
+@dataclass(frozen=True)
+class SessionParams:
+    """What a session knows of its target; fixed for the target's life.
+
+    Parameters
+    ----------
+    dt : the target's period [s] (the rig's).
+    n_iface : interface DOF, 1..16.
+    name : the target's name in HELLO_ACK (``driver:model``).
+    limits : :class:`TargetLimits`.
+    watchdog_ns : no valid command for this long while ENABLED: trip [ns] (a HELLO may ask for less).
+    ramp_ns : default ramp time to the hold position [ns].
+    session_timeout_ns : no packet from the host for this long, drive off: the session ends [ns].
+    extrapolate_s : horizon of the projection of late and missing commands [s] (0: never).
+    """
+
+    dt: float
+    n_iface: int
+    name: str
+    limits: TargetLimits
+    watchdog_ns: int = 20_000_000
+    ramp_ns: int = 100_000_000
+    session_timeout_ns: int = 5_000_000_000
+    extrapolate_s: float = 0.005
+
+    @property
+    def dt_ns(self) -> int:
+        """The period [ns]."""
+        return int(round(self.dt * 1e9))
+
+
+def _ignore(text: str) -> None:
+    pass
+
+
+class Session:
+    """One session of the target (see the module docstring for inputs and outputs).
+
+    Parameters
+    ----------
+    params : :class:`SessionParams`.
+    log : ``log(text)`` for the diagnostic log (session opened, enabled, trips, ramps); default: none.
+
+    Attributes
+    ----------
+    state : :class:`rig.hil.protocol.TargetState` (IDLE until a HELLO is accepted).
+    demand : position demand for the coming period [m] (valid after :meth:`sample`).
+    counters : the target's counters of this session (docs/hil-protocol.md section 9).
+    k_sent : the last sample whose MEASUREMENT was sent (-1: none).
+    rig_stopped : the rig stopped on its own (its write failed): do not write it again.
+    outbox : packets to send, ``(data, address, reply)``.
+    """
+
+    def __init__(self, params: SessionParams, log: Callable[[str], None] | None = None):
+        n = int(params.n_iface)
+        if not 1 <= n <= P.MAX_IFACE:
+            raise ValueError(f"n_iface = {n} outside 1..{P.MAX_IFACE}")
+        L = params.limits
+        self.params = params
+        self.limits = L
+        self.n = n
+        self.dt = float(params.dt)
+        self.dt_ns = params.dt_ns
+        self._log = log or _ignore
+        self.outbox: list[tuple[bytes, tuple, bool]] = []
+        self.idle_counters = {"malformed": 0, "foreign": 0}
+        self.shaper = Shaper(self.dt, L.position_min, L.position_max, L.demand_rate_max, params.extrapolate_s)
+        # the session (set by HELLO)
+        self.sid = 0
+        self.peer: tuple | None = None
+        self.watchdog_ns = params.watchdog_ns
+        self.seq_check = P.SeqWindow().check   # the host's sequence numbers: 'new', 'dup' or 'old'
+        self.tx_seq = 0
+        self.state = TargetState.IDLE
+        self.trip_code = Trip.NONE
+        self.trip_flags = 0
+        self.reason = ""
+        self.k_sent = -1
+        self.enable_k = 0
+        self.t_enable_ns: int | None = None    # first ENABLE of the session
+        self.last_cmd_ns = 0
+        self.last_rx_ns = 0
+        self.echo_seq = self.echo_t = self.echo_rx_ns = 0
+        self.demand = [0.0] * n                # u: demand applied over the current period
+        self.hold = [0.0] * n                  # the hold position (rest: zero)
+        self.saturated = False
+        self.ramp: Ramp | None = None
+        self.ramp_end = TargetState.DISABLED
+        self.bye = False
+        self.bye_seq = 0
+        self.announce_k = -1                   # repeat the trip STATUS at this sample (-1: no)
+        self.rig_stopped = False
+        self.prev_pos: list | None = None      # the last sample's position [m] (velocity check)
+        self.prev_force: list | None = None    # the last sample's force [N] (RESET check)
+        self._bumpless = False                 # ENABLE: demand := the next sample's position
+        self.counters = dict.fromkeys(P.COUNTER_NAMES, 0)
+
+    # -- state -----------------------------------------------------------------
+    @property
+    def open(self) -> bool:
+        """A session is open (a HELLO was accepted)."""
+        return self.state != TargetState.IDLE
+
+    @property
+    def finished(self) -> bool:
+        """The host said BYE and the drive is off: the session is over."""
+        return self.bye and self.state not in ENABLED_STATES
+
+    def status_word(self) -> int:
+        """The session's :class:`rig.driver.Status` flags: the latched trip flags, ENABLED, DEMAND_SATURATED."""
+        st = self.trip_flags
+        if self.state in ENABLED_STATES:
+            st |= _ENABLED
+        if self.saturated:
+            st |= _SATURATED
+        return st
+
+    # -- packets out -------------------------------------------------------------
+    def _send(self, data: bytes) -> None:
+        self.outbox.append((data, self.peer, False))
+
+    def _reply(self, data: bytes, addr) -> None:
+        self.outbox.append((data, addr, True))
+
+    def _next_seq(self) -> int:
+        seq = self.tx_seq
+        self.tx_seq = (seq + 1) & P.U32
+        return seq
+
+    def _status(self, now: int, ack_type: int = 0, ack_seq: int = 0, result: int = Result.OK,
+                reason: str = "") -> None:
+        c = self.counters
+        self._send(P.pack_status(self.sid, self._next_seq(), now, ack_type=ack_type, result=result,
+                                 state=self.state, trip=self.trip_code, ack_seq=ack_seq, status=self.status_word(),
+                                 sample=self.k_sent + 1, counters=[c[k] for k in P.COUNTER_NAMES],
+                                 reason=reason or self.reason))
+
+    def _ack(self, msg, now: int, result: int = Result.OK, reason: str = "") -> None:
+        self._status(now, msg.msg_type, msg.seq, result, reason)
+
+    def _hello_ack(self, now: int) -> None:
+        L, n = self.limits, self.n
+        p = self.params
+        self._send(P.pack_hello_ack(self.sid, self._next_seq(), now, dt_ns=self.dt_ns, watchdog_ns=self.watchdog_ns,
+                                    ramp_ns=p.ramp_ns, session_timeout_ns=p.session_timeout_ns, n_iface=n,
+                                    state=self.state, name=p.name,
+                                    position_min=[L.position_min] * n, position_max=[L.position_max] * n,
+                                    velocity_max=[L.velocity_max] * n, force_max=[L.force_max] * n,
+                                    demand_rate_max=[L.demand_rate_max] * n))
+
+    # -- packets in ----------------------------------------------------------------
+    def datagram(self, data: bytes, addr, now_ns: int) -> None:
+        """A datagram from ``addr`` read at ``now_ns`` [ns]: decode it, then :meth:`receive` or :meth:`reject`."""
+        try:
+            msg = P.unpack(data)
+        except ProtocolError as e:
+            self.reject(e, addr, now_ns)
+            return
+        self.receive(msg, addr, now_ns)
+
+    def _count(self, key: str) -> None:
+        if self.state != TargetState.IDLE:
+            self.counters[key] += 1
+        else:
+            self.idle_counters[key] += 1
+
+    def reject(self, error: ProtocolError, addr, now_ns: int) -> None:
+        """A datagram the codec refused: counted malformed; a HELLO of another version is answered
+        (STATUS ``VERSION``, in our version, so that the host can say what is wrong)."""
+        self._count("malformed")
+        if error.reason == "version" and error.msg_type == MsgType.HELLO and error.session:
+            self._reply(P.pack_status(error.session, 0, now_ns, ack_type=MsgType.HELLO, result=Result.VERSION,
+                                      state=TargetState.IDLE, trip=0, ack_seq=0, status=0, sample=0,
+                                      reason=f"target speaks protocol version {P.VERSION}"), addr)
+
+    def receive(self, msg, addr, now_ns: int) -> None:
+        """A decoded message from ``addr``, read at ``now_ns`` [ns]."""
+        if msg.msg_type not in P.HOST_TYPES:
+            self._count("malformed")
+            return
+        if self.state == TargetState.IDLE:
+            if msg.msg_type == MsgType.HELLO:
+                self._open(msg, addr, now_ns)
+            else:
+                self._count("foreign")
+            return
+        if addr != self.peer or msg.session != self.sid:
+            if msg.msg_type == MsgType.HELLO:
+                self._reply(P.pack_status(msg.session, 0, now_ns, ack_type=MsgType.HELLO, result=Result.BUSY,
+                                          state=self.state, trip=0, ack_seq=msg.seq, status=0, sample=0,
+                                          reason=f"busy: serving {self.peer[0]}:{self.peer[1]}"), addr)
+            self.counters["foreign"] += 1
+            return
+        if self.seq_check(msg.seq) != "new":
+            self.counters["duplicate_or_old"] += 1
+            return
+        self.last_rx_ns = now_ns
+        t = msg.msg_type
+        if t == MsgType.COMMAND:
+            self._on_command(msg, now_ns)
+            return
+        self.announce_k = -1                 # the host has reacted: stop repeating the trip STATUS
+        if t == MsgType.HELLO:               # our HELLO_ACK was lost: answer again
+            self._hello_ack(now_ns)
+        elif t == MsgType.ENABLE:
+            self._on_enable(msg, now_ns)
+        elif t == MsgType.DISABLE:
+            if self.state == TargetState.ENABLED:
+                self._start_ramp(TargetState.DISABLED, int(msg.ramp_ns))
+                self._log("disable: ramping to the hold position")
+            self._ack(msg, now_ns)
+        elif t == MsgType.ESTOP:
+            if not (self.state == TargetState.TRIPPED and self.trip_flags & Status.ESTOP):   # idempotent
+                self.trip(Trip.ESTOP, int(Status.ESTOP), "emergency stop requested by the host", now_ns,
+                          immediate=True)
+                self.announce_k = -1         # acknowledged right here
+            self._ack(msg, now_ns)
+        elif t == MsgType.RESET:
+            self._on_reset(msg, now_ns)
+        elif t == MsgType.BYE:
+            self.bye = True
+            self.bye_seq = msg.seq
+            if self.state == TargetState.ENABLED:
+                self._start_ramp(TargetState.DISABLED)
+            self._ack(msg, now_ns, reason="bye")
+
+    # -- requests --------------------------------------------------------------------
+    def _open(self, msg: P.HelloMsg, addr, now: int) -> None:
+        reason = ""
+        if msg.dt_ns and msg.dt_ns != self.dt_ns:
+            reason = f"period mismatch: target runs dt = {self.dt_ns} ns, host expects {msg.dt_ns} ns"
+        elif msg.n_iface and msg.n_iface != self.n:
+            reason = f"n_iface mismatch: target has {self.n}, host expects {msg.n_iface}"
+        if reason:
+            self._reply(P.pack_status(msg.session, 0, now, ack_type=MsgType.HELLO, result=Result.REFUSED,
+                                      state=TargetState.IDLE, trip=0, ack_seq=msg.seq, status=0, sample=0,
+                                      reason=reason), addr)
+            self._log(f"refused HELLO from {addr[0]}:{addr[1]}: {reason}")
+            return
+        wd = self.params.watchdog_ns
+        if msg.watchdog_ns:
+            wd = max(2 * self.dt_ns, min(int(msg.watchdog_ns), wd))
+        self.watchdog_ns = wd
+        self.sid, self.peer = msg.session, addr
+        self.state = TargetState.DISABLED
+        self.seq_check(msg.seq)
+        self.last_rx_ns = now
+        self._hello_ack(now)
+        self._log(f"session 0x{self.sid:08x} from {addr[0]}:{addr[1]}: dt = {self.dt * 1e3:g} ms, "
+                  f"n_iface = {self.n}, watchdog = {wd * 1e-6:g} ms, rig {self.params.name}")
+
+    def _on_enable(self, msg, now: int) -> None:
+        st = self.state
+        if st == TargetState.ENABLED:
+            self._ack(msg, now)
+        elif st == TargetState.DISABLED:
+            if self.rig_stopped:
+                self._ack(msg, now, Result.REFUSED, "the rig is stopped (its own interlock): open a new session")
+                return
+            self.state = TargetState.ENABLED
+            self.hold = [0.0] * self.n
+            # demand := measured position: the position of the next sample, the one taken just before
+            # the drive is first written enabled (bumpless), set by sample()
+            self._bumpless = True
+            self.shaper.reset()
+            self.enable_k = self.k_sent + 1
+            self.last_cmd_ns = now
+            if self.t_enable_ns is None:
+                self.t_enable_ns = now
+            self._ack(msg, now, reason="enabled")
+            self._log(f"enabled at sample {self.enable_k}")
+        else:
+            self._ack(msg, now, Result.BAD_STATE, f"{st.name.lower()}: {self.reason or 'busy'}"
+                      + ("; send RESET first" if st == TargetState.TRIPPED else ""))
+
+    def _on_reset(self, msg, now: int) -> None:
+        st = self.state
+        if st in ENABLED_STATES:
+            self._ack(msg, now, Result.BAD_STATE, "reset while the drive is on")
+            return
+        if st == TargetState.TRIPPED:
+            if self.rig_stopped:
+                self._ack(msg, now, Result.REFUSED, f"not resettable: {self.reason}")
+                return
+            # the cause must be gone in the last sample taken
+            pos, force = self.prev_pos, self.prev_force
+            bad = "" if pos is not None else "no sample taken yet"
+            if pos is not None:
+                L = self.limits
+                flags = 0
+                for x, f in zip(pos, force):
+                    flags |= limit_flags(x, f, 0.0, L.position_min, L.position_max, L.force_max, math.inf)
+                if flags & POSITION:
+                    bad = "position still outside its limits"
+                elif flags & FORCE:
+                    bad = "force still beyond its limit"
+            if bad:
+                self._ack(msg, now, Result.REFUSED, bad)
+                return
+            self._log(f"reset: cleared '{self.reason}'")
+            self.state = TargetState.DISABLED
+            self.trip_code, self.trip_flags, self.reason = Trip.NONE, 0, ""
+        self._ack(msg, now)
+
+    def _on_command(self, msg: P.CommandMsg, now: int) -> None:
+        c = self.counters
+        c["commands_received"] += 1
+        if msg.demand.size != self.n:
+            c["malformed"] += 1
+            return
+        if msg.sample < self.k_sent:
+            c["commands_late"] += 1
+        self.echo_seq, self.echo_t, self.echo_rx_ns = msg.seq, msg.t_send_ns, now
+        if self.state == TargetState.ENABLED:
+            self.shaper.offer(msg.sample, msg.demand.tolist(), msg.enable)
+            self.last_cmd_ns = now           # a valid command feeds the watchdog
+
+    # -- safety ----------------------------------------------------------------------
+    def _start_ramp(self, end_state: TargetState, ramp_ns: int = 0) -> None:
+        self.state = TargetState.RAMPING
+        start = None if self._bumpless else list(self.demand)     # (set by the next sample)
+        self.ramp = Ramp(start, self.hold, self.k_sent + 1,
+                         ramp_samples(ramp_ns or self.params.ramp_ns, self.dt_ns))
+        self.ramp_end = end_state
+
+    def trip(self, trip: Trip, flags: int, reason: str, now_ns: int, immediate: bool = False) -> None:
+        """Trip: latch ``trip`` (the first one keeps its reason) and ``flags``, go to the safe state,
+        announce it (an unsolicited STATUS, repeated every :data:`ANNOUNCE_EVERY` samples until the
+        host sends a request).
+
+        ``immediate``: drive off at once (TRIPPED); else ENABLED ramps to the hold position
+        (RAMPING, then TRIPPED), RAMPING finishes its ramp in TRIPPED.
+        """
+        if self.trip_code == Trip.NONE:
+            self.trip_code, self.reason = trip, reason[: P.REASON_SIZE]
+        self.trip_flags |= flags
+        if immediate or self.state not in ENABLED_STATES:
+            self.state = TargetState.TRIPPED
+        elif self.state == TargetState.ENABLED:
+            self._start_ramp(TargetState.TRIPPED)
+        else:
+            self.ramp_end = TargetState.TRIPPED
+        self._log(f"trip at sample {self.k_sent + 1}: {reason}")
+        self._status(now_ns, reason=reason)
+        self.announce_k = self.k_sent + 1 + ANNOUNCE_EVERY
+
+    def _check(self, pos: list, force: list, now: int) -> None:
+        """The watchdog, then position, force and velocity of every DOF (the first failure trips)."""
+        if self.state == TargetState.ENABLED and now - self.last_cmd_ns > self.watchdog_ns:
+            self.trip(Trip.WATCHDOG, int(Status.WATCHDOG),
+                      f"watchdog: no valid command for {(now - self.last_cmd_ns) * 1e-6:.1f} ms "
+                      f"(limit {self.watchdog_ns * 1e-6:g} ms)", now)
+        prev = self.prev_pos
+        if self.state in ENABLED_STATES and self.trip_code == Trip.NONE:
+            L, dt = self.limits, self.dt
+            lo, hi, fmax, vmax = L.position_min, L.position_max, L.force_max, L.velocity_max
+            for i, x in enumerate(pos):
+                f = force[i]
+                v = (x - prev[i]) / dt if prev is not None else 0.0
+                flags = limit_flags(x, f, v, lo, hi, fmax, vmax)
+                if flags:
+                    if flags & POSITION:                 # also NaN
+                        self.trip(Trip.POSITION, POSITION, f"position {x:.4g} m outside [{lo:g}, {hi:g}] m (DOF {i})",
+                                  now)
+                    elif flags & FORCE:
+                        self.trip(Trip.FORCE, FORCE, f"|force| {abs(f):.4g} N > {fmax:g} N (DOF {i})", now)
+                    else:
+                        self.trip(Trip.VELOCITY, int(Status.VELOCITY_LIMIT),
+                                  f"velocity {abs(v):.4g} m/s > {vmax:g} m/s (DOF {i})", now)
+                    break
+
+    # -- the sample ------------------------------------------------------------------
+    def sample(self, position: list, force: list, rig_status: int, t_sample_ns: int, now_ns: int) -> bool:
+        """Sample k = :attr:`k_sent` + 1 was taken: check it, send its MEASUREMENT, shape the demand.
+
+        Parameters
+        ----------
+        position, force : the measured position [m] and force [N], one float per DOF.
+        rig_status : the rig's own :class:`rig.driver.Status` flags (its interlocks trip the session).
+        t_sample_ns : the rig's time of the sample [ns].
+        now_ns : the target's clock now [ns] (watchdog; the MEASUREMENT's send time).
+
+        Returns
+        -------
+        The drive's enable for the coming period; :attr:`demand` holds its position demand [m].
+        """
+        if self._bumpless:
+            self._bumpless = False
+            self.demand = list(position)
+            if self.ramp is not None and self.ramp.start is None:
+                self.ramp.start = list(position)
+        self._check(position, force, now_ns)
+        if rig_status & _TRIP_FLAGS and self.trip_code == Trip.NONE and not self.rig_stopped:
+            self.trip(Trip.RIG, rig_status & _TRIP_FLAGS, "the rig reports an interlock", now_ns)
+        k = self.k_sent + 1
+        status = self.status_word() | (rig_status & _TRIP_FLAGS)
+        if not self.shaper.pending and self.state == TargetState.ENABLED and k > self.enable_k:
+            self.counters["samples_without_command"] += 1
+            status |= _DEMAND_HELD           # the demand is projected or held from this sample on
+        self._send(P.pack_measurement(
+            self.sid, self._next_seq(), now_ns, sample=k, t_sample_ns=t_sample_ns, echo_t_ns=self.echo_t,
+            echo_dwell_ns=now_ns - self.echo_rx_ns if self.echo_t else 0, echo_seq=self.echo_seq, status=status,
+            state=self.state, commands_late=self.counters["commands_late"], position=position, force=force,
+            demand=self.demand))
+        self.k_sent = k
+        self.prev_pos, self.prev_force = position, force
+        return self._shape(now_ns)
+
+    def _shape(self, now: int) -> bool:
+        """Set :attr:`demand` for the coming period; return the drive's enable."""
+        if self.state == TargetState.ENABLED:
+            d = self.shaper.select(self.k_sent - 1)     # the command due now answers the sample before
+            if d is None:
+                return True                              # hold the demand
+            try:
+                self.demand, self.saturated = self.shaper.limit(d, self.demand)
+            except DemandFault as e:
+                self.trip(e.trip, e.flags, e.reason, now)
+                return self._shape(now)                  # (ramping now)
+            return True
+        if self.state == TargetState.RAMPING:
+            self.demand, done = self.ramp.at(self.k_sent + 1)
+            if done:
+                self.state = self.ramp_end
+                self._log(f"ramp done at sample {self.k_sent + 1}: {self.state.name.lower()}")
+                self._status(now, reason=self.reason or "disabled")
+            return True
+        return False                                     # drive off: the rig holds
+
+    def rig_failed(self, error: Exception, now_ns: int) -> None:
+        """Writing the rig raised ``error``: trip at once, never write it again in this session.
+
+        A :class:`rig.driver.SafetyStop` (the rig's own interlock) trips ``RIG`` with the rig's flags,
+        anything else ``FAULT``.
+        """
+        self.rig_stopped = True
+        if isinstance(error, SafetyStop):
+            self.trip(Trip.RIG, (int(error.status) & _TRIP_FLAGS) or int(Status.FAULT), str(error), now_ns,
+                      immediate=True)
+        else:
+            self.trip(Trip.FAULT, int(Status.FAULT), f"rig error: {type(error).__name__}: {error}", now_ns,
+                      immediate=True)
+
+    def end_sample(self, now_ns: int) -> None:
+        """The sample's work is done (the drive written): repeat an unanswered trip STATUS when due."""
+        if self.k_sent == self.announce_k:
+            self._status(now_ns)
+            self.announce_k = self.k_sent + ANNOUNCE_EVERY
+
+    def rig_event(self, text: str, now_ns: int) -> None:
+        """Forward one of the rig's own events to the host (an unsolicited STATUS, ``trip`` 0)."""
+        self._status(now_ns, reason=text[: P.REASON_SIZE])
+
+    # -- the end ---------------------------------------------------------------------
+    def pacing(self, overruns: int, skipped: int) -> None:
+        """The target's own late samples and skipped deadlines (its pacer's counts), for the counters."""
+        c = self.counters
+        c["overruns"], c["skipped_deadlines"] = overruns, skipped
+
+    def check(self, now_ns: int, stopping: bool = False) -> str | None:
+        """Whether the session is over, and why (None: not over).
+
+        Over after ``session_timeout_ns`` without a packet from the host with the drive off; when
+        ``stopping`` (the target shuts down), as soon as the drive is off: ENABLED trips first
+        (``FAULT``, "target shutting down") and ramps down.
+        """
+        drive_on = self.state in ENABLED_STATES
+        if now_ns - self.last_rx_ns > self.params.session_timeout_ns and not drive_on:
+            return f"no packet from the host for {self.params.session_timeout_ns * 1e-9:g} s"
+        if stopping:
+            if self.state == TargetState.ENABLED:
+                self.trip(Trip.FAULT, int(Status.FAULT), "target shutting down", now_ns)
+            if self.state not in ENABLED_STATES:
+                return "shutdown"
+        return None
+
+    def close(self, end: str, now_ns: int) -> dict:
+        """End the session; return its summary (``session``, ``end``, ``samples``, ``counters``).
+
+        After a BYE a last STATUS goes out (``ack_type`` BYE, reason "session over", the final
+        counters), since the BYE's acknowledgement may have been lost. The session is IDLE after.
+        """
+        if end == "bye":
+            self._status(now_ns, MsgType.BYE, self.bye_seq, Result.OK, "session over")
+        summary = {"session": f"0x{self.sid:08x}", "end": end, "samples": self.k_sent + 1,
+                   "counters": dict(self.counters)}
+        self.state = TargetState.IDLE
+        return summary

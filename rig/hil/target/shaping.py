@@ -1,0 +1,185 @@
+"""Command shaping on the target: the demand the drive gets for each period.
+
+What docs/hil-protocol.md (sections 1 and 8.3) asks of the demand, and
+nothing else: no packets, no clock, no rig.
+
+* :class:`Shaper` - the newest command of the period, the projection of a
+  late or missing command along the slope of the last two (within the
+  ``extrapolate_s`` horizon), the clip to the position limits and the
+  demand-rate check (:meth:`Shaper.limit`, which raises :class:`DemandFault`).
+* :class:`Ramp` - the linear ramp from the current demand to the hold
+  position (DISABLE, BYE, trips), :func:`ramp_samples` its length.
+
+Demands are plain lists of floats [m], one per interface DOF (cheaper than
+numpy arrays at this size); samples are the target's sample numbers.
+"""
+from __future__ import annotations
+
+import math
+
+from rig.driver import Status
+from rig.hil.protocol import Trip
+
+__all__ = ["Shaper", "Ramp", "DemandFault", "ramp_samples"]
+
+_INF = math.inf
+
+
+class DemandFault(Exception):
+    """A demand the target must not apply: the trip it causes.
+
+    Attributes
+    ----------
+    trip : :class:`rig.hil.protocol.Trip` (``FAULT`` or ``DEMAND_RATE``).
+    flags : the :class:`rig.driver.Status` flags the trip latches.
+    reason : one line for the host (the STATUS ``reason``).
+    """
+
+    def __init__(self, trip: Trip, flags: int, reason: str):
+        super().__init__(reason)
+        self.trip, self.flags, self.reason = trip, flags, reason
+
+
+class Shaper:
+    """Which demand a period gets from the host's commands.
+
+    Parameters
+    ----------
+    dt : the target's period [s].
+    position_min, position_max : a demand outside is clipped to them [m].
+    demand_rate_max : largest |demand step| / dt [m/s]; beyond it :meth:`limit` raises.
+    extrapolate_s : horizon of the projection [s] (0: never project); it is
+        taken in whole samples, ``floor(extrapolate_s / dt)``.
+
+    Use: :meth:`offer` each valid command as it is read (the last one read
+    before a sample wins), :meth:`select` once per sample to take it,
+    :meth:`limit` on what :meth:`select` returns, :meth:`reset` on ENABLE.
+    """
+
+    __slots__ = ("dt", "position_min", "position_max", "demand_rate_max", "horizon", "_max_step",
+                 "pending", "_sample", "_enable", "_demand", "_hist")
+
+    def __init__(self, dt: float, position_min: float, position_max: float, demand_rate_max: float,
+                 extrapolate_s: float = 0.0):
+        if not (math.isfinite(extrapolate_s) and extrapolate_s >= 0.0):
+            raise ValueError(f"extrapolate_s must be >= 0 s, got {extrapolate_s!r}")
+        self.dt = float(dt)
+        self.position_min, self.position_max = float(position_min), float(position_max)
+        self.demand_rate_max = float(demand_rate_max)
+        self.horizon = int(math.floor(extrapolate_s / self.dt + 1e-9))   # [samples]
+        self._max_step = self.demand_rate_max * self.dt * (1 + 1e-9)     # [m] per sample
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget every command: hold until two new ones have come (ENABLE)."""
+        self.pending = False         # a command was offered since the last select()
+        self._sample = -1
+        self._enable = True
+        self._demand: list = []
+        self._hist: list = []        # [(sample answered, demand)] of the last two commands taken
+
+    def offer(self, sample: int, demand: list, enable: bool) -> None:
+        """A valid command was read: it answers ``sample``; ``enable`` is its ENABLE flag."""
+        self.pending = True
+        self._sample = sample
+        self._enable = enable
+        self._demand = demand
+
+    def select(self, answering: int) -> list | None:
+        """Take the newest command; the raw demand for the coming period, or None to hold.
+
+        Parameters
+        ----------
+        answering : the sample the command due now answers (the sample just sent, minus one).
+
+        Returns
+        -------
+        The newest command's demand when it answers ``answering`` or later (on
+        time), its projection along the slope of the last two commands (per
+        sample they answer) when it answers an older sample by at most the
+        horizon, the newest command as it is when it came late beyond the
+        horizon, else None (no new command: hold the demand). A command
+        without the ENABLE flag clears the history and holds.
+        """
+        new, self.pending = self.pending, False
+        h = self._hist
+        if new:
+            if not self._enable:
+                h.clear()
+                return None
+            if h and h[-1][0] >= self._sample:
+                h.clear()
+            h.append((self._sample, self._demand))
+            del h[:-2]
+        elif not h:
+            return None
+        j1, d1 = h[-1]
+        ahead = answering - j1
+        if len(h) == 2 and 0 < ahead <= self.horizon:
+            j0, d0 = h[0]
+            r = ahead / (j1 - j0)
+            return [b + (b - a) * r for a, b in zip(d0, d1)]
+        return d1 if new else None
+
+    def limit(self, demand: list, current: list) -> tuple[list, bool]:
+        """``demand`` clipped to the position limits, checked against the rate limit.
+
+        Parameters
+        ----------
+        demand : the raw demand [m].
+        current : the demand applied over the period now ending [m].
+
+        Returns
+        -------
+        (demand, saturated): the demand to apply [m], and whether any DOF was clipped.
+
+        Raises
+        ------
+        DemandFault
+            a non-finite demand (``Trip.FAULT``), or a step from ``current``
+            beyond ``demand_rate_max * dt`` (``Trip.DEMAND_RATE``, checked
+            after the clip). The first offending DOF is named.
+        """
+        lo, hi, max_step = self.position_min, self.position_max, self._max_step
+        out = []
+        sat = False
+        for i, x in enumerate(demand):
+            if x != x or x == _INF or x == -_INF:
+                raise DemandFault(Trip.FAULT, int(Status.FAULT), f"non-finite position demand {x} (DOF {i})")
+            if x < lo or x > hi:
+                x = lo if x < lo else hi
+                sat = True
+            if abs(x - current[i]) > max_step:
+                raise DemandFault(Trip.DEMAND_RATE, int(Status.VELOCITY_LIMIT),
+                                  f"demand rate {abs(x - current[i]) / self.dt:.4g} m/s > "
+                                  f"{self.demand_rate_max:g} m/s")
+            out.append(x)
+        return out, sat
+
+
+def ramp_samples(ramp_ns: int, dt_ns: int) -> int:
+    """Length of a ramp of ``ramp_ns`` [ns] at the period ``dt_ns`` [ns]: ``round(ramp_ns / dt_ns)``, at least 1."""
+    return max(1, int(round(ramp_ns / dt_ns)))
+
+
+class Ramp:
+    """A linear ramp of the demand from ``start`` to ``hold`` [m] over ``n`` samples from sample ``k0``.
+
+    ``start`` may be None while the demand it starts from is not known yet
+    (the session sets it at the next sample, see :class:`~rig.hil.target.session.Session`).
+    """
+
+    __slots__ = ("start", "hold", "k0", "n")
+
+    def __init__(self, start: list | None, hold: list, k0: int, n: int):
+        self.start, self.hold, self.k0, self.n = start, hold, k0, n
+
+    def at(self, k: int) -> tuple[list, bool]:
+        """The demand over the period that ends at sample ``k`` (MEASUREMENT k reports it) [m],
+        and whether the ramp is complete.
+
+        That is step ``k - k0 + 1`` of ``n``: the hold position is reached at
+        sample ``k0 + n - 1``.
+        """
+        a = min(1.0, (k - self.k0 + 1) / self.n)
+        return [f + (h - f) * a for f, h in zip(self.start, self.hold)], a >= 1.0
