@@ -37,8 +37,9 @@ def one_rate(rate: float, seconds: float, watchdog_ms: float) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         log = pathlib.Path(tmp) / "serve.log"
         with open(log, "w") as err:
-            p = subprocess.Popen([sys.executable, "-m", "rig.hil.target.serve", "--set", f"run.dt={dt!r}", "--once",
-                                  "--max-seconds", str(seconds + 30), "--watchdog-ms", str(watchdog_ms)],
+            p = subprocess.Popen([sys.executable, "-m", "rigcli.serve", "--set", f"run.dt={dt!r}", "--once",
+                                  "--max-seconds", str(seconds + 30),
+                                  "--set", f"target.watchdog_s={watchdog_ms / 1000!r}"],
                                  stdout=subprocess.PIPE, stderr=err, text=True, cwd=ROOT, env=env)
         result: dict = {"rate_hz": rate}
         try:

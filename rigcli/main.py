@@ -19,7 +19,7 @@ __all__ = ["SUBCOMMANDS", "build_parser", "main"]
 SUBCOMMANDS: dict[str, str] = {
     "log": "rigcli.log",
     "characterize": "rigcli.characterize",
-    "serve": "rig.hil.target.serve",
+    "serve": "rigcli.serve",
     "render": "rigcli.render",
 }
 

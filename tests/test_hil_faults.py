@@ -2,7 +2,8 @@
 
 Every emulator is its own process, bound to 127.0.0.1 with --once and
 --max-seconds, and is terminated by the fixture whatever happens. Timing is
-never asserted beyond generous bounds: the machine may be loaded.
+never asserted beyond generous bounds: the machine may be loaded. The
+fault-injecting link is also tested on its own, over a fake socket.
 """
 from __future__ import annotations
 
@@ -23,21 +24,31 @@ import pytest
 
 from rig.driver import Command, DriverError, Lifecycle, SafetyStop, Status
 from rig.hil import protocol as P
-from rig.hil.target import serve
 from rig.hil.target.link import DRAIN_MAX, FaultyLink, UdpLink
+from rig.hil.target.serve import target_limits
 from rig.hil.udp import UdpRigDriver, parse_url
+from rigcli import serve
+from testconfig import ConfigError, load_config
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 DT = 0.001
 
 
+def sets(*items: str) -> list[str]:
+    """``--set`` arguments of `rig serve`: sets("target.faults.drop=0.05") -> ["--set", "target.faults.drop=0.05"]."""
+    return [a for item in items for a in ("--set", item)]
+
+
 @contextlib.contextmanager
 def emulator(tmp_path, *extra, watchdog_ms=200, max_seconds=40):
-    """Start `rig serve` at 1 kHz; yield (url, process, log path)."""
+    """Start `rig serve` at 1 kHz; yield (url, process, log path).
+
+    ``extra``: more arguments of `rig serve` (``--config FILE``, ``--set target.KEY=VALUE``, see :func:`sets`).
+    """
     log = tmp_path / f"serve-{time.monotonic_ns()}.log"
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    cmd = [sys.executable, "-m", "rig.hil.target.serve", "--set", f"run.dt={DT}", "--once",
-           "--max-seconds", str(max_seconds), "--watchdog-ms", str(watchdog_ms), *extra]
+    cmd = [sys.executable, "-m", "rigcli.serve", "--set", f"run.dt={DT}", "--once",
+           "--max-seconds", str(max_seconds), "--set", f"target.watchdog_s={watchdog_ms / 1000!r}", *extra]
     with open(log, "w") as err:
         p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, text=True, cwd=ROOT, env=env)
     try:
@@ -149,7 +160,8 @@ def test_no_target_is_a_clear_error():
 
 # -- loss, outages, a dead target -------------------------------------------------------
 def test_five_percent_packet_loss(tmp_path):
-    with emulator(tmp_path, "--faults", "drop=0.05,drop_in=0.05,seed=1") as (url, proc, log):
+    faults = sets("target.faults.drop=0.05", "target.faults.drop_in=0.05", "target.faults.seed=1")
+    with emulator(tmp_path, *faults) as (url, proc, log):
         d = driver(url)
         stopped = None
         try:
@@ -173,7 +185,7 @@ def test_five_percent_packet_loss(tmp_path):
 
 def test_short_outage_is_held_through(tmp_path):
     """An outage shorter than the watchdog: STALE on the host, hold on the target, the run goes on."""
-    with emulator(tmp_path, "--faults", "outage=0.2:0.01", watchdog_ms=200) as (url, proc, log):
+    with emulator(tmp_path, *sets("target.faults.outages=[[0.2, 0.01]]"), watchdog_ms=200) as (url, proc, log):
         d = driver(url, max_outage_s=0.1)
         d.configure()
         d.activate()
@@ -190,7 +202,7 @@ def test_short_outage_is_held_through(tmp_path):
 def test_outage_longer_than_the_watchdog_brings_the_target_to_its_safe_state(tmp_path):
     """A 20 ms outage, 15 ms watchdog: the target ramps down and trips WATCHDOG; the host holds
     (STALE) during the outage (max_outage 0.5 s) and raises SafetyStop when the link is back."""
-    with emulator(tmp_path, "--faults", "outage=0.3:0.02", watchdog_ms=15) as (url, proc, log):
+    with emulator(tmp_path, *sets("target.faults.outages=[[0.3, 0.02]]"), watchdog_ms=15) as (url, proc, log):
         d = driver(url, max_outage_s=0.5)
         d.configure()
         d.activate()
@@ -235,8 +247,10 @@ def test_killed_emulator_raises_safety_stop_within_the_timeout(tmp_path):
 
 # -- hostile traffic -----------------------------------------------------------------------
 def test_garbage_duplicates_reordering_and_foreign_packets_are_dropped(tmp_path):
-    faults = "garbage=0.05,foreign=0.05,dup=0.05,reorder=0.05,late=0.02:0.003,seed=3"
-    with emulator(tmp_path, "--faults", faults) as (url, proc, log):
+    faults = sets("target.faults.garbage=0.05", "target.faults.foreign=0.05", "target.faults.dup=0.05",
+                  "target.faults.reorder=0.05", "target.faults.late=0.02", "target.faults.late_s=0.003",
+                  "target.faults.seed=3")
+    with emulator(tmp_path, *faults) as (url, proc, log):
         d = driver(url)
         d.configure()
         d.activate()
@@ -266,7 +280,7 @@ def test_garbage_duplicates_reordering_and_foreign_packets_are_dropped(tmp_path)
 
 # -- target-side limits and e-stop ------------------------------------------------------------
 def test_demand_rate_trip_reset_and_estop(tmp_path):
-    with emulator(tmp_path, "--limits", "rate=1") as (url, proc, log):   # 1 m/s: 1 mm per sample
+    with emulator(tmp_path, *sets("target.demand_rate_m_s=1")) as (url, proc, log):   # 1 m/s: 1 mm per sample
         d = driver(url)
         d.configure()
         assert d.describe()["limits"]["demand_rate_m_s"] == [1.0]
@@ -294,7 +308,7 @@ def test_demand_rate_trip_reset_and_estop(tmp_path):
 
 
 def test_force_limit_trips_on_the_target(tmp_path):
-    with emulator(tmp_path, "--limits", "force=0.01") as (url, proc, log):   # the spring gives ~0.09 N/mm
+    with emulator(tmp_path, *sets("target.force_n=0.01")) as (url, proc, log):   # the spring gives ~0.09 N/mm
         d = driver(url)
         d.configure()
         d.activate()
@@ -306,29 +320,53 @@ def test_force_limit_trips_on_the_target(tmp_path):
     assert "trip" in log.read_text()
 
 
-# -- command line and parsing -------------------------------------------------------------------
+# -- command line and configuration ---------------------------------------------------------------
 def test_register_adds_serve_to_a_cli():
     ap = argparse.ArgumentParser(prog="rig")
     sub = ap.add_subparsers(dest="command")
     serve.register(sub)
-    args = ap.parse_args(["serve", "--port", "0", "--once", "--faults", "drop=0.1", "--set", "run.dt=0.001"])
-    assert args.func is serve.run and args.once and args.overrides == ["run.dt=0.001"]
-    assert args.host == "127.0.0.1" and args.watchdog_ms == 20.0
+    args = ap.parse_args(["serve", "--port", "0", "--once", "--set", "target.faults.drop=0.1",
+                          "--set", "run.dt=0.001"])
+    assert args.func is serve.run and args.once and args.overrides == ["target.faults.drop=0.1", "run.dt=0.001"]
+    assert args.host == "127.0.0.1" and load_config(overrides=args.overrides).target.watchdog_s == 0.020
+    for gone in (["--watchdog-ms", "5"], ["--faults", "drop=0.1"], ["--limits", "rate=1"], ["--rig", "m:f"],
+                 ["--extrapolate-ms", "1"], ["--ramp-ms", "50"], ["--session-timeout", "1"], ["--spin-us", "0"]):
+        with pytest.raises(SystemExit):          # every target setting is a --set target.* key now
+            ap.parse_args(["serve", *gone])
 
 
-def test_parse_faults_and_limits():
-    f = serve.parse_faults("drop=0.05,seed=7,outage=0.5:0.02,outage=1:0.01,late=0.1:0.004")
-    assert f.drop == 0.05 and f.seed == 7 and f.outages == [(0.5, 0.02), (1.0, 0.01)]
+def test_a_bad_configuration_is_one_line_and_exit_2(capsys):
+    for argv, key in ((["--set", "target.watchdog_s=-1"], "target.watchdog_s: "),
+                      (["--set", "target.faults.speed=1"], "target.faults.speed: "),
+                      (["--set", "rig.kind=udp", "--set", "rig.url=udp://127.0.0.1:5"], "rig.kind: ")):
+        assert serve.main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"rig serve: error: {key}") and err.count("\n") == 1, err
+
+
+def test_fault_and_limit_keys():
+    f = load_config(overrides=["target.faults.drop=0.05", "target.faults.seed=7",
+                               "target.faults.outages=[[0.5, 0.02], [1, 0.01]]", "target.faults.late=0.1",
+                               "target.faults.late_s=0.004"]).target.faults
+    assert f.drop == 0.05 and f.seed == 7 and f.outages == ((0.5, 0.02), (1.0, 0.01))
     assert f.late == 0.1 and f.late_s == 0.004 and f.active
-    assert not serve.parse_faults("").active
-    for bad in ("drop=2", "nonsense=1", "outage=1", "drop"):
-        with pytest.raises(ValueError):
-            serve.parse_faults(bad)
-    lim = serve.parse_limits("position=0.02,force=100", {"limits": {"velocity_m_s": 1.5, "force_n": float("inf"),
-                                                                    "position_m": float("inf")}})
+    assert not load_config().target.faults.active
+    for bad in ("drop=2", "nonsense=1", "outages=[[1]]", "drop"):
+        with pytest.raises(ConfigError):
+            load_config(overrides=[f"target.faults.{bad}"])
+    lim = target_limits(load_config(overrides=["target.position_m=0.02", "target.force_n=100",
+                                               "rig.limits.velocity_m_s=1.5", "rig.limits.force_n=inf",
+                                               "rig.limits.position_m=inf"]))
     assert (lim.position_min, lim.position_max, lim.velocity_max, lim.force_max) == (-0.02, 0.02, 1.5, 100.0)
-    with pytest.raises(ValueError):
-        serve.parse_limits("speed=1")
+    with pytest.raises(ConfigError):
+        load_config(overrides=["target.speed=1"])
+    # the tighter of [target] and the rig's own [rig.limits] wins, either way round
+    lim = target_limits(load_config(overrides=["rig.limits.position_m=0.03", "rig.limits.force_n=150",
+                                               "target.velocity_m_s=2"]))
+    assert (lim.position_max, lim.force_max, lim.velocity_max, lim.demand_rate_max) == (0.03, 150.0, 2.0, 10.0)
+    default = target_limits(load_config())
+    assert (default.position_max, default.velocity_max, default.force_max, default.demand_rate_max) == \
+        (0.05, 5.0, 5000.0, 10.0)
 
 
 def test_bad_url_and_options():
@@ -350,7 +388,8 @@ def _ramp_through_dropped_commands(tmp_path, *extra, drop=0.1, n=800, v=0.01):
 
     Returns {j: (status, demand the target applied over the period before sample j)}, j0 and dt.
     """
-    with emulator(tmp_path, "--faults", f"drop_in={drop},seed=3", *extra) as (url, proc, log):
+    faults = sets(f"target.faults.drop_in={drop}", "target.faults.seed=3")
+    with emulator(tmp_path, *faults, *extra) as (url, proc, log):
         d = driver(url)
         d.configure()
         d.activate()
@@ -397,7 +436,7 @@ def test_a_missing_command_continues_the_demand_slope(tmp_path):
 
 
 def test_without_extrapolation_a_missing_command_holds_the_demand(tmp_path):
-    rows, j0, dt, _ = _ramp_through_dropped_commands(tmp_path, "--extrapolate-ms", "0")
+    rows, j0, dt, _ = _ramp_through_dropped_commands(tmp_path, *sets("target.extrapolate_s=0"))
     flagged = _flagged(rows)
     assert len(flagged) >= 20
     held = [rows[k + 1][1] == rows[k][1] for k, _ in flagged]
@@ -405,9 +444,9 @@ def test_without_extrapolation_a_missing_command_holds_the_demand(tmp_path):
 
 
 def test_extrapolation_stops_after_its_horizon(tmp_path):
-    """--extrapolate-ms 1 at 1 kHz: one sample is extrapolated, the second in a row holds it."""
+    """target.extrapolate_s = 1 ms at 1 kHz: one sample is extrapolated, the second in a row holds it."""
     v = 0.01
-    rows, j0, dt, _ = _ramp_through_dropped_commands(tmp_path, "--extrapolate-ms", "1", drop=0.3)
+    rows, j0, dt, _ = _ramp_through_dropped_commands(tmp_path, *sets("target.extrapolate_s=0.001"), drop=0.3)
     second = [k for k, run in _flagged(rows) if run == 2]
     assert len(second) >= 5
     held = [abs(rows[k + 1][1] - rows[k][1]) < 1e-12 for k in second]
