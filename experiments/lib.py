@@ -31,6 +31,7 @@ import numpy as np
 from runner.build import preflight
 from runner.loop import RunResult, run_hybrid_test
 from testconfig import ConfigError, TestConfig, config_hash, load_config
+from tickjit import JitError
 from testconfig.schema import HIL_URL
 
 __all__ = ["experiment_parser", "experiment_setup", "make_config", "RunSpec", "run_all", "Progress",
@@ -100,6 +101,8 @@ def experiment_setup(args, base_config: pathlib.Path, quick: dict) -> tuple[dict
         preflight(cfg)
     except ConfigError as e:
         fail(str(e))
+    except JitError as e:
+        fail(str(e), 1)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     return base, cfg, out
@@ -189,6 +192,8 @@ def run_all(specs: list[RunSpec], n_jobs: int, progress: "Progress | None" = Non
                 preflight(s.cfg)
             except ConfigError as e:
                 fail(str(e))
+            except JitError as e:
+                fail(str(e), 1)
     results: dict[str, RunResult] = {}
     for s in specs:
         if progress is not None:

@@ -10,14 +10,18 @@ import math
 from dataclasses import dataclass
 
 from rig.driver import Status
+from tickjit import njit
 
 __all__ = ["Limits", "limit_flags", "POSITION", "FORCE", "VELOCITY"]
 
-POSITION = int(Status.POSITION_LIMIT)
-FORCE = int(Status.FORCE_LIMIT)
-VELOCITY = int(Status.VELOCITY_LIMIT)
+POSITION = 2     # Status.POSITION_LIMIT (plain ints: the compiled check reads them as constants)
+FORCE = 4        # Status.FORCE_LIMIT
+VELOCITY = 8     # Status.VELOCITY_LIMIT
+assert (POSITION, FORCE, VELOCITY) == (int(Status.POSITION_LIMIT), int(Status.FORCE_LIMIT),
+                                       int(Status.VELOCITY_LIMIT))
 
 
+@njit
 def limit_flags(position: float, force: float, velocity: float, position_min: float, position_max: float,
                 force_max: float, velocity_max: float) -> int:
     """The :class:`~rig.driver.Status` limit flags that one sample trips (0: none).

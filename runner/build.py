@@ -15,22 +15,32 @@ import pathlib
 
 import numpy as np
 
+import tickjit
+from controller.compiled import CompiledController
 from controller.hybrid import HybridController
 from controller.virtual import VirtualSubstructure
 from rig.driver import RigDriver
 from rig.make import make_driver
 from testconfig import ConfigError, TestConfig
 
-__all__ = ["build_controller", "make_rig", "p_gu_of", "load_p_gu", "save_p_gu", "preflight", "tick_fields"]
+__all__ = ["build_controller", "make_rig", "p_gu_of", "load_p_gu", "save_p_gu", "preflight", "tick_fields", "warm_up"]
 
 
-def build_controller(cfg: TestConfig) -> HybridController:
-    """The controller of a configuration (phase STOPPED: start identification or adaptation next)."""
+def build_controller(cfg: TestConfig, compiled: bool | None = None):
+    """The controller of a configuration (phase STOPPED: start identification or adaptation next).
+
+    ``compiled`` (default: unless ``RTHT_NO_JIT=1``) gives the
+    :class:`~controller.compiled.CompiledController`, the implementation;
+    ``False`` the readable reference :class:`~controller.hybrid.HybridController`.
+    """
     M, D, K, G = cfg.virtual.arrays()
     dt = cfg.run.dt
     virtual = VirtualSubstructure(M, D, K, G, dt)
     pf = cfg.peak_filter
-    return HybridController(
+    if compiled is None:
+        compiled = tickjit.enabled()
+    cls = CompiledController if compiled else HybridController
+    return cls(
         virtual, omega0=cfg.omega0, f_ext_amp=cfg.excitation.amplitude_n, dt=dt,
         supervisor=cfg.supervisor.params(cfg.adaptation.mu_init), supervised=cfg.supervisor.enabled,
         n_harmonics=cfg.adaptation.n_harmonics, peak_q=pf.q if pf.enabled else None,
@@ -38,9 +48,35 @@ def build_controller(cfg: TestConfig) -> HybridController:
         hold_after_glitch_s=cfg.adaptation.hold_after_glitch_s, hold_share_max=cfg.adaptation.hold_share_max)
 
 
-def make_rig(cfg: TestConfig) -> RigDriver:
-    """The rig ``rig.kind`` names: the embedded simulated rig or the HIL target at ``rig.url``."""
-    return make_driver(cfg)
+def make_rig(cfg: TestConfig, compiled: bool | None = None) -> RigDriver:
+    """The rig ``rig.kind`` names: the embedded simulated rig (compiled or its reference) or the HIL target."""
+    return make_driver(cfg, compiled=compiled)
+
+
+def warm_up(cfg: TestConfig) -> None:
+    """Compile the tick of this configuration's controller, rig and loop now (numba caches it on disk).
+
+    Raises
+    ------
+    tickjit.JitError
+        One line, when numba cannot compile one of them.
+    """
+    if not tickjit.enabled():
+        return
+    from runner import kernel as RK
+    ctrl = build_controller(cfg)
+    ctrl.warm_up()
+    if cfg.rig.kind != "sim":
+        return
+    rig = make_driver(cfg)
+    rig.configure()
+    rig.warm_up()
+    o = ctrl.layout.offset
+    offsets = np.array([o["t"], o["phase"], o["status"], o["lateness"], o["compute_time"]], dtype=np.int64)
+    tickjit.compiled("the runner's compiled loop", RK.run_block, ctrl.kernel, rig.kernel,
+                     np.zeros((0, ctrl.layout.width)), 0, np.inf, 0.0, offsets, np.full(5, np.inf), 0.0,
+                     np.zeros(2, dtype=np.int64))
+    rig.close()
 
 
 def tick_fields(cfg_or_layout):
@@ -126,9 +162,11 @@ def preflight(cfg: TestConfig) -> np.ndarray | None:
     ------
     ConfigError
         One line naming the key (or the file) at fault.
+    tickjit.JitError
+        One line, when numba cannot compile the tick (see :func:`warm_up`).
     """
     try:
-        controller = build_controller(cfg)
+        controller = build_controller(cfg, compiled=False)
         if cfg.identification.source == "identify":
             ident = cfg.identification
             controller.start_identification(ident.amplitude_m, ident.settle_s, ident.record_s)
@@ -142,7 +180,8 @@ def preflight(cfg: TestConfig) -> np.ndarray | None:
             raise _as_config_error(e, "identification") from None
     if cfg.rig.kind == "sim":
         try:
-            make_driver(cfg)           # loads and compiles the model, binds the drive, resolves the events
+            make_driver(cfg, compiled=False)   # loads and compiles the model, binds the drive, resolves the events
         except (ValueError, TypeError) as e:
             raise _as_config_error(e, "rig") from None
+    warm_up(cfg)                               # the compiled tick: a numba failure is one JitError line, now
     return p_gu

@@ -83,12 +83,27 @@ class _Stop(Exception):
 
 
 class _Rows:
-    """Tick rows in blocks: each full block goes to the log and to the metrics."""
+    """Tick rows in blocks: each full block goes to the log and to the metrics.
+
+    Events go through :meth:`event`, which hands the pending rows over first,
+    so that the log stays in time order.
+    """
 
     def __init__(self, width: int, logger, metrics: RunMetrics):
         self.block = np.zeros((BLOCK_TICKS, width))
         self.n = 0
         self.logger, self.metrics = logger, metrics
+
+    def free(self) -> np.ndarray:
+        """The rows still free in the block (a full block is handed over first)."""
+        if self.n == BLOCK_TICKS:
+            self.flush()
+        return self.block[self.n:]
+
+    def event(self, t: float, kind: str, message: str, **data) -> None:
+        if self.logger is not None:
+            self.flush()
+            self.logger.event(t, kind, message, **data)
 
     def next(self) -> np.ndarray:
         """The next row to fill; it is kept only once :meth:`commit` is called."""
@@ -111,7 +126,8 @@ class _Rows:
 
 def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, *, p_gu=None,
                     realtime: bool = False, log: bool | None = None, progress=None, rig: RigDriver | None = None,
-                    identify_only: bool = False, meta: dict | None = None, y_amp: float | None = None) -> RunResult:
+                    identify_only: bool = False, meta: dict | None = None, y_amp: float | None = None,
+                    compiled: bool | None = None) -> RunResult:
     """Run one hybrid test.
 
     Parameters
@@ -126,6 +142,7 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
     identify_only : stop after the identification phase.
     meta : extra entries of the log's ``run`` metadata.
     y_amp : normalization of the ``*_rel`` metrics [m] (default: :func:`runner.metrics.y_amp_vir`).
+    compiled : run the compiled tick (default: unless ``RTHT_NO_JIT=1``) or the readable reference.
 
     Returns
     -------
@@ -133,7 +150,7 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
     """
     dt = cfg.run.dt
     name = cfg.run.name
-    controller = build_controller(cfg)
+    controller = build_controller(cfg, compiled=compiled)
     layout = controller.layout
     if p_gu is None:
         p_gu = p_gu_of(cfg)
@@ -142,7 +159,7 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
         n_theta = controller.basis.n_theta
         if p_gu.shape != (n_theta, n_theta):
             raise ValueError(f"identification: P_gu must be {n_theta}x{n_theta}, got shape {p_gu.shape}")
-    rig = rig if rig is not None else make_rig(cfg)
+    rig = rig if rig is not None else make_rig(cfg, compiled=compiled)
     y_amp = y_amp_vir(cfg) if y_amp is None else float(y_amp)
     metrics = RunMetrics(layout, dt, cfg.excitation.frequency_hz, y_amp=y_amp, demand_limit_m=demand_limit(cfg))
     want_log = cfg.log.enabled if log is None else log
@@ -215,8 +232,7 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
         finally:
             rows.flush()
             for t, kind, msg in _drain(rig):
-                if logger:
-                    logger.event(t, kind, msg)
+                rows.event(t, kind, msg)
             try:
                 rig.close()                           # deactivate = the rig's safe state
             except Exception as e:                    # a lost target cannot be told
@@ -282,16 +298,92 @@ def _rest(rig, cmd, controller, rows: _Rows, duration_s, pacer) -> None:
 
 
 def _run_phase(rig, cmd, ctrl, rows: _Rows, logger, pacer, n_ticks, stats, cfg: TestConfig, progress, done, total):
-    """The hot loop of one phase."""
+    """One phase: the compiled loop when controller and rig are both compiled, else tick by tick in Python."""
+    from controller.compiled import CompiledController
+    from rig.sim.compiled import CompiledSimRig
+    if isinstance(ctrl, CompiledController) and isinstance(rig, CompiledSimRig) and rig.n_iface == 1:
+        _run_phase_compiled(rig, ctrl, rows, pacer, n_ticks, stats, cfg, progress, done, total)
+    else:
+        _run_phase_python(rig, cmd, ctrl, rows, pacer, n_ticks, stats, cfg, progress, done, total)
+
+
+def _limits(cfg: TestConfig) -> tuple[float, float, float, float, float]:
+    s = cfg.safety
+    return cfg.run.divergence_gap_m, s.position_m, s.force_n, s.velocity_m_s, -s.energy_out_j
+
+
+def _diverged(ctrl, t: float, div: float) -> _Stop:
+    g0 = float(np.max(np.abs(ctrl.gap)))
+    return _Stop("diverged", f"|gap| = {g0:.4g} m exceeds run.divergence_gap_m = {div} m at t = {t:.4f} s: "
+                             "diverged, stopped" if g0 == g0 else f"gap is NaN at t = {t:.4f} s: stopped")
+
+
+def _run_phase_compiled(rig, ctrl, rows: _Rows, pacer, n_ticks, stats, cfg, progress, done, total):
+    """The phase in blocks of compiled ticks (runner.kernel.run_block); one tick per deadline in real time."""
+    from runner import kernel as RK
+    layout = ctrl.layout
+    o = layout.offset
+    offsets = np.array([o["t"], o["phase"], o["status"], o["lateness"], o["compute_time"]], dtype=np.int64)
+    div, pos_lim, f_lim, v_lim, e_lim = lim = _limits(cfg)
+    limits = np.array(lim)
+    phase_f = float(ctrl.phase)
+    ts = np.zeros(2, dtype=np.int64)
+    ck = ctrl.kernel
+    perf = time.perf_counter
+    t_phase = perf()
+    k0 = ctrl.k
+    report_every = max(1, n_ticks // 200)
+    next_report = 0
+    try:
+        while ctrl.k < n_ticks:
+            if rig.tripped:                  # as tick by tick: the controller steps, the write raises SafetyStop
+                m = rig.read()
+                ctrl.step(m.position, m.force, rows.next())
+                rig.write(Command(position_demand=np.array(ctrl.u, dtype=float)))
+            lateness = 0.0
+            free = rows.free()
+            if pacer is not None:
+                timing = pacer.wait()
+                lateness = timing.lateness_s
+                if timing.skipped:
+                    rows.event(rig.read().t, "overrun", f"tick {lateness * 1e6:.0f} us late: "
+                               f"{timing.skipped} deadline(s) skipped, no catch-up burst",
+                               skipped=timing.skipped, lateness_s=lateness)
+                free = rows.free()[:1]
+            j, why, rc = RK.run_block(ck, rig.kernel, free, n_ticks, rig.scenario.next_t, phase_f, offsets, limits,
+                                      lateness, ts)
+            rows.n += j
+            if j:
+                rig.after_steps(rc, j)
+            if pacer is not None and j:
+                pacer.mark_done()
+            if why == RK.NOISE:
+                rig.refill()
+            elif why == RK.EVENT_DUE:
+                rig.apply_due_events()
+            elif why == RK.DIVERGED:
+                raise _diverged(ctrl, rig.read().t, div)
+            elif why == RK.SAFETY:
+                _interlocks(rig.read(), ctrl, pos_lim, f_lim, v_lim, e_lim)
+            if ctrl.k - k0 >= next_report:
+                next_report += report_every
+                for ev in rig.events():
+                    rows.event(*ev)
+                if progress is not None:
+                    progress((done + ctrl.k - k0) / total, f"t = {rig.read().t:7.2f} s")
+    finally:
+        stats["loop_s"] += perf() - t_phase
+        stats["loop_ticks"] += ctrl.k - k0
+
+
+def _run_phase_python(rig, cmd, ctrl, rows: _Rows, pacer, n_ticks, stats, cfg: TestConfig, progress, done, total):
+    """The hot loop of one phase, tick by tick."""
     read, write, step = rig.read, rig.write, ctrl.step
     demand = cmd.position_demand
     layout = ctrl.layout
     o_t, o_phase, o_st = layout.offset["t"], layout.offset["phase"], layout.offset["status"]
     o_late, o_comp = layout.offset["lateness"], layout.offset["compute_time"]
-    safety = cfg.safety
-    div = cfg.run.divergence_gap_m
-    pos_lim, f_lim, v_lim = safety.position_m, safety.force_n, safety.velocity_m_s
-    e_lim = -safety.energy_out_j
+    div, pos_lim, f_lim, v_lim, e_lim = _limits(cfg)
     check_safety = any(math.isfinite(x) for x in (pos_lim, f_lim, v_lim, e_lim))
     report_every = max(1, n_ticks // 200)
     lateness = compute = 0.0
@@ -310,10 +402,10 @@ def _run_phase(rig, cmd, ctrl, rows: _Rows, logger, pacer, n_ticks, stats, cfg: 
             if pacer is not None:
                 timing = pacer.wait()
                 lateness = timing.lateness_s
-                if timing.skipped and logger:     # every skip-ahead is on record
-                    logger.event(rig.read().t, "overrun", f"tick {lateness * 1e6:.0f} us late: "
-                                 f"{timing.skipped} deadline(s) skipped, no catch-up burst",
-                                 skipped=timing.skipped, lateness_s=lateness)
+                if timing.skipped:                # every skip-ahead is on record
+                    rows.event(rig.read().t, "overrun", f"tick {lateness * 1e6:.0f} us late: "
+                               f"{timing.skipped} deadline(s) skipped, no catch-up burst",
+                               skipped=timing.skipped, lateness_s=lateness)
             t0 = perf()
             m = read()
             if m.status & stale_flag:          # no new sample in time: hold the demand
@@ -323,12 +415,11 @@ def _run_phase(rig, cmd, ctrl, rows: _Rows, logger, pacer, n_ticks, stats, cfg: 
             if m.t - t_prev > 1.5 * dt:        # the rig's clock ran ahead (samples missed)
                 missed = int(round((m.t - t_prev) / dt)) - 1
                 ctrl.skip(min(missed, n_ticks - 1 - ctrl.k), m.force)
-                if logger:
-                    held = ctrl.hold_ticks if ctrl.phase == ADAPTATION else 0
-                    logger.event(m.t, "skip", f"{missed} rig sample(s) without a measurement: virtual "
-                                 "substructure advanced with the last force held"
-                                 + (f"; adaptation held for {held} tick(s)" if held else ""),
-                                 missed=missed, hold_ticks=held)
+                held = ctrl.hold_ticks if ctrl.phase == ADAPTATION else 0
+                rows.event(m.t, "skip", f"{missed} rig sample(s) without a measurement: virtual "
+                           "substructure advanced with the last force held"
+                           + (f"; adaptation held for {held} tick(s)" if held else ""),
+                           missed=missed, hold_ticks=held)
             t_prev = m.t
             if m.status & held_flag:           # the rig held its demand (our command was late)
                 ctrl.hold_adaptation()
@@ -343,19 +434,15 @@ def _run_phase(rig, cmd, ctrl, rows: _Rows, logger, pacer, n_ticks, stats, cfg: 
             row[o_late] = lateness
             row[o_comp] = compute
             rows.commit()
-            g0 = float(np.max(np.abs(ctrl.gap)))
-            if not g0 <= div:                  # also catches NaN; the tick is on record
-                raise _Stop("diverged", f"|gap| = {g0:.4g} m exceeds run.divergence_gap_m = {div} m "
-                                        f"at t = {m.t:.4f} s: diverged, stopped" if g0 == g0 else
-                                        f"gap is NaN at t = {m.t:.4f} s: stopped")
+            if not float(np.max(np.abs(ctrl.gap))) <= div:     # also catches NaN; the tick is on record
+                raise _diverged(ctrl, m.t, div)
             if check_safety:
                 _interlocks(m, ctrl, pos_lim, f_lim, v_lim, e_lim)
             if pacer is not None:
                 pacer.mark_done()
             if i % report_every == 0:
                 for ev in rig.events():
-                    if logger:
-                        logger.event(*ev)
+                    rows.event(*ev)
                 if progress is not None:
                     progress((done + i) / total, f"t = {m.t:7.2f} s")
     finally:

@@ -94,30 +94,32 @@ def test_the_tick_is_the_papers_equations_in_order(numerical_cfg, supervised, n_
     cfg = numerical_cfg(f"supervisor.enabled={str(supervised).lower()}",
                         f"adaptation.n_harmonics={n_harmonics}", "gap_rate.cutoff_hz=500",
                         "excitation.ramp_s=0.01", "supervisor.p_lim=-0.001")
-    a = build_controller(cfg)
     rng = np.random.default_rng(1)
     n_theta = 2 * n_harmonics
     P = np.eye(n_theta) * 0.01 + 0.002 * rng.standard_normal((n_theta, n_theta))
-    a.start_adaptation(P)
-    b = _Transcription(a, P)
-    row = a.layout.new_row()
-    y = np.zeros(1)
-    f = np.zeros(1)
-    for k in range(3000):
-        # a synthetic plant response: some harmonic content plus noise
-        y[0] = 1e-3 * math.sin(314.159 * k * 1e-4 + 0.3) + 1e-5 * rng.standard_normal()
-        f[0] = 0.5 * math.cos(314.159 * k * 1e-4) + 0.01 * rng.standard_normal()
-        ua = a.step(y, f, row)[0]
-        ub, sig = b.step(k, float(y[0]), float(f[0]))
-        assert ub == pytest.approx(ua, rel=1e-9, abs=1e-15)
-    np.testing.assert_allclose(b.theta, a.theta, rtol=1e-9, atol=1e-15)
-    np.testing.assert_allclose(b.x, a.virtual.x, rtol=1e-9, atol=1e-15)
-    assert b.e == pytest.approx(a.e_in, rel=1e-9)
-    assert b.a_mu == a.supervisor.a_mu and b.a_g == a.supervisor.a_gamma
-    for name, v in sig.items():       # the row holds the tick's signals (controller.record)
-        assert row[a.layout.offset[name]] == pytest.approx(v, rel=1e-9, abs=1e-15), name
-    np.testing.assert_allclose(row[a.layout.slice("theta")], b.theta, rtol=1e-9, atol=1e-15)
-    assert a.supervisor.violations > 0 or not supervised
+    for a in (build_controller(cfg, compiled=False), build_controller(cfg)):     # the reference, the compiled
+        a.start_adaptation(P)
+        b = _Transcription(build_controller(cfg, compiled=False), P)
+        row = a.layout.new_row()
+        y = np.zeros(1)
+        f = np.zeros(1)
+        rng = np.random.default_rng(1)
+        rng.standard_normal((n_theta, n_theta))       # the draws of P: the inputs follow them, as they did
+        for k in range(3000):
+            # a synthetic plant response: some harmonic content plus noise
+            y[0] = 1e-3 * math.sin(314.159 * k * 1e-4 + 0.3) + 1e-5 * rng.standard_normal()
+            f[0] = 0.5 * math.cos(314.159 * k * 1e-4) + 0.01 * rng.standard_normal()
+            ua = a.step(y, f, row)[0]
+            ub, sig = b.step(k, float(y[0]), float(f[0]))
+            assert ub == pytest.approx(ua, rel=1e-9, abs=1e-15)
+        np.testing.assert_allclose(b.theta, a.theta, rtol=1e-9, atol=1e-15)
+        np.testing.assert_allclose(b.x, a.virtual.x, rtol=1e-9, atol=1e-15)
+        assert b.e == pytest.approx(a.e_in, rel=1e-9)
+        assert b.a_mu == a.supervisor.a_mu and b.a_g == a.supervisor.a_gamma
+        for name, v in sig.items():       # the row holds the tick's signals (controller.record)
+            assert row[a.layout.offset[name]] == pytest.approx(v, rel=1e-9, abs=1e-15), name
+        np.testing.assert_allclose(row[a.layout.slice("theta")], b.theta, rtol=1e-9, atol=1e-15)
+        assert a.supervisor.violations > 0 or not supervised
 
 
 def test_log_holds_every_field_of_every_tick(numerical_cfg, numerical_p_gu, tmp_path):
@@ -221,7 +223,7 @@ def test_scenario_change_during_a_run_is_logged(numerical_cfg, numerical_p_gu, t
 def test_skip_keeps_the_virtual_time_locked_to_the_rig(numerical_cfg):
     """Missed samples: the virtual component integrates on, the tick counter follows the rig's clock."""
     cfg = numerical_cfg()
-    a, b = build_controller(cfg), build_controller(cfg)
+    a, b = build_controller(cfg, compiled=False), build_controller(cfg, compiled=False)
     P = np.eye(2) * 0.01
     a.start_adaptation(P)
     b.start_adaptation(P)
@@ -249,7 +251,7 @@ def test_skip_keeps_the_peak_filter_locked_to_the_rig(numerical_cfg):
     """
     cfg = numerical_cfg("adaptation.mu_init=1e-12", "supervisor.enabled=false")
     assert cfg.peak_filter.enabled
-    a, b = build_controller(cfg), build_controller(cfg)
+    a, b = build_controller(cfg, compiled=False), build_controller(cfg, compiled=False)
     P = np.array([[0.5, -0.2], [0.2, 0.5]])
     for c in (a, b):
         c.start_adaptation(P)
@@ -271,8 +273,9 @@ def test_skip_keeps_the_peak_filter_locked_to_the_rig(numerical_cfg):
 def test_a_glitch_holds_theta_and_the_supervisor(numerical_cfg):
     """After a skip (or a target that held its demand) theta and a_mu / a_gamma stay put for
     adaptation.hold_after_glitch_s, then the adaptation resumes; without it nothing is held."""
-    c = build_controller(numerical_cfg("adaptation.hold_after_glitch_s=0.002", "supervisor.p_lim=-1e-6"))
-    r = build_controller(numerical_cfg("supervisor.p_lim=-1e-6"))       # the same, without holds
+    c = build_controller(numerical_cfg("adaptation.hold_after_glitch_s=0.002", "supervisor.p_lim=-1e-6"),
+                         compiled=False)
+    r = build_controller(numerical_cfg("supervisor.p_lim=-1e-6"), compiled=False)       # the same, without holds
     assert c.hold_ticks == 20 and r.hold_ticks == 0                     # 2 ms at 10 kHz
     f = 0.3
     for x in (c, r):
@@ -304,7 +307,7 @@ def test_a_glitch_holds_theta_and_the_supervisor(numerical_cfg):
 
 
 def test_no_hold_during_identification(numerical_cfg):
-    c = build_controller(numerical_cfg("adaptation.hold_after_glitch_s=0.01"))
+    c = build_controller(numerical_cfg("adaptation.hold_after_glitch_s=0.01"), compiled=False)
     c.start_identification(1e-4, 0.1, 0.05)
     c.skip(3, np.zeros(1))
     c.hold_adaptation()

@@ -3,11 +3,12 @@
 The layers (docs/design.md):
 
 * ``testconfig`` - the typed configuration: imports nothing of the project;
+* ``tickjit`` - the compiled tick's decorator (numba, ``RTHT_NO_JIT``): nothing of the project;
 * ``models_mjcf`` - the MuJoCo models: nothing of the project;
-* ``controller`` - the algorithms: ``testconfig`` (parameter records) only, and no I/O;
-* ``rig`` - the driver interface, the simulated rig, the HIL side: ``testconfig``, ``models_mjcf``;
+* ``controller`` - the algorithms: ``testconfig`` (parameter records) and ``tickjit`` only, and no I/O;
+* ``rig`` - the driver interface, the simulated rig, the HIL side: ``testconfig``, ``models_mjcf``, ``tickjit``;
   never ``controller`` or ``runner``;
-* ``runlog`` - the MCAP log: nothing of the project;
+* ``runlog`` - the MCAP log: ``tickjit`` only;
 * ``runner`` - builds and runs a test: the only package that sees controller, rig and log together;
 * ``rigcli``, ``experiments``, ``benchmarks``, ``tests`` - the users of all the above.
 """
@@ -20,19 +21,20 @@ import sys
 import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
-OURS = {"testconfig", "models_mjcf", "controller", "rig", "runlog", "runner", "rigcli", "experiments",
+OURS = {"testconfig", "tickjit", "models_mjcf", "controller", "rig", "runlog", "runner", "rigcli", "experiments",
         "benchmarks", "tests"}
 
 #: package -> the packages of ours it may import
 ALLOWED = {
     "testconfig": set(),
+    "tickjit": set(),
     "models_mjcf": set(),
-    "controller": {"testconfig"},
-    "rig": {"testconfig", "models_mjcf"},
-    "runlog": set(),
-    "runner": {"testconfig", "models_mjcf", "controller", "rig", "runlog"},
-    "rigcli": {"testconfig", "models_mjcf", "controller", "rig", "runlog", "runner"},
-    "experiments": {"testconfig", "models_mjcf", "controller", "rig", "runlog", "runner"},
+    "controller": {"testconfig", "tickjit"},
+    "rig": {"testconfig", "models_mjcf", "tickjit"},
+    "runlog": {"tickjit"},
+    "runner": {"testconfig", "models_mjcf", "controller", "rig", "runlog", "tickjit"},
+    "rigcli": {"testconfig", "models_mjcf", "controller", "rig", "runlog", "runner", "tickjit"},
+    "experiments": {"testconfig", "models_mjcf", "controller", "rig", "runlog", "runner", "tickjit"},
 }
 #: modules no algorithm may touch: no MuJoCo, sockets, clocks, files or processes in controller/
 NO_IO = {"mujoco", "socket", "select", "time", "os", "pathlib", "subprocess", "io", "shutil", "tempfile",

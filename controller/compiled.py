@@ -1,0 +1,207 @@
+"""The compiled controller: :class:`HybridController`'s interface, its tick run by :mod:`controller.kernel`.
+
+:class:`CompiledController` is what the runner drives. It builds the
+reference :class:`~controller.hybrid.HybridController` (so construction,
+validation and the coefficients are the reference's own: the exact ZOH
+matrices, the peak filter's sections, P_gu's eigenvalue), and at the start of
+each phase packs that controller's state into a :class:`~controller.kernel.CtrlKernel`
+(:func:`kernel_of`). From then on the kernel is the implementation: every
+tick, skip and hold runs compiled, and the signals the runner reads come
+from the kernel's arrays. The reference's arrays that hold state (theta, the
+virtual state, the identification record) are shared with the kernel, so the
+identification fit and ``theta`` read the same memory.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from controller import kernel as K
+from controller.hybrid import HybridController
+from tickjit import compiled
+from controller.record import ADAPTATION, IDENTIFICATION
+
+__all__ = ["CompiledController", "kernel_of"]
+
+_LMS_SMALL_LIMIT = 16
+
+
+def kernel_of(c: HybridController) -> K.CtrlKernel:
+    """The kernel arrays of controller ``c`` in its present state (see :mod:`controller.kernel`)."""
+    ni, nd = c.n_iface, c.virtual.n_dof
+    nth = c.basis.n_theta
+    sup, rate, lms, ident, peak = c.supervisor, c.rate, c.lms, c.identifier, c.peak
+    p = c.params
+    lp = rate._lp
+    f = np.zeros(K.F_SIZE)
+    f[K.F_DT], f[K.F_INV_DT], f[K.F_OMEGA0], f[K.F_RAMP_S] = c.dt, rate._inv_dt, c.omega0, c.ramp_s
+    if lp is not None:
+        f[K.F_LP_ALPHA], f[K.F_LP_BETA] = lp.alpha, lp._beta
+    f[K.F_MU_INIT], f[K.F_B_MU], f[K.F_DA_MU_DOWN] = p.mu_init, p.b_mu, p.da_mu_down
+    f[K.F_DA_GAMMA_UP], f[K.F_DA_GAMMA_DOWN], f[K.F_GAMMA_MAX] = p.da_gamma_up, p.da_gamma_down, p.gamma_max
+    f[K.F_B_GAMMA], f[K.F_P_LIM] = p.b_gamma, p.p_lim
+    f[K.F_HOLD_SHARE], f[K.F_HOLD_CAP] = sup.hold_share_max, float(sup.hold_capacity_ticks)
+    f[K.F_LAM_MAX] = lms.lambda_max if lms is not None else 1.0
+    f[K.F_ID_AMP] = ident.amplitude if ident is not None else 0.0
+    i = np.zeros(K.I_SIZE, dtype=np.int64)
+    i[K.I_NI], i[K.I_ND], i[K.I_NTH], i[K.I_NOM] = ni, nd, nth, len(c.omegas)
+    i[K.I_HAS_LP], i[K.I_ENABLED], i[K.I_HOLD_CAP] = lp is not None, sup.enabled, sup.hold_capacity_ticks
+    i[K.I_PEAK] = K.PEAK_NONE if peak is None else (K.PEAK_SINGLE if peak._single else K.PEAK_MULTI)
+    i[K.I_NS] = 0 if peak is None else len(peak.sections)
+    i[K.I_PHASE] = K.ADAPTATION if c.phase == ADAPTATION else K.IDENTIFICATION
+    if ident is not None:
+        i[K.I_ID_NTICKS], i[K.I_ID_NSEG], i[K.I_ID_NSETTLE] = ident.n_ticks, ident.n_segment, ident.n_settle
+        i[K.I_ID_NRECORD], i[K.I_ID_NRAMP] = ident.n_record, ident.n_ramp
+    i[K.I_LMS] = K.LMS_TINY if nth == 2 else (K.LMS_SMALL if nth <= _LMS_SMALL_LIMIT else K.LMS_LARGE)
+    b = c.basis
+    i[K.I_BASIS] = K.BASIS_SINGLE if b._single else (K.BASIS_SCALAR if b._scalar else K.BASIS_VECTOR)
+    o = c.layout.offset
+    for name, key in (("O_FEXT", "f_ext"), ("O_YVIR", "y_vir"), ("O_YEXP", "y_exp"), ("O_GAP", "gap"),
+                      ("O_GR", "gap_rate"), ("O_FORCE", "force"), ("O_U", "u"), ("O_UFF", "u_ff"),
+                      ("O_PIN", "power_in"), ("O_EIN", "energy_in"), ("O_MU", "mu"), ("O_MUBAR", "mu_bar"),
+                      ("O_GAMMA", "gamma"), ("O_NU", "nu"), ("O_AMU", "a_mu"), ("O_AGAM", "a_gamma"),
+                      ("O_VIOL", "violation"), ("O_THETA", "theta")):
+        i[getattr(K, "I_" + name)] = o[key]
+    s = np.zeros(K.S_SIZE)
+    s[K.S_P_IN], s[K.S_E_IN], s[K.S_MU], s[K.S_GAMMA] = c.monitor.p_in, c.monitor.e_in, c.mu, c.gamma
+    s[K.S_MU_BAR], s[K.S_NU], s[K.S_A_MU], s[K.S_A_GAMMA] = c.mu_bar, c.nu, sup.a_mu, sup.a_gamma
+    s[K.S_HOLD_BUDGET], s[K.S_SUP_MU], s[K.S_SUP_GAMMA] = sup._hold_budget, sup.mu, sup.gamma
+    n = np.zeros(K.N_SIZE, dtype=np.int64)
+    n[K.N_K], n[K.N_PRIMED], n[K.N_VIOLATED], n[K.N_HELD] = c.k, rate._primed, sup.violated, sup.held
+    n[K.N_VIOLATIONS], n[K.N_HELD_TICKS] = sup.violations, sup.held_ticks
+    n[K.N_HELD_VIOLATIONS], n[K.N_HOLDS_CUT], n[K.N_HOLD_LEFT] = sup.held_violations, sup.holds_cut, sup._hold_left
+    if ni == 1:
+        prev = np.array([rate._prev])
+        lps = np.array([lp._y if lp is not None else 0.0])
+    else:
+        prev = np.array(rate._prevl if rate._loop else rate._prevv, dtype=float)
+        lps = np.array((lp._yl if lp._loop else lp._yv) if lp is not None else np.zeros(ni), dtype=float)
+    ns = 0 if peak is None else len(peak.sections)
+    s1 = np.zeros((ns, ni))
+    s2 = np.zeros((ns, ni))
+    for q, st in enumerate(peak._stages if peak is not None else ()):
+        if ni == 1:
+            s1[q, 0], s2[q, 0] = st._s1, st._s2
+        else:
+            s1[q], s2[q] = (st._s1l, st._s2l) if st._loop else (st._s1v, st._s2v)
+    sections = np.array(peak.sections, dtype=float).reshape(ns, 5) if peak is not None else np.zeros((0, 5))
+    return K.CtrlKernel(
+        f=f, i=i, omegas=np.array(c.omegas, dtype=float), f_ext_amp=c.f_ext_amp.copy(), G=c.virtual.G.copy(),
+        phi=np.ascontiguousarray(c.virtual._phi), P=(lms.p_gu.copy() if lms is not None else np.zeros((nth, nth))),
+        sections=sections, s=s, n=n, x=c.virtual.x, theta=(lms.theta if lms is not None else np.zeros(nth)),
+        prev=prev, lp=lps, s1=s1, s2=s2, gap=np.array(c.gap, dtype=float).reshape(ni),
+        gap_rate=np.array(c.gap_rate, dtype=float).reshape(ni), u_ff=np.array(c.u_ff, dtype=float).reshape(ni),
+        u=np.array(c.u, dtype=float).reshape(ni), f_ext=np.array(c.f_ext, dtype=float).reshape(nd),
+        y_vir=np.array(c.y_vir, dtype=float).reshape(ni), W=np.zeros((ni, nth)), wg=np.zeros(nth), zb=np.zeros(nth),
+        tmp_in=np.zeros(ni), tmp_out=np.zeros(ni), z=np.zeros(2 * nd + ni + nd),
+        rec=ident._rec if ident is not None else np.zeros((1, 1, 1)),
+        seen=ident._seen if ident is not None else np.zeros((1, 1), dtype=np.bool_))
+
+
+class _SupervisorView:
+    """The supervisor's counters as the kernel holds them (read-only)."""
+
+    def __init__(self, k: K.CtrlKernel, enabled: bool, params):
+        self._k, self.enabled, self.params = k, enabled, params
+
+    a_mu = property(lambda self: float(self._k.s[K.S_A_MU]))
+    a_gamma = property(lambda self: float(self._k.s[K.S_A_GAMMA]))
+    mu = property(lambda self: float(self._k.s[K.S_SUP_MU]))
+    gamma = property(lambda self: float(self._k.s[K.S_SUP_GAMMA]))
+    violations = property(lambda self: int(self._k.n[K.N_VIOLATIONS]))
+    violated = property(lambda self: bool(self._k.n[K.N_VIOLATED]))
+    held = property(lambda self: bool(self._k.n[K.N_HELD]))
+    held_ticks = property(lambda self: int(self._k.n[K.N_HELD_TICKS]))
+    held_violations = property(lambda self: int(self._k.n[K.N_HELD_VIOLATIONS]))
+    holds_cut = property(lambda self: int(self._k.n[K.N_HOLDS_CUT]))
+
+
+class CompiledController:
+    """:class:`HybridController`'s interface with the tick compiled.
+
+    Parameters
+    ----------
+    *args, **kwargs
+        Those of :class:`~controller.hybrid.HybridController`.
+    """
+
+    def __init__(self, *args, **kwargs):
+        self.ref = HybridController(*args, **kwargs)
+        r = self.ref
+        self.dt, self.n_iface, self.omega0, self.omegas = r.dt, r.n_iface, r.omega0, r.omegas
+        self.layout, self.basis, self.virtual, self.params = r.layout, r.basis, r.virtual, r.params
+        self.hold_ticks = r.hold_ticks
+        self._pack()
+
+    def _pack(self) -> None:
+        self.kernel = k = kernel_of(self.ref)
+        self.supervisor = _SupervisorView(k, self.ref.supervisor.enabled, self.ref.params)
+
+    # -- phases (the reference's, then packed) --------------------------------------
+    def start_identification(self, amplitude: float, settle_s: float, record_s: float, ramp_s: float = 1.0):
+        ident = self.ref.start_identification(amplitude, settle_s, record_s, ramp_s)
+        self._pack()
+        return ident
+
+    def start_adaptation(self, p_gu: np.ndarray) -> None:
+        self.ref.start_adaptation(p_gu)
+        self._pack()
+
+    @property
+    def identifier(self):
+        """The reference's identifier; its record is the kernel's (shared arrays)."""
+        ident = self.ref.identifier
+        if ident is not None:
+            ident._result = None          # the kernel recorded behind its back: fit again
+        return ident
+
+    @property
+    def lms(self):
+        return self.ref.lms
+
+    @property
+    def phase(self) -> int:
+        return self.ref.phase
+
+    # -- the tick ------------------------------------------------------------------
+    def step(self, y_exp: np.ndarray, force: np.ndarray, row: np.ndarray | None = None) -> np.ndarray:
+        """One tick (compiled); returns the demand ``u`` (a buffer reused by the next call)."""
+        if row is None:
+            row = self.layout.new_row()
+        K.tick(self.kernel, y_exp, force, row)
+        return self.kernel.u
+
+    def warm_up(self) -> None:
+        """Compile the kernels now (on copies: the state does not move); a numba failure is a JitError."""
+        k = K.CtrlKernel(*(a.copy() for a in self.kernel))
+        k.i[K.I_PHASE] = K.ADAPTATION          # a valid tick whatever the phase (all of tick compiles at once)
+        ni = self.n_iface
+        compiled("the controller's tick", K.tick, k, np.zeros(ni), np.zeros(ni), self.layout.new_row())
+        compiled("the controller's skip", K.skip, k, 1, np.zeros(ni), 0)
+        compiled("the controller's hold", K.hold, k, 0)
+
+    def skip(self, n: int, force) -> None:
+        K.skip(self.kernel, int(n), np.atleast_1d(np.asarray(force, dtype=float)), self.hold_ticks)
+
+    def hold_adaptation(self) -> None:
+        if self.hold_ticks:
+            K.hold(self.kernel, self.hold_ticks)
+
+    # -- the signals of the last tick -------------------------------------------------
+    k = property(lambda self: int(self.kernel.n[K.N_K]))
+    gap = property(lambda self: self.kernel.gap)
+    gap_rate = property(lambda self: self.kernel.gap_rate)
+    u = property(lambda self: self.kernel.u)
+    u_ff = property(lambda self: self.kernel.u_ff)
+    y_vir = property(lambda self: self.kernel.y_vir)
+    f_ext = property(lambda self: self.kernel.f_ext)
+    theta = property(lambda self: self.kernel.theta)
+    p_in = property(lambda self: float(self.kernel.s[K.S_P_IN]))
+    e_in = property(lambda self: float(self.kernel.s[K.S_E_IN]))
+    mu = property(lambda self: float(self.kernel.s[K.S_MU]))
+    gamma = property(lambda self: float(self.kernel.s[K.S_GAMMA]))
+    mu_bar = property(lambda self: float(self.kernel.s[K.S_MU_BAR]))
+    nu = property(lambda self: float(self.kernel.s[K.S_NU]))
+
+    @property
+    def siso(self) -> bool:
+        return self.ref.siso

@@ -1,0 +1,224 @@
+"""The compiled tick is the implementation; the readable reference is what it is held to.
+
+Trajectories of the compiled loop (controller, simulated rig, the loop that
+composes them) against the reference (the component classes, SimRig, the
+loop in Python), to 1e-12 relative: the numerical case, the rig of section 5
+with its noisy sensors and scenario events, a multi-DOF controller, skips
+and glitch holds. ``RTHT_NO_JIT=1`` runs the reference; a numba failure is
+one line.
+"""
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+import tomllib
+
+import numpy as np
+import pytest
+
+from controller.compiled import CompiledController
+from controller.hybrid import HybridController
+from rig.driver import Command
+from rig.sim.compiled import CompiledSimRig
+from rig.sim.rig import SimRig
+from runlog import read_ticks
+from runner.build import build_controller, make_rig
+from runner.loop import run_hybrid_test
+from testconfig import load_config
+from tests.conftest import ROOT
+
+REL = 1e-12
+#: fields that are the machine's, not the trajectory's
+TIMING = ("lateness", "compute_time")
+
+
+def _close(a: np.ndarray, b: np.ndarray) -> float:
+    """The largest difference of two trajectories relative to their size: max |a - b| / max |a| (0 if both 0)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    assert a.shape == b.shape
+    if not a.size:
+        return 0.0
+    scale = max(float(np.max(np.abs(a))), float(np.max(np.abs(b))))
+    d = float(np.max(np.abs(a - b)))
+    return d / scale if scale > 0 else d
+
+
+def _same_logs(pa, pb) -> dict[str, float]:
+    a, b = read_ticks(pa), read_ticks(pb)
+    assert set(a) == set(b) and len(a["t"]) == len(b["t"]) > 0
+    return {k: _close(a[k], b[k]) for k in a if k not in TIMING}
+
+
+def _same_metrics(a: dict, b: dict) -> None:
+    assert a.keys() == b.keys()
+    for k in a:
+        if a[k] is None or b[k] is None:
+            assert a[k] is b[k] is None, k
+        else:
+            assert _close(a[k], b[k]) <= REL, (k, a[k], b[k])
+
+
+def _pair(cfg, tmp_path, **kw):
+    ref = run_hybrid_test(cfg, tmp_path / "ref", compiled=False, **kw)
+    imp = run_hybrid_test(cfg, tmp_path / "imp", compiled=True, **kw)
+    assert ref.stop_reason == imp.stop_reason and ref.ticks == imp.ticks, (ref.message, imp.message)
+    return ref, imp
+
+
+def test_the_runner_builds_the_compiled_tick_by_default(numerical_cfg):
+    cfg = numerical_cfg()
+    assert isinstance(build_controller(cfg), CompiledController)
+    assert isinstance(make_rig(cfg), CompiledSimRig)
+    assert type(build_controller(cfg, compiled=False)) is HybridController
+    assert type(make_rig(cfg, compiled=False)) is SimRig
+
+
+def test_numerical_case_identification_and_adaptation(numerical_cfg, tmp_path):
+    cfg = numerical_cfg("identification.settle_s=1", "identification.record_s=0.5", "run.duration_s=1.5",
+                        "run.name=nc")
+    ref, imp = _pair(cfg, tmp_path)
+    diffs = _same_logs(ref.log_path, imp.log_path)
+    assert max(diffs.values()) <= REL, diffs
+    np.testing.assert_allclose(imp.p_gu, ref.p_gu, rtol=REL, atol=0)
+    _same_metrics(imp.metrics, ref.metrics)
+
+
+def _validation_cfg(*extra):
+    from experiments import validation as val
+    base = tomllib.loads(val.BASE_CONFIG.read_text())
+    return load_config(base=base, overrides=[*val.case_overrides(val.CASES[0]), "identification.settle_s=0.5",
+                                            "identification.record_s=0.5", "run.duration_s=1.0", *extra])
+
+
+def test_the_rig_of_section_5_with_noise_and_scenario_events(tmp_path):
+    """Cascaded drive, LuGre friction, noisy and delayed sensors, and a change of the rig mid-run."""
+    events = ('rig.events=[{t_s=1.2, target="sensor.force.delay_s", value=3e-4}, '
+              '{t_s=1.5, target="drive.kp_pos", value=150.0}, {t_s=1.8, target="sensor.force.noise_std", value=0.05}, '
+              '{t_s=2.0, target="tendon.spring_left.stiffness", value=900.0}]')
+    cfg = _validation_cfg(events, "run.name=rig")
+    assert cfg.rig.sensors.force.noise_std > 0 and cfg.rig.drive == "cascaded"
+    ref, imp = _pair(cfg, tmp_path)
+    diffs = _same_logs(ref.log_path, imp.log_path)
+    assert max(diffs.values()) <= REL, diffs
+    _same_metrics(imp.metrics, ref.metrics)
+    from runlog import read_json_channel
+    ea = [(m["kind"], m["message"]) for _, m in read_json_channel(ref.log_path, "/events")]
+    eb = [(m["kind"], m["message"]) for _, m in read_json_channel(imp.log_path, "/events")]
+    assert ea == eb and sum(k == "scenario" for k, _ in ea) == 4
+
+
+def test_an_interlock_and_a_divergence_stop_alike(numerical_cfg, numerical_p_gu, tmp_path):
+    for extra, why in ((("safety.energy_out_j=0.005",), "safety"), (("run.divergence_gap_m=0.004",), "diverged")):
+        cfg = numerical_cfg("supervisor.enabled=false", "run.duration_s=6", f"run.name={why}", *extra)
+        ref, imp = _pair(cfg, tmp_path, p_gu=numerical_p_gu)
+        assert imp.stop_reason == why and imp.message == ref.message
+        assert max(_same_logs(ref.log_path, imp.log_path).values()) <= REL
+
+
+def test_the_rig_step_alone_equals_simrig_with_its_own_interlock():
+    """Tick by tick, a demand that runs the rig into its own force limit: same trip, same ramp."""
+    cfg = _validation_cfg("rig.limits.force_n=15.0")
+    a, b = SimRig(cfg.rig, cfg.run.dt, seed=5), CompiledSimRig(cfg.rig, cfg.run.dt, seed=5)
+    for r in (a, b):
+        r.configure()
+        r.activate()
+    cmd = Command(position_demand=np.zeros(1))
+    from rig.driver import SafetyStop
+    for k in range(20000):
+        cmd.position_demand[0] = 0.004 * math.sin(2 * math.pi * 3 * k * cfg.run.dt) * (1 + k / 4000)
+        raised = []
+        for r in (a, b):
+            try:
+                r.write(cmd)
+                raised.append(None)
+            except SafetyStop as e:
+                raised.append(str(e))
+        assert raised[0] == raised[1]
+        if raised[0]:
+            break
+        ma, mb = a.read(), b.read()
+        assert (ma.t, ma.position[0], ma.force[0], ma.status) == (mb.t, mb.position[0], mb.force[0], mb.status), k
+    assert raised[0] and "FORCE_LIMIT" in raised[0]
+    assert a.events() == b.events()
+    np.testing.assert_array_equal(a.data.qpos, b.data.qpos)      # the same ramp to rest
+
+
+@pytest.mark.parametrize("dims", [(1, 1, 1), (1, 1, 3), (2, 2, 1), (3, 2, 2), (1, 2, 9)])
+def test_a_multi_dof_controller_with_skips_and_holds(dims):
+    """n_dof, n_iface, n_harmonics: every path of the LMS and of the basis; skips and holds on the way."""
+    n_dof, n_iface, n_h = dims
+    from controller.virtual import VirtualSubstructure
+    from testconfig.schema import SupervisorParams
+    rng = np.random.default_rng(sum(dims))
+    M = np.diag(rng.uniform(0.5, 2.0, n_dof))
+    K = np.diag(rng.uniform(500, 2000, n_dof))
+    D = 0.02 * K / 100
+    G = rng.uniform(-1, 1, (n_iface, n_dof))
+    m = min(n_iface, n_dof)
+    G[np.arange(m), np.arange(m)] = 1.0
+
+    def make(cls):
+        return cls(VirtualSubstructure(M, D, K, G, 1e-4), omega0=2 * math.pi * 20, f_ext_amp=np.ones(n_dof),
+                   dt=1e-4, supervisor=SupervisorParams(mu_init=5.0, p_lim=-1e-3, b_mu=2.0), n_harmonics=n_h,
+                   peak_q=5.0, gap_rate_cutoff_hz=300.0, ramp_s=0.05, hold_after_glitch_s=0.002)
+    a, b = make(HybridController), make(CompiledController)
+    for c in (a, b):
+        c.start_identification(1e-3, 0.1, 0.05)
+    ra, rb = a.layout.new_row(), b.layout.new_row()
+    y, f = np.zeros(n_iface), np.zeros(n_iface)
+
+    def inputs(k):
+        y[:] = 1e-3 * np.sin(0.0314 * k + np.arange(n_iface)) + 1e-6 * rng.standard_normal(n_iface)
+        f[:] = 0.5 * np.cos(0.0314 * k + 0.1 * np.arange(n_iface)) + 0.01 * rng.standard_normal(n_iface)
+
+    rows_a, rows_b = [], []
+    for k in range(a.identifier.n_ticks):
+        inputs(k)
+        a.step(y, f, ra)
+        b.step(y, f, rb)
+        rows_a.append(ra.copy())
+        rows_b.append(rb.copy())
+    Pa, _ = a.identifier.result()
+    Pb, _ = b.identifier.result()
+    assert _close(Pa, Pb) <= REL
+    n_theta = 2 * n_h * n_iface
+    P = np.eye(n_theta) * 0.01 + 0.002 * rng.standard_normal((n_theta, n_theta))
+    for c in (a, b):
+        c.start_adaptation(P)
+    for k in range(4000):
+        inputs(k)
+        if k % 900 == 450:
+            a.skip(3, f)
+            b.skip(3, f)
+        if k % 700 == 3:
+            a.hold_adaptation()
+            b.hold_adaptation()
+        a.step(y, f, ra)
+        b.step(y, f, rb)
+        rows_a.append(ra.copy())
+        rows_b.append(rb.copy())
+    A, B = np.array(rows_a), np.array(rows_b)
+    worst = {name: _close(A[:, a.layout.slice(name)], B[:, a.layout.slice(name)]) for name in a.layout.offset}
+    assert max(worst.values()) <= REL, worst
+    assert a.supervisor.violations == b.supervisor.violations > 0
+    assert a.supervisor.held_ticks == b.supervisor.held_ticks > 0
+
+
+def test_no_jit_runs_the_reference(tmp_path):
+    code = ("from runner.build import build_controller, make_rig; from testconfig import load_config; "
+            "c = load_config(); print(type(build_controller(c)).__name__, type(make_rig(c)).__name__)")
+    env = dict(os.environ, RTHT_NO_JIT="1", PYTHONPATH=str(ROOT))
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert p.stdout.split() == ["HybridController", "SimRig"]
+
+
+def test_a_numba_failure_is_one_line():
+    from controller import kernel as K
+    from tickjit import JitError, compiled
+    with pytest.raises(JitError) as e:
+        compiled("the controller's tick", K.tick, "not a kernel", np.zeros(1), np.zeros(1), np.zeros(3))
+    msg = str(e.value)
+    assert "\n" not in msg and "the controller's tick" in msg and "RTHT_NO_JIT=1" in msg
