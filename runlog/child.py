@@ -5,12 +5,19 @@
     python -c BOOT .../runlog/child.py --writer-child OUT_FD
 
 (``BOOT`` runs it with :func:`runpy.run_path`), so the process imports this
-file, numpy and mcap and nothing else: no package ``__init__`` of this
+file, numpy and foxglove-sdk and nothing else: no package ``__init__`` of this
 project. It reads the frames that the logger writes into its standard input,
-writes the file with the public API of :class:`mcap.writer.Writer`
-(``start``, ``register_schema``, ``register_channel``, ``add_message``,
-``add_attachment``, ``add_metadata``, ``finish``) and finishes the file when
-the pipe reaches end of file, whatever ended the logging process.
+writes the file with the public API of foxglove-sdk's MCAP writer
+(``foxglove.open_mcap``, ``Channel.log``, ``MCAPWriter.attach``,
+``write_metadata``, ``close``) and finishes the file when the pipe reaches end
+of file, whatever ended the logging process.
+
+Why foxglove-sdk's writer and not the pure-Python ``mcap`` writer: the compiled
+loop makes a tick in about 2 us, and the pure-Python writer adds one message
+in about 5 us (190k messages/s), so logging would set the loop's pace; the
+Rust writer adds one in about 1 us (over 1M/s), on the other core. The file is
+the same standard MCAP (``runlog.reader`` reads it with ``mcap.reader``);
+message ``sequence`` numbers count from 1, as the SDK numbers them.
 
 Wire format
 -----------
@@ -34,8 +41,8 @@ The process
   place) and, last, the ``end`` metadata: how the log ended (``closed``,
   ``exception``, ``atexit``, ``interrupted``, or ``eof`` when the pipe closed
   without a goodbye), ``ticks_written``, ``writer_seconds`` (life time of the
-  process) and ``write_seconds`` (time spent in ``Writer.add_message`` for
-  ticks, chunk compression and file writes included).
+  process) and ``write_seconds`` (time spent logging ticks, chunk
+  compression and file writes included).
 """
 from __future__ import annotations
 
@@ -126,14 +133,12 @@ class FrameReader:
 
 
 class TickWriter:
-    """Tick rows into ``Writer.add_message``, one message per row.
+    """Tick rows into the tick channel, one message per row.
 
     Parameters
     ----------
-    writer : mcap.writer.Writer
-        A started writer.
-    channel_id : int
-        The tick channel.
+    channel : foxglove.Channel
+        The tick channel (CDR messages), on the writer's context.
     width : int
         float64 values per row.
 
@@ -141,12 +146,11 @@ class TickWriter:
     -----
     ``log_time = publish_time = round(t * 1e9)`` ns with ``t`` the first
     value of the row (0 for a non-finite or non-positive ``t``);
-    ``sequence`` is the tick index mod 2**32.
+    ``sequence`` is the tick index + 1 (mod 2**32).
     """
 
-    def __init__(self, writer: Any, channel_id: int, width: int) -> None:
-        self.writer = writer
-        self.channel_id = channel_id
+    def __init__(self, channel: Any, width: int) -> None:
+        self.channel = channel
         self.width = width
         self.count = 0  # ticks written
         self.seconds = 0.0  # time spent in write() [s]
@@ -178,10 +182,9 @@ class TickWriter:
         msgs[:, : len(CDR_HEADER)] = np.frombuffer(CDR_HEADER, np.uint8)
         msgs[:, len(CDR_HEADER) :] = vals.view(np.uint8).reshape(n, 8 * w)
         data = msgs.tobytes()
-        add, cid, seq = self.writer.add_message, self.channel_id, self.count
+        log = self.channel.log
         for i in range(n):
-            x = times[i]
-            add(cid, x, data[i * s : (i + 1) * s], x, (seq + i) & 0xFFFFFFFF)
+            log(data[i * s : (i + 1) * s], log_time=times[i])
         self.count += n
         self.seconds += time.perf_counter() - t0
         return n
@@ -230,29 +233,22 @@ def software_metadata() -> dict[str, str]:
         "python_implementation": platform.python_implementation(),
         "mujoco": mujoco,
         "numpy": np.__version__,
+        "foxglove-sdk": _version("foxglove-sdk"),
         "mcap": _version("mcap"),
         "platform": platform.platform(),
     }
 
 
 def compression_type(name: str) -> Any:
-    """``CompressionType`` for ``lz4``/``zstd``/``none``; NONE when the codec is not importable."""
-    from mcap.writer import CompressionType
+    """foxglove-sdk's ``MCAPCompression`` for ``lz4``/``zstd``, None for ``none``."""
+    from foxglove.mcap import MCAPCompression
 
     if name == "lz4":
-        try:
-            import lz4.frame  # noqa: F401
-        except ImportError:
-            return CompressionType.NONE
-        return CompressionType.LZ4
+        return MCAPCompression.Lz4
     if name == "zstd":
-        try:
-            import zstandard  # noqa: F401
-        except ImportError:
-            return CompressionType.NONE
-        return CompressionType.ZSTD
+        return MCAPCompression.Zstd
     if name == "none":
-        return CompressionType.NONE
+        return None
     raise ValueError(f"unknown compression {name!r}")
 
 
@@ -276,10 +272,10 @@ def child_main(out_fd: int, inp_fd: int = 0) -> int:
     lower_priority()
     if hasattr(signal, "SIGTSTP"):
         signal.signal(signal.SIGTSTP, signal.SIG_IGN)
-    from mcap.writer import LIBRARY_IDENTIFIER, Writer
+    import foxglove
+    from foxglove.mcap import MCAPWriteOptions
 
     inp = FrameReader(inp_fd)
-    out = open(out_fd, "wb", buffering=1 << 20)
     writer = None
     ticks: TickWriter | None = None
     end: dict[str, Any] | None = None
@@ -293,16 +289,20 @@ def child_main(out_fd: int, inp_fd: int = 0) -> int:
         if kind != K_CONFIG:
             raise ValueError("protocol error: the first frame is not the configuration")
         cfg = json.loads(body)
-        writer = Writer(out, chunk_size=int(cfg["chunk_size"]), compression=compression_type(cfg["compression"]))
-        writer.start(profile="", library=f"rtht-rig runlog; {LIBRARY_IDENTIFIER}")
-        sid = writer.register_schema(cfg["schema_name"], "ros2msg", cfg["schema"].encode())
-        ticks = TickWriter(writer, writer.register_channel(cfg["topic"], "cdr", sid), int(cfg["width"]))
+        ctx = foxglove.Context()          # this writer's own: nothing else logs into it
+        options = MCAPWriteOptions(compression=compression_type(cfg["compression"]), chunk_size=int(cfg["chunk_size"]),
+                                   profile="", compression_threads=0)
+        # the parent opened (and truncated) the file, so that path errors surface there; the writer opens it again
+        writer = foxglove.open_mcap(f"/dev/fd/{out_fd}", allow_overwrite=True, context=ctx, writer_options=options)
+        ticks = TickWriter(foxglove.Channel(cfg["topic"], message_encoding="cdr", context=ctx,
+                                            schema=foxglove.Schema(name=cfg["schema_name"], encoding="ros2msg",
+                                                                   data=cfg["schema"].encode())), int(cfg["width"]))
         try:
             os.write(1, b"R")  # ready: the parent may stop waiting
         except OSError:
             pass  # the parent did not wait
         os.dup2(os.open(os.devnull, os.O_WRONLY), 1)
-        json_cids: dict[int, int] = {}
+        json_cids: dict[int, Any] = {}
 
         while True:
             frame = inp.next()
@@ -313,20 +313,21 @@ def child_main(out_fd: int, inp_fd: int = 0) -> int:
                 ticks.write(body)
             elif kind == K_JSON:
                 key, lt = JSON_HEAD.unpack_from(body)
-                writer.add_message(json_cids[key], lt, body[JSON_HEAD.size :], lt)
+                json_cids[key].log(bytes(body[JSON_HEAD.size :]), log_time=lt)
             elif kind == K_CHANNEL:
                 c = json.loads(body)
-                s = writer.register_schema(
-                    str(c["schema"].get("title", c["topic"])), "jsonschema", json.dumps(c["schema"]).encode()
-                )
-                json_cids[c["key"]] = writer.register_channel(c["topic"], "json", s)
+                json_cids[c["key"]] = foxglove.Channel(
+                    c["topic"], message_encoding="json", context=ctx,
+                    schema=foxglove.Schema(name=str(c["schema"].get("title", c["topic"])), encoding="jsonschema",
+                                           data=json.dumps(c["schema"]).encode()))
             elif kind == K_ATTACH:
                 (hl,) = struct.unpack_from("<I", body)
                 h = json.loads(body[4 : 4 + hl])
-                writer.add_attachment(h["create_time"], 0, h["name"], h["media_type"], body[4 + hl :])
+                writer.attach(log_time=0, create_time=h["create_time"], name=h["name"], media_type=h["media_type"],
+                              data=bytes(body[4 + hl :]))
             elif kind == K_META:
                 m = json.loads(body)
-                writer.add_metadata(m["name"], software_metadata() if m["data"] is None else m["data"])
+                writer.write_metadata(m["name"], software_metadata() if m["data"] is None else m["data"])
             elif kind == K_END:
                 end = json.loads(body)
             else:
@@ -347,10 +348,10 @@ def child_main(out_fd: int, inp_fd: int = 0) -> int:
             if error:
                 end["writer_error"] = error
             try:
-                writer.add_metadata("end", end)
+                writer.write_metadata("end", end)
             finally:
-                writer.finish()
-        out.close()
+                writer.close()
+        os.close(out_fd)
     return 1 if error else 0
 
 

@@ -335,6 +335,7 @@ class _Reader:
     # -- unfinished file: from the start
     def _read_stream(self, f: BinaryIO) -> bool:
         """Read records from the start up to the end or the last complete one; True if the footer is there."""
+        from mcap.exceptions import RecordLengthLimitExceeded
         from mcap.records import Attachment, Channel, Chunk, Footer, Message, MessageIndex, Metadata, Schema
         from mcap.stream_reader import StreamReader
 
@@ -349,6 +350,9 @@ class _Reader:
                 rec = next(records)
             except StopIteration:
                 break
+            except RecordLengthLimitExceeded:
+                footer = False
+                break  # a chunk its writer had not finished: its length is not written yet
             except Exception:
                 if f.tell() >= size:
                     footer = False

@@ -44,7 +44,7 @@ from testconfig import TestConfig, dump_toml
 __all__ = ["RunResult", "run_hybrid_test", "BLOCK_TICKS"]
 
 #: rows per block handed to the log and the metrics
-BLOCK_TICKS = 256
+BLOCK_TICKS = 2048
 
 
 @dataclass

@@ -49,7 +49,7 @@ def _bits(a: np.ndarray) -> np.ndarray:
 
 def _chunk_records(raw: bytes) -> list:
     """The records of a decompressed chunk, parsed by mcap (a chunk has no footer: it ends at EndOfFile)."""
-    from mcap.exceptions import EndOfFile
+    from mcap.exceptions import EndOfFile, RecordLengthLimitExceeded
     from mcap.stream_reader import StreamReader
 
     out, records = [], StreamReader(io.BytesIO(raw), skip_magic=True).records
@@ -225,7 +225,7 @@ def test_standard_reader_decodes_ticks_by_field_name(full_log):
             assert schema.encoding == "ros2msg" and channel.message_encoding == "cdr"
             assert message.data[:4] == CDR_HEADER and len(message.data) == 4 + 8 * WIDTH
             assert message.log_time == message.publish_time == round(rows[i, 0] * 1e9)
-            assert message.sequence == i
+            assert message.sequence == i + 1          # the writer (foxglove-sdk) numbers from 1
             got.append([tick.t, *tick.gap, tick.mu, *tick.theta])
     np.testing.assert_array_equal(_bits(np.array(got)), _bits(rows))
 
@@ -285,7 +285,7 @@ def test_attachments_and_metadata(full_log):
 
 
 def test_public_api_writer_records_decode_and_its_indexes_agree(tmp_path):
-    """The one writer path (mcap's public Writer.add_message): mcap_ros2 decodes the rows, the summary fits."""
+    """The one writer path (foxglove-sdk's public MCAP writer): mcap_ros2 decodes the rows, the summary fits."""
     import lz4.frame
     from mcap.reader import make_reader
     from mcap.records import Chunk, Message, MessageIndex
@@ -304,7 +304,7 @@ def test_public_api_writer_records_decode_and_its_indexes_agree(tmp_path):
         decoded = [(m.sequence, [d.t, *d.gap, d.mu, *d.theta])
                    for _, _, m, d in reader.iter_decoded_messages(topics=["/hybrid/tick"])]
         summary = reader.get_summary()
-    assert [s for s, _ in decoded] == list(range(2500))
+    assert [s for s, _ in decoded] == list(range(1, 2501))     # the writer numbers from 1
     np.testing.assert_array_equal(_bits(np.array([v for _, v in decoded])), _bits(rows))
     np.testing.assert_array_equal(_bits(read_ticks(path)["gap"]), _bits(rows[:, 1:4]))  # our reader agrees
 
@@ -527,7 +527,7 @@ def test_never_closed_logger_is_finished_at_exit(tmp_path):
 
 def test_killed_writer_leaves_a_file_read_up_to_its_last_complete_chunk(tmp_path):
     """SIGKILL of the writer process mid-run: no footer; every complete chunk is read."""
-    from mcap.exceptions import EndOfFile
+    from mcap.exceptions import EndOfFile, RecordLengthLimitExceeded
     from mcap.records import Channel, Message
     from mcap.stream_reader import StreamReader
 
@@ -550,8 +550,8 @@ def test_killed_writer_leaves_a_file_read_up_to_its_last_complete_chunk(tmp_path
         while True:
             try:
                 rec = next(records)
-            except (EndOfFile, struct.error):  # the cut record
-                break
+            except (EndOfFile, struct.error, RecordLengthLimitExceeded):  # the cut record (a chunk the writer
+                break                                                     # had not finished has no length yet)
             if isinstance(rec, Channel) and rec.topic == "/hybrid/tick":
                 tick = rec.id
             elif isinstance(rec, Message) and rec.channel_id == tick:
