@@ -1,13 +1,22 @@
 #!/usr/bin/env python3
-"""Cost of the full hybrid-test loop against the bare physics step, same model, same run.
+"""Cost of the full hybrid-test loop against the bare physics step of the same model, in one run.
 
-Prints JSON: median microseconds per tick of the whole loop (read, controller,
-write, MCAP logging on) over several repeats, and of a bare ``mj_step`` of the
-same model, and their ratio. The plant is the numerical case (Table 1/2) in
-the adaptation phase with the supervisor on; P_gu comes from the analytic
-plant so the benchmark spends its time in the loop, not in identification.
+Prints JSON: the median microseconds per tick of the whole loop (rig,
+controller, the loop, metrics and the MCAP log on) over several repeats, of
+a plain Python loop of bare ``mujoco.mj_step`` on the same model, and of
+``mujoco.mj_step(m, d, nstep=N)`` (the step inside C), with the ratios.
 
-    python benchmarks/loop.py [--seconds 5] [--repeats 5] [--no-log]
+* default: the numerical case (Table 1/2), adaptation phase, supervisor on;
+  P_gu from the analytic plant, so the time goes to the loop.
+* ``--rig``: the rig of section 5 (cascaded drive with friction compensation,
+  LuGre friction, noisy and delayed sensors, two physics substeps per tick);
+  its bare physics is ``n_sub`` steps per tick.
+
+Goals (issue "the tick in compiled code"): numerical case <= 1.0x the Python
+bare-step loop (never more than 2x), <= 1.2x the C-level step; the rig
+<= 1.5x its bare physics steps per tick.
+
+    python benchmarks/loop.py [--rig] [--seconds 5] [--repeats 5] [--no-log]
 """
 from __future__ import annotations
 
@@ -29,53 +38,85 @@ import numpy as np  # noqa: E402
 
 from controller.identification import p_gu_from_response  # noqa: E402
 from controller.plants import lumped_mass_gap_response  # noqa: E402
-from models_mjcf import model_path  # noqa: E402
-from testconfig import load_config  # noqa: E402
 from runner.loop import run_hybrid_test  # noqa: E402
+from testconfig import load_config  # noqa: E402
 
 
-def bare_step_us(n: int) -> float:
-    m = mujoco.MjModel.from_xml_path(str(model_path("numerical_case")))
-    d = mujoco.MjData(m)
-    d.ctrl[0] = 1e-3
+def bare_python_us(model: mujoco.MjModel, n: int, steps_per_tick: int) -> float:
+    """A plain Python loop of bare mj_step, per tick of ``steps_per_tick`` steps [us]."""
+    d = mujoco.MjData(model)
     step = mujoco.mj_step
     t0 = time.perf_counter()
-    for _ in range(n):
-        step(m, d)
+    for _ in range(n * steps_per_tick):
+        step(model, d)
     return 1e6 * (time.perf_counter() - t0) / n
+
+
+def bare_c_us(model: mujoco.MjModel, n: int, steps_per_tick: int) -> float:
+    """``mj_step(m, d, nstep)`` inside C, per tick of ``steps_per_tick`` steps [us]."""
+    d = mujoco.MjData(model)
+    t0 = time.perf_counter()
+    mujoco.mj_step(model, d, nstep=n * steps_per_tick)
+    return 1e6 * (time.perf_counter() - t0) / n
+
+
+def numerical_case(seconds: float):
+    base = tomllib.loads((ROOT / "configs" / "numerical_study.toml").read_text())
+    cfg = load_config(base=base, overrides=[f"run.duration_s={seconds}", "run.name=bench"])
+    plant = {"m_act": 0.1, "d_act": 1.0, "k_act": 100.0, "m_exp": 0.02, "d_exp": 0.05, "k_exp": 1000.0}
+    H = lumped_mass_gap_response([[0.1]], [[0.05]], [[1000.0]], [[1.0]], plant, 2 * math.pi * 50)
+    return cfg, p_gu_from_response(H.reshape(1, 1, 1))
+
+
+def the_rig(seconds: float):
+    sys.path.insert(0, str(ROOT / "experiments"))
+    from experiments import validation as val
+    base = tomllib.loads(val.BASE_CONFIG.read_text())
+    cfg = load_config(base=base, overrides=[*val.case_overrides(val.CASES[0]), f"run.duration_s={seconds}",
+                                            "identification.settle_s=1", "identification.record_s=1",
+                                            "run.name=bench"])
+    ident = run_hybrid_test(cfg, None, identify_only=True)
+    return cfg, np.array(ident.p_gu)
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[1])
+    ap.add_argument("--rig", action="store_true", help="the rig of section 5 instead of the numerical case")
     ap.add_argument("--seconds", type=float, default=5.0, help="simulated seconds per repeat")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--no-log", action="store_true", help="measure without the MCAP log")
     args = ap.parse_args()
-    base = tomllib.loads((ROOT / "configs" / "numerical_study.toml").read_text())
-    cfg = load_config(base=base, overrides=[f"run.duration_s={args.seconds}"])
-    plant = {"m_act": 0.1, "d_act": 1.0, "k_act": 100.0, "m_exp": 0.02, "d_exp": 0.05, "k_exp": 1000.0}
-    H = lumped_mass_gap_response([[0.1]], [[0.05]], [[1000.0]], [[1.0]], plant, 2 * math.pi * 50)
-    p_gu = p_gu_from_response(H.reshape(1, 1, 1))
-    n = int(round(args.seconds / cfg["run"]["dt"]))
-    loop, bare, wall = [], [], []
+    cfg, p_gu = the_rig(args.seconds) if args.rig else numerical_case(args.seconds)
+    from rig.make import make_driver
+    rig = make_driver(cfg)
+    model, n_sub = rig.model, rig.n_sub
+    n = int(round(args.seconds / cfg.run.dt))
+    run_hybrid_test(cfg, None, p_gu=p_gu)                        # compile (or load the cache) first
+    loop, wall, py, c = [], [], [], []
     with tempfile.TemporaryDirectory() as tmp:
-        for r in range(args.repeats):
-            bare.append(bare_step_us(n))
+        for _ in range(args.repeats):
+            py.append(bare_python_us(model, n, n_sub))
+            c.append(bare_c_us(model, n, n_sub))
             t0 = time.perf_counter()
             res = run_hybrid_test(cfg, None if args.no_log else tmp, p_gu=p_gu)
             wall.append(1e6 * (time.perf_counter() - t0) / n)
             loop.append(res.stats["loop_us_per_tick"])
             assert res.stop_reason == "completed", res.message
+    med = statistics.median
     out = {
-        "model": "numerical_case", "ticks_per_repeat": n, "repeats": args.repeats,
+        "case": "rig of section 5 (linear_rig, cascaded drive, noisy sensors)" if args.rig else "numerical case",
+        "model": cfg.rig.model, "physics_steps_per_tick": n_sub, "ticks_per_repeat": n, "repeats": args.repeats,
         "logging": not args.no_log,
-        "loop_us_per_tick_median": statistics.median(loop),
+        "loop_us_per_tick_median": med(loop),
         "loop_us_per_tick_all": [round(x, 3) for x in loop],
-        "loop_incl_setup_and_log_close_us_per_tick_median": statistics.median(wall),
-        "bare_mj_step_us_median": statistics.median(bare),
-        "bare_mj_step_us_all": [round(x, 3) for x in bare],
-        "ratio_loop_over_bare": statistics.median(loop) / statistics.median(bare),
-        "goal_ratio": 3.0,
+        "run_incl_setup_and_log_close_us_per_tick_median": med(wall),
+        "bare_python_mj_step_loop_us_per_tick_median": med(py),
+        "bare_python_mj_step_loop_us_all": [round(x, 3) for x in py],
+        "c_level_mj_step_nstep_us_per_tick_median": med(c),
+        "ratio_loop_over_python_bare": med(loop) / med(py),
+        "ratio_loop_over_c_level": med(loop) / med(c),
+        "goal": ("<= 1.5x its bare physics steps per tick" if args.rig else
+                 "<= 1.0x the Python bare-step loop (never above 2x); moonshot <= 1.2x the C-level step"),
     }
     print(json.dumps(out, indent=1))
     return 0

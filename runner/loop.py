@@ -26,6 +26,7 @@ closed readable.
 """
 from __future__ import annotations
 
+import gc
 import json
 import math
 import pathlib
@@ -43,8 +44,10 @@ from testconfig import TestConfig, dump_toml
 
 __all__ = ["RunResult", "run_hybrid_test", "BLOCK_TICKS"]
 
-#: rows per block handed to the log and the metrics
+#: rows per block handed to the log and the metrics (headless)
 BLOCK_TICKS = 2048
+#: ... and in real time, where a hand-over must fit in one period's slack
+REALTIME_BLOCK_TICKS = 64
 
 
 @dataclass
@@ -184,6 +187,9 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
         pacer = Pacer(1.0 / dt, spin_s=rt.spin_s, max_consecutive_overruns=rt.max_consecutive_overruns)
     result = RunResult(name, str(log_path) if log_path else None, "completed", "", 0, 0.0)
     stats = {"loop_s": 0.0, "loop_ticks": 0, "stale_ticks": 0, "demand_held_ticks": 0}
+    gc_was_on = gc.isenabled()
+    if realtime:
+        gc.disable()          # a collection is tens of microseconds at any tick: none while the test runs
     try:
         try:
             rig.configure()
@@ -238,6 +244,8 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
             except Exception as e:                    # a lost target cannot be told
                 result.message += f"; closing the rig failed: {e}"
     finally:
+        if gc_was_on:
+            gc.enable()
         result.ticks = controller.k
         result.t_end = float(getattr(rig.read(), "t", 0.0)) if rig.state.value != "unconfigured" else 0.0
         result.metrics = metrics.result()
@@ -357,6 +365,8 @@ def _run_phase_compiled(rig, ctrl, rows: _Rows, pacer, n_ticks, stats, cfg, prog
                 rig.after_steps(rc, j)
             if pacer is not None and j:
                 pacer.mark_done()
+                if rows.n >= REALTIME_BLOCK_TICKS:
+                    rows.flush()
             if why == RK.NOISE:
                 rig.refill()
             elif why == RK.EVENT_DUE:

@@ -41,6 +41,7 @@ import numpy as np
 
 from controller.record import ADAPTATION, TickLayout
 from controller.reference import harmonic_response
+from tickjit import njit
 
 __all__ = ["RunMetrics", "metrics_of_ticks", "y_amp_vir", "demand_limit", "FINAL_PERIODS", "STABLE_TAIL_S",
            "GROWTH_FACTOR"]
@@ -68,6 +69,79 @@ def demand_limit(cfg) -> float:
     return float(min(lim, stroke))
 
 
+# the accumulator's float state (NaN: not seen yet) and int state
+_T0, _T1, _PEAK, _MIN_P, _MIN_E, _MIN_NU, _MU, _E_LAST, _TV0, _TV1, _SAT, _MAX_U, _MAX_Y = range(13)
+_N, _NVIOL, _IN_PERIOD, _N_PERIODS, _TAIL_POS, _TAIL_FILL = range(6)
+
+
+@njit
+def _accumulate(rows, off, f, st, tail, pmax, pmin, periods, period, demand_limit_m):
+    """Fold a block of tick rows into the accumulator (the one implementation of the metrics' bookkeeping).
+
+    ``off`` = offsets [t, phase, status, power_in, energy_in, mu, nu, violation, gap, u, y_exp] and n_iface.
+    Returns the number of adaptation rows taken; ``periods`` must have room for every period the block ends.
+    """
+    o_t, o_ph, o_st, o_p, o_e, o_mu, o_nu, o_v = off[0], off[1], off[2], off[3], off[4], off[5], off[6], off[7]
+    o_g, o_u, o_y, ni = off[8], off[9], off[10], off[11]
+    L = tail.shape[0]
+    taken = 0
+    for j in range(rows.shape[0]):
+        row = rows[j]
+        if row[o_ph] != 1.0:                  # controller.record.ADAPTATION
+            continue
+        t = row[o_t]
+        if f[_T0] != f[_T0]:
+            f[_T0] = t
+        f[_T1] = t
+        ag = 0.0
+        au = 0.0
+        ay = 0.0
+        for r in range(ni):
+            g = row[o_g + r]
+            a = abs(g)
+            if not a <= ag:                   # a NaN gap is the largest (the run diverged)
+                ag = a
+            au = max(au, abs(row[o_u + r]))
+            ay = max(ay, abs(row[o_y + r]))
+            tail[st[_TAIL_POS], r] = g
+            if g > pmax[r]:
+                pmax[r] = g
+            if g < pmin[r]:
+                pmin[r] = g
+        if not ag <= f[_PEAK]:
+            f[_PEAK] = ag
+        p, e = row[o_p], row[o_e]
+        f[_MIN_P] = min(f[_MIN_P], p)
+        f[_MIN_E] = min(f[_MIN_E], e)
+        f[_MIN_NU] = min(f[_MIN_NU], row[o_nu])
+        f[_MU] = row[o_mu]
+        f[_E_LAST] = e
+        if row[o_v] > 0.5:
+            if f[_TV0] != f[_TV0]:
+                f[_TV0] = t
+            f[_TV1] = t
+            st[_NVIOL] += 1
+        f[_MAX_U] = max(f[_MAX_U], au)
+        f[_MAX_Y] = max(f[_MAX_Y], ay)
+        if f[_SAT] != f[_SAT] and (au >= demand_limit_m * (1 - 1e-9) or (int(row[o_st]) & _SATURATED) != 0):
+            f[_SAT] = t
+        st[_TAIL_POS] = (st[_TAIL_POS] + 1) % L
+        st[_TAIL_FILL] = min(st[_TAIL_FILL] + 1, L)
+        st[_IN_PERIOD] += 1
+        if st[_IN_PERIOD] == period:          # a whole excitation period from the phase's first tick
+            amp = -np.inf
+            for r in range(ni):
+                amp = max(amp, 0.5 * (pmax[r] - pmin[r]))
+                pmax[r] = -np.inf
+                pmin[r] = np.inf
+            periods[st[_N_PERIODS]] = amp
+            st[_N_PERIODS] += 1
+            st[_IN_PERIOD] = 0
+        st[_N] += 1
+        taken += 1
+    return taken
+
+
 class RunMetrics:
     """Streaming metrics of one run's adaptation phase (see the module docstring).
 
@@ -93,107 +167,45 @@ class RunMetrics:
         self.y_amp = y_amp
         self.demand_limit_m = float(demand_limit_m)
         o = layout.offset
-        self._t, self._phase, self._status = o["t"], o["phase"], o["status"]
-        self._gap, self._u, self._y = layout.slice("gap"), layout.slice("u"), layout.slice("y_exp")
-        self._o_p, self._o_e, self._o_mu, self._o_nu = o["power_in"], o["energy_in"], o["mu"], o["nu"]
-        self._viol = o["violation"]
         n = layout.n_iface
+        self._off = np.array([o["t"], o["phase"], o["status"], o["power_in"], o["energy_in"], o["mu"], o["nu"],
+                              o["violation"], o["gap"], o["u"], o["y_exp"], n], dtype=np.int64)
+        self._f = np.full(13, np.nan)
+        self._f[[_PEAK, _MIN_E, _MAX_U, _MAX_Y]] = 0.0
+        self._f[_MIN_P] = np.inf
+        self._f[_MIN_NU] = 1.0
+        self._st = np.zeros(6, dtype=np.int64)
         self._tail = np.zeros((FINAL_PERIODS * self.period, n))
-        self._n = 0                    # adaptation ticks seen
-        self._t0 = self._t_last = None
-        self._peak = 0.0
-        self._min_p = math.inf
-        self._min_e = 0.0
-        self._min_nu = 1.0
-        self._mu_last = None
-        self._e_last = None
-        self._nviol = 0
-        self._t_v0 = self._t_v1 = None
-        self._sat = None
-        self._max_u = self._max_y = 0.0
-        self._pmax = np.full(n, -math.inf)       # current period's running max / min of the gap
-        self._pmin = np.full(n, math.inf)
-        self._in_period = 0
-        self._periods: list[float] = []
+        self._pmax = np.full(n, -np.inf)         # the current period's running max / min of the gap
+        self._pmin = np.full(n, np.inf)
+        self._periods = np.zeros(256)
 
     def add(self, rows: np.ndarray) -> None:
         """Take a block of rows ``(n, width)`` in time order (rows of other phases are skipped)."""
-        sel = rows[:, self._phase] == ADAPTATION
-        if not sel.all():
-            rows = rows[sel]
-        if not len(rows):
-            return
-        t = rows[:, self._t]
-        g = rows[:, self._gap]
-        ag = np.abs(g).max(axis=1)
-        if self._t0 is None:
-            self._t0 = float(t[0])
-        self._t_last = float(t[-1])
-        m = float(np.max(ag))
-        if not m <= self._peak:          # also NaN: a NaN gap is the peak (the run diverged)
-            self._peak = m
-        p, e = rows[:, self._o_p], rows[:, self._o_e]
-        self._min_p = min(self._min_p, float(np.min(p)))
-        self._min_e = min(self._min_e, float(np.min(e)))
-        self._min_nu = min(self._min_nu, float(np.min(rows[:, self._o_nu])))
-        self._mu_last = float(rows[-1, self._o_mu])
-        self._e_last = float(e[-1])
-        v = rows[:, self._viol] > 0.5
-        nv = int(np.count_nonzero(v))
-        if nv:
-            tv = t[v]
-            if self._t_v0 is None:
-                self._t_v0 = float(tv[0])
-            self._t_v1 = float(tv[-1])
-            self._nviol += nv
-        u = np.abs(rows[:, self._u]).max(axis=1)
-        self._max_u = max(self._max_u, float(np.max(u)))
-        self._max_y = max(self._max_y, float(np.max(np.abs(rows[:, self._y]))))
-        if self._sat is None:
-            sat = (u >= self.demand_limit_m * (1 - 1e-9)) | ((rows[:, self._status].astype(np.int64) & _SATURATED) > 0)
-            if sat.any():
-                self._sat = float(t[np.argmax(sat)])
-        # the tail for the final gap: the last FINAL_PERIODS periods
-        tail = self._tail
-        k = len(g)
-        if k >= len(tail):
-            tail[:] = g[-len(tail):]
-        else:
-            tail[:-k] = tail[k:]
-            tail[-k:] = g
-        # whole periods from the phase's first tick
-        P = self.period
-        i = 0
-        while i < k:
-            j = min(k, i + P - self._in_period)
-            blk = g[i:j]
-            np.maximum(self._pmax, blk.max(axis=0), out=self._pmax)
-            np.minimum(self._pmin, blk.min(axis=0), out=self._pmin)
-            self._in_period += j - i
-            i = j
-            if self._in_period == P:
-                self._periods.append(float(np.max(0.5 * (self._pmax - self._pmin))))
-                self._pmax[:] = -math.inf
-                self._pmin[:] = math.inf
-                self._in_period = 0
-        self._n += k
+        need = int(self._st[_N_PERIODS]) + len(rows) // self.period + 2
+        if need > len(self._periods):
+            self._periods = np.concatenate([self._periods, np.zeros(max(need, 2 * len(self._periods)))])
+        _accumulate(np.ascontiguousarray(rows), self._off, self._f, self._st, self._tail, self._pmax, self._pmin,
+                    self._periods, self.period, self.demand_limit_m)
 
     def result(self) -> dict[str, Any]:
         """The metrics (JSON-ready: None where undefined)."""
-        n = self._n
+        f, st = self._f, self._st
+        n = int(st[_N])
         out: dict[str, Any] = {"adaptation_ticks": n}
         if n == 0:
             return out
-        t0, t1 = self._t0, self._t_last
-        tail = self._tail[-min(n, len(self._tail)):]
+        t0, t1 = float(f[_T0]), float(f[_T1])
+        fill, pos = int(st[_TAIL_FILL]), int(st[_TAIL_POS])
+        tail = np.roll(self._tail, -pos, axis=0)[len(self._tail) - fill:]      # the last rows, oldest first
         final = float(np.max(0.5 * (tail.max(axis=0) - tail.min(axis=0))))
         means = tail.mean(axis=0)
         offset = float(means[np.argmax(np.abs(means))])
-        periods = np.asarray(self._periods)
-        if self._t_v0 is None:
+        periods = self.period_gap_m
+        if f[_TV0] != f[_TV0]:
             tts = 0.0
         else:
-            tts = self._t_v1 - self._t_v0 if self._t_v1 < t1 - STABLE_TAIL_S else None
+            tts = float(f[_TV1] - f[_TV0]) if f[_TV1] < t1 - STABLE_TAIL_S else None
         growth = None
         if self.y_amp and periods.size:
             above = np.flatnonzero(periods > GROWTH_FACTOR * self.y_amp)
@@ -201,24 +213,24 @@ class RunMetrics:
                 growth = (int(above[0]) + 1) * self.period * self.dt
         out.update({
             "duration_s": t1 - t0 + self.dt,
-            "peak_gap_m": self._peak,
+            "peak_gap_m": float(f[_PEAK]),
             "final_gap_m": final,
             "final_gap_offset_m": offset,
             "peak_period_gap_m": float(periods.max()) if periods.size else None,
             "min_period_gap_m": float(periods[1:].min()) if periods.size > 1 else None,
             "growth_s": growth,
-            "final_mu": self._mu_last,
-            "min_nu": self._min_nu,
-            "min_power_in_w": self._min_p,
-            "peak_power_outflow_w": max(0.0, -self._min_p),
-            "energy_outflow_j": max(0.0, -self._min_e),
-            "energy_in_final_j": self._e_last,
-            "violations": self._nviol,
-            "first_violation_s": None if self._t_v0 is None else self._t_v0 - t0,
+            "final_mu": float(f[_MU]),
+            "min_nu": float(f[_MIN_NU]),
+            "min_power_in_w": float(f[_MIN_P]),
+            "peak_power_outflow_w": max(0.0, -float(f[_MIN_P])),
+            "energy_outflow_j": max(0.0, -float(f[_MIN_E])),
+            "energy_in_final_j": float(f[_E_LAST]),
+            "violations": int(st[_NVIOL]),
+            "first_violation_s": None if f[_TV0] != f[_TV0] else float(f[_TV0]) - t0,
             "time_to_stability_s": tts,
-            "saturated_s": None if self._sat is None else self._sat - t0,
-            "max_abs_u_m": self._max_u,
-            "max_abs_y_exp_m": self._max_y,
+            "saturated_s": None if f[_SAT] != f[_SAT] else float(f[_SAT]) - t0,
+            "max_abs_u_m": float(f[_MAX_U]),
+            "max_abs_y_exp_m": float(f[_MAX_Y]),
         })
         if self.y_amp:
             out["y_amp_m"] = self.y_amp
@@ -231,7 +243,7 @@ class RunMetrics:
     @property
     def period_gap_m(self) -> np.ndarray:
         """Half the peak-to-peak gap of each whole excitation period so far [m] (the learning curve)."""
-        return np.asarray(self._periods)
+        return self._periods[:int(self._st[_N_PERIODS])].copy()
 
 
 def metrics_of_ticks(ticks: dict[str, np.ndarray], cfg, y_amp: float | None = None) -> dict[str, Any]:
