@@ -344,6 +344,12 @@ class Target(Section):
     force_n: float = param(5000.0, "|force| limit", unit="N", gt=0, inf_ok=True)
     demand_rate_m_s: float = param(10.0, "|demand step| / dt limit", unit="m/s", gt=0, inf_ok=True)
     faults: TargetFaults = section(TargetFaults, "fault injection (tests)")
+    ramp_max_s: float = param(1.0, "longest ramp a DISABLE may ask for: a longer one is cut to this "
+                                   "(at least ramp_s)", unit="s", gt=0)
+
+    def check(self) -> None:
+        if self.ramp_max_s < self.ramp_s:
+            raise ConfigError("ramp_max_s", f"must be at least ramp_s = {self.ramp_s} s, got {self.ramp_max_s}")
 
 
 # --------------------------------------------------------------------------- the whole test

@@ -363,37 +363,59 @@ def test_session_projects_a_missing_command_along_the_last_two():
     assert s.demand == [5e-3] and s.counters["commands_late"] == 1
 
 
-def test_session_watchdog_trips_by_the_time_given_and_repeats_the_trip_until_answered():
+def test_session_watchdog_counts_samples_and_repeats_the_trip_until_answered():
+    """R29: W = 20 samples at 1 kHz; the last valid command (here the ENABLE) arrived before sample 1,
+    so sample 21 trips; a stall of the target itself (sample 5 taken 300 ms late) trips nothing."""
     s, h = opened()
     tick(s, 0)
-    s.datagram(h.enable(0), HOST, 1 * MS)
+    s.datagram(h.enable(0), HOST, 1 * MS - 10)
     take(s)
-    enable, m, other = tick(s, 21 * MS)                           # exactly the watchdog: not yet
-    assert enable and m.state == TargetState.ENABLED and other == []
-    enable, m, other = tick(s, 21 * MS + 1)
+    assert s.wd_samples == 20 and s.watchdog_ns == 20 * MS
+    for k in range(1, 21):                                        # samples 1..20: not yet
+        enable, m, other = tick(s, (300 + k) * MS if k >= 5 else k * MS)
+        assert enable and m.state == TargetState.ENABLED and other == [], k
+    enable, m, other = tick(s, 321 * MS)
     (st,) = other
-    assert st.trip == Trip.WATCHDOG and "no valid command" in st.reason and st.state == TargetState.RAMPING
-    assert m.status & Status.WATCHDOG and m.state == TargetState.RAMPING and enable
+    assert st.trip == Trip.WATCHDOG and "no valid command for 20 samples" in st.reason
+    assert st.state == TargetState.RAMPING and st.sample == 21
+    assert m.sample == 21 and m.status & Status.WATCHDOG and m.state == TargetState.RAMPING and enable
     k_trip = m.sample
     seen = []
     for k in range(1, 2 * ANNOUNCE_EVERY + 1):
-        enable, m, other = tick(s, 21 * MS + 1 + k)
+        enable, m, other = tick(s, 321 * MS + k)
         seen += [(m.sample, o.state) for o in other if o.reason.startswith("watchdog")]
-    # the ramp ends in TRIPPED (a STATUS), then the trip STATUS is repeated every ANNOUNCE_EVERY samples
-    assert k_trip < seen[0][0] < k_trip + ramp_samples(5 * MS, MS) and seen[0][1] == TargetState.TRIPPED
+    # the ramp (5 samples) ends in TRIPPED (a STATUS), then the trip STATUS is repeated every ANNOUNCE_EVERY
+    assert seen[0] == (k_trip + ramp_samples(5 * MS, MS), TargetState.TRIPPED)
     assert seen[1:] == [(k_trip + i * ANNOUNCE_EVERY, TargetState.TRIPPED) for i in (1, 2)]
     assert not enable and m.state == TargetState.TRIPPED and m.status & Status.WATCHDOG   # latched
-    s.datagram(h.disable(0), HOST, 50 * MS)                       # any request: stop repeating
+    s.datagram(h.disable(0), HOST, 350 * MS)                      # any request: stop repeating
     (ack, _, _), = take(s)
     assert ack.ack_type == MsgType.DISABLE and ack.result == Result.OK and ack.state == TargetState.TRIPPED
     for k in range(3 * ANNOUNCE_EVERY):
-        assert tick(s, 51 * MS + k)[2] == []
-    s.datagram(h.enable(0), HOST, 60 * MS)                        # latched: RESET first
+        assert tick(s, 351 * MS + k)[2] == []
+    s.datagram(h.enable(0), HOST, 360 * MS)                       # latched: RESET first
     (ack, _, _), = take(s)
     assert ack.result == Result.BAD_STATE and ack.reason.startswith("tripped: watchdog")
-    s.datagram(h.reset(0), HOST, 61 * MS)
+    s.datagram(h.reset(0), HOST, 361 * MS)
     (ack, _, _), = take(s)
     assert ack.result == Result.OK and ack.state == TargetState.DISABLED and ack.trip == Trip.NONE
+
+
+def test_session_watchdog_is_fed_by_commands_without_the_enable_flag_and_negotiated_in_samples():
+    s, h = opened()
+    tick(s, 0)
+    s.datagram(h.enable(0), HOST, 10)
+    take(s)
+    for k in range(1, 60):                                       # every 10th sample a command, ENABLE flag clear
+        if k % 10 == 0:
+            s.datagram(h.command(0, k - 1, [0.0], enable=False), HOST, k * MS - 10)
+        enable, m, other = tick(s, k * MS)
+        assert m.state == TargetState.ENABLED and other == [], k
+    for req, want in ((0, 20), (1, 2), (2_500_000, 3), (15 * MS, 15), (10**12, 20)):
+        t = new_session()
+        t.datagram(Host().hello(0, watchdog_ns=req), HOST, 0)
+        (ack, _, _), = take(t)
+        assert (t.wd_samples, ack.watchdog_ns) == (want, want * MS), req
 
 
 def test_session_reset_is_refused_while_the_cause_is_present():
@@ -428,19 +450,25 @@ def test_session_bye_ramps_down_then_ends_with_a_last_status():
     (ack, _, _), = take(s)
     assert ack.ack_type == MsgType.BYE and ack.reason == "bye" and ack.state == TargetState.RAMPING
     assert not s.finished
-    demands = []
-    for k in range(2, 10):
+    states, demands = [], []
+    for k in range(2, 12):
         enable, m, other = tick(s, k * MS)
+        states.append(m.state)
         demands.append(s.demand[0])
         if s.finished:
             break
-    # a 5-sample ramp from 1 mm; BYE came between samples 1 and 2, so sample 2's period is its 2nd step
-    assert demands == pytest.approx([1e-3 * (1 - i / 5) for i in range(2, 6)], abs=1e-15)
-    assert other[0].reason == "disabled" and other[0].state == TargetState.DISABLED and s.finished
-    assert s.check(k * MS) is None
+    # R26: BYE came before sample 2 (k0 = 2): the default 5-sample ramp from 1 mm, MEASUREMENTs 2..6
+    # show RAMPING, the hold position is applied over the period before sample 7, which shows DISABLED
+    assert states == [TargetState.RAMPING] * 5 + [TargetState.DISABLED] and k == 7
+    assert demands[:5] == pytest.approx([1e-3 * (1 - i / 5) for i in range(1, 6)], abs=1e-15)
+    assert m.demand[0] == 0.0 and not m.status & Status.ENABLED
+    assert other[0].reason == "disabled" and other[0].state == TargetState.DISABLED and other[0].sample == 7
+    assert s.finished and s.check(k * MS) is None
     summary = s.close("bye", 99 * MS)
     (last, _, _), = take(s)
-    assert last.ack_type == MsgType.BYE and last.reason == "session over"
+    # R24: the session's last STATUS says IDLE, with the final counters
+    assert (last.ack_type, last.ack_seq, last.result, last.state, last.reason) == \
+        (MsgType.BYE, ack.ack_seq, Result.OK, TargetState.IDLE, "session over")
     assert last.counter_dict()["commands_received"] == 1
     assert summary["end"] == "bye" and summary["samples"] == k + 1 and summary["session"] == f"0x{SID:08x}"
     assert s.state == TargetState.IDLE
@@ -490,6 +518,196 @@ def test_shaper_selects_projects_clips_and_checks_the_rate():
     with pytest.raises(DemandFault) as ei:
         sh.limit([float("nan")], [0.0])
     assert ei.value.trip == Trip.FAULT and "non-finite" in ei.value.reason
-    r = Ramp([1.0], [0.0], k0=10, n=4)
-    assert [r.at(k) for k in range(10, 14)] == [([0.75], False), ([0.5], False), ([0.25], False), ([0.0], True)]
+    r = Ramp([1.0], [0.0], k0=10, n_min=4)
+    assert [r.at(k) for k in range(9, 15)] == [[1.0], [0.75], [0.5], [0.25], [0.0], [0.0]] and r.end == 14
+    r = Ramp([0.02], [0.0], k0=10, n_min=1, max_step=0.005)      # rate-limited: 4 steps of 5 mm, not 1
+    assert r.n == 4 and [r.at(k)[0] for k in range(10, 14)] == pytest.approx([0.015, 0.01, 0.005, 0.0])
+    r = Ramp(None, [0.0], k0=3, n_min=2, max_step=0.01)          # the start is known one sample later
+    r.begin([0.035])
+    assert r.n == 4 and r.end == 7
     assert ramp_samples(100 * MS, MS) == 100 and ramp_samples(1, MS) == 1
+
+
+# -- weakness 5: a bounded forward jump of the sequence number (R13) ---------------------------------
+def test_seq_window_bounds_the_forward_jump():
+    w = P.SeqWindow()
+    assert w.check(10) == "new"
+    assert w.check(10 + P.MAX_SEQ_JUMP + 1) == "far" and w.hi == 10      # dropped, the window stays
+    assert w.check(11) == "new"
+    assert w.check((11 + P.MAX_SEQ_JUMP) & P.U32) == "new"               # exactly the bound: accepted
+    assert w.check(12) == "old"
+    w = P.SeqWindow()
+    w.check(P.U32 - 5)
+    assert w.check(3) == "new"                                            # 9 ahead across the wrap
+    with pytest.raises(ValueError):
+        P.SeqWindow(max_jump=0)
+
+
+def test_session_drops_a_far_jump_and_keeps_answering_the_host():
+    """One packet of the session with seq + 2**30 (a corrupted or stale packet that passed the CRC) no
+    longer turns every later packet of the host, BYE and ESTOP included, into an old one."""
+    s, h = opened()
+    tick(s, 0)
+    s.datagram(h.enable(0), HOST, 10)
+    (ack, _, _), = take(s)
+    assert ack.state == TargetState.ENABLED
+    s.datagram(P.pack_command(SID, h.seq + 2**30, 0, 0, [0.0]), HOST, 20)
+    assert take(s) == [] and s.counters["duplicate_or_old"] == 1 and s.counters["commands_received"] == 0
+    s.datagram(h.command(0, 0, [1e-4]), HOST, 30)                  # the host's next packet: processed
+    assert s.counters["commands_received"] == 1
+    hi = h.seq
+    h.seq = hi + P.MAX_SEQ_JUMP                                     # the host's own jump, one beyond the bound
+    s.datagram(h.estop(0), HOST, 40)
+    assert take(s) == [] and s.counters["duplicate_or_old"] == 2 and s.state == TargetState.ENABLED
+    h.seq = hi + P.MAX_SEQ_JUMP - 1                                 # a jump of exactly 2**16: accepted
+    s.datagram(h.estop(0), HOST, 50)
+    out = take(s)
+    assert out[-1][0].ack_type == MsgType.ESTOP and s.state == TargetState.TRIPPED
+    s.datagram(h.bye(0), HOST, 60)
+    (bye, _, _), = take(s)
+    assert bye.ack_type == MsgType.BYE and s.finished
+
+
+# -- weakness 10: DISABLE's ramp clamped, rate-limited, watched until the drive is off (R26, R27, R30) --
+def enabled_at(s, h, demand, rate_step=1e-3):
+    """Enable, then walk the demand to ``demand`` [m] in steps of ``rate_step``, answering every sample."""
+    tick(s, 0)
+    s.datagram(h.enable(0), HOST, 10)
+    take(s)
+    k, d = 1, 0.0
+    while True:
+        s.datagram(h.command(0, k - 1, [d]), HOST, k * MS - 10)
+        tick(s, k * MS)
+        if s.demand == [demand]:
+            return k
+        d = min(demand, d + rate_step)
+        k += 1
+
+
+def ramp_after_disable(s, h, ramp_ns, k, keep_alive):
+    """DISABLE before sample k + 1; then tick until the drive is off. [(sample, state, demand)], other packets."""
+    s.datagram(h.disable(0, ramp_ns=ramp_ns), HOST, k * MS + 10)
+    (ack, _, _), = take(s)
+    assert ack.ack_type == MsgType.DISABLE and ack.state == TargetState.RAMPING and ack.sample == k + 1
+    rows, others = [], []
+    for j in range(k + 1, k + 5000):
+        if keep_alive:                                           # a live host: a command per sample
+            s.datagram(h.command(0, j - 1, [0.0], enable=False), HOST, j * MS - 10)
+        enable, m, other = tick(s, j * MS)
+        rows.append((m.sample, m.state, m.demand[0], s.demand[0], enable))
+        others += other
+        if m.state != TargetState.RAMPING:
+            return rows, others
+    raise AssertionError("the drive never went off")
+
+
+def test_disable_ramp_is_never_faster_than_the_demand_rate_limit():
+    s, h = opened()                                # demand_rate_max 10 m/s: 10 mm per sample at 1 kHz
+    k = enabled_at(s, h, 0.04)
+    rows, others = ramp_after_disable(s, h, 1, k, keep_alive=False)    # ramp_ns = 1: one step asked for
+    chosen = [r[3] for r in rows if r[1] == TargetState.RAMPING]
+    assert chosen == pytest.approx([0.03, 0.02, 0.01, 0.0], abs=1e-15)     # 4 steps of 10 mm, not one of 40
+    steps = np.abs(np.diff([0.04] + chosen))
+    assert steps.max() <= 0.01 + 1e-12
+    assert rows[-1][1] == TargetState.DISABLED and rows[-1][0] == k + 1 + 4 and not rows[-1][4]
+    assert [o.reason for o in others] == ["disabled"] and others[0].sample == k + 5
+
+
+def test_disable_ramp_time_is_clamped_for_a_live_host_and_cut_for_a_silent_one():
+    # ramp_max 50 ms, default ramp 5 ms, watchdog 20 samples
+    s, h = opened(ramp_max_ns=50 * MS)
+    k = enabled_at(s, h, 0.005)
+    rows, others = ramp_after_disable(s, h, 2**64 - 1, k, keep_alive=True)     # "ramp forever"
+    assert rows[-1][0] == k + 1 + 50 and rows[-1][1] == TargetState.DISABLED  # clamped to 50 samples
+    assert sum(r[1] == TargetState.RAMPING for r in rows) == 50
+    s, h = opened(ramp_max_ns=50 * MS)
+    k = enabled_at(s, h, 0.005)
+    rows, others = ramp_after_disable(s, h, 2**64 - 1, k, keep_alive=False)
+    # the host is silent: after W = 20 samples the rest of the ramp is the default one, 5 samples
+    assert rows[-1][0] == k + 1 + 20 + 5 and rows[-1][1] == TargetState.DISABLED
+    cut = [o for o in others if o.reason.startswith("watchdog")]
+    assert len(cut) == 1 and cut[0].trip == Trip.NONE and cut[0].sample == k + 1 + 20
+    assert rows[-1][2] == 0.0 and s.trip_code == Trip.NONE
+
+
+def test_limits_stay_live_until_the_drive_is_off_and_after():
+    """R26, R30: the sample after the ramp's last step is checked with the drive on; a rig that moves
+    on after the drive went off still trips (from DISABLED straight to TRIPPED)."""
+    s, h = opened()
+    k = enabled_at(s, h, 0.01)
+    s.datagram(h.disable(0, ramp_ns=2 * MS), HOST, k * MS + 10)
+    take(s)
+    tick(s, (k + 1) * MS, pos=0.005)
+    enable, m, other = tick(s, (k + 2) * MS, pos=0.0)            # the ramp's last step
+    assert m.state == TargetState.RAMPING
+    enable, m, other = tick(s, (k + 3) * MS, pos=0.06)           # checked before the drive goes off
+    assert m.state == TargetState.TRIPPED and m.status & Status.POSITION_LIMIT
+    assert [o.trip for o in other] == [Trip.POSITION, Trip.POSITION] and other[-1].state == TargetState.TRIPPED
+    s, h = opened()
+    tick(s, 0)
+    enable, m, other = tick(s, MS, force=150.0)                   # DISABLED: the drive is off, still watched
+    assert not enable and m.state == TargetState.TRIPPED and m.status & Status.FORCE_LIMIT
+    assert other[0].trip == Trip.FORCE and other[0].state == TargetState.TRIPPED
+
+
+# -- the rest of the document's rules that a session alone shows -----------------------------------
+def test_replies_outside_a_session_follow_table_4_8():
+    s, h = new_session(), Host()
+    s.datagram(h.hello(0, n_iface=3), HOST, 10)                   # REFUSED
+    s.datagram(Host(0x4242).hello(0), HOST, 11)                   # opens the session
+    s.datagram(Host(0x4343).hello(0), ("10.0.0.9", 7000), 12)    # BUSY, another address
+    s.datagram(Host(0x4444).hello(0), HOST, 13)                   # BUSY, the same address, another id
+    b = bytearray(Host(0x4545).hello(0))
+    b[4] = 7
+    s.datagram(reseal(b), HOST, 14)                               # VERSION
+    b[-1] ^= 1
+    s.datagram(bytes(b), HOST, 15)                                # corrupted: no answer (R9)
+    out = take(s)
+    replies = [(m, a) for m, a, reply in out if reply]
+    assert [m.result for m, _ in replies] == [Result.REFUSED, Result.BUSY, Result.BUSY, Result.VERSION]
+    for (m, a), sid in zip(replies, (SID, 0x4343, 0x4444, 0x4545)):
+        assert (m.session, m.seq, m.ack_type, m.ack_seq, m.state, m.trip, m.status, m.sample, m.counters) == \
+            (sid, 0, MsgType.HELLO, 1, 0, 0, 0, 0, (0,) * 8)
+        assert m.reason and "127.0.0.1" not in m.reason and "5000" not in m.reason
+    assert replies[1][1] == ("10.0.0.9", 7000)
+    assert s.counters["foreign"] == 2 and s.counters["malformed"] == 2
+
+
+def test_commands_from_the_future_and_of_another_n_are_malformed_only():
+    s, h = opened()
+    tick(s, 0)
+    s.datagram(h.enable(0), HOST, 10)
+    take(s)
+    tick(s, MS)                                                   # sample 1 sent
+    s.datagram(h.command(0, 2, [1e-4]), HOST, MS + 10)            # answers sample 2: not sent yet
+    s.datagram(h.command(0, 2**63, [1e-4]), HOST, MS + 20)
+    s.datagram(h.command(0, 1, [1e-4, 2e-4]), HOST, MS + 30)      # n = 2, the session has 1
+    c = s.counters
+    assert (c["malformed"], c["commands_received"], c["duplicate_or_old"]) == (3, 0, 0)
+    assert s.echo_t == 0
+    enable, m, _ = tick(s, 2 * MS)
+    assert m.status & Status.DEMAND_HELD and m.echo_seq == 0
+    s.datagram(P.pack_command(SID, h.seq - 1, 0, 1, [1e-4]), HOST, 2 * MS + 10)   # a seq the invalid ones skipped
+    assert c["commands_received"] == 1
+
+
+def test_commands_outside_enabled_are_counted_and_echoed_not_applied():
+    s, h = opened()
+    tick(s, 0)
+    s.datagram(h.command(77, 0, [1e-3]), HOST, 10)                # DISABLED
+    enable, m, _ = tick(s, MS)
+    assert not enable and m.echo_seq == h.seq and m.echo_t_ns == 77 and m.demand[0] == 0.0
+    assert s.counters["commands_received"] == 1 and s.counters["samples_without_command"] == 0
+
+
+def test_demand_saturated_is_on_the_measurement_that_reports_the_clipped_demand():
+    s, h = opened()
+    k = enabled_at(s, h, 0.045, rate_step=5e-3)
+    s.datagram(h.command(0, k, [0.052]), HOST, k * MS + 10)       # beyond 50 mm: clipped
+    enable, m, _ = tick(s, (k + 1) * MS)
+    assert s.demand == [0.05] and not m.status & Status.DEMAND_SATURATED
+    s.datagram(h.command(0, k + 1, [0.04]), HOST, (k + 1) * MS + 10)
+    enable, m, _ = tick(s, (k + 2) * MS)
+    assert m.demand[0] == 0.05 and m.status & Status.DEMAND_SATURATED
+    enable, m, _ = tick(s, (k + 3) * MS)
+    assert m.demand[0] == 0.04 and not m.status & Status.DEMAND_SATURATED

@@ -2,7 +2,8 @@
 
 The normative description, written for whoever implements the target side,
 is ``docs/hil-protocol.md``; this module is its reference implementation and
-the two must agree (tests/test_hil_protocol.py checks the offsets).
+the two must agree (tests/test_hil_protocol.py checks the offsets and the
+document's tables; ``rig conformance`` checks a live target against its rules).
 
 Every packet is one UDP datagram: a 24-byte header, a type-specific payload
 and a CRC-32 trailer, all little-endian::
@@ -11,9 +12,11 @@ and a CRC-32 trailer, all little-endian::
     payload             per type (below)
     trailer <I          zlib.crc32 of every byte before it
 
-:func:`unpack` checks magic, version, length, CRC, type, session and the
-DOF count, in that order, and raises :class:`ProtocolError` (``.reason`` is
-one of :data:`REASONS`) on the first failure.
+:func:`unpack` checks size, magic, length, CRC, version, type, session and
+the DOF count, in that order (docs/hil-protocol.md section 3.2: the header
+and the CRC are the same in every version, so a datagram of another version
+is recognised only when it is intact), and raises :class:`ProtocolError`
+(``.reason`` is one of :data:`REASONS`) on the first failure.
 """
 from __future__ import annotations
 
@@ -33,12 +36,12 @@ __all__ = [
     "ResetMsg", "ByeMsg", "CommandMsg", "MeasurementMsg", "StatusMsg",
     "pack_hello", "pack_hello_ack", "pack_enable", "pack_disable", "pack_estop", "pack_reset",
     "pack_bye", "pack_command", "pack_measurement", "pack_status", "unpack", "peek_header",
-    "seq_newer", "seq_diff", "packet_size",
+    "pack_reply", "seq_newer", "seq_diff", "packet_size", "SeqWindow", "MAX_SIZE", "MAX_SEQ_JUMP",
 ]
 
 MAGIC = b"RHIL"
 VERSION = 1
-MAX_IFACE = 16                       # n_iface limit: every packet stays far below 1472 bytes
+MAX_IFACE = 16                       # n_iface limit: the largest packet (HELLO_ACK, n = 16) is 740 bytes
 HEADER = struct.Struct("<4sBBHIIQ")  # magic, version, type, length, session, seq, t_send_ns
 HEADER_SIZE = HEADER.size            # 24
 CRC = struct.Struct("<I")
@@ -46,6 +49,8 @@ CRC_SIZE = CRC.size                  # 4
 MIN_SIZE = HEADER_SIZE + CRC_SIZE    # 28
 U32 = 0xFFFFFFFF
 U64 = 0xFFFFFFFFFFFFFFFF
+#: a packet newer than the highest sequence number seen by more than this is dropped (section 5.1)
+MAX_SEQ_JUMP = 1 << 16
 
 #: the values of :attr:`ProtocolError.reason`
 REASONS = ("magic", "version", "length", "crc", "type", "session", "count")
@@ -133,12 +138,13 @@ class ProtocolError(ValueError):
     """
 
     def __init__(self, reason: str, message: str, *, version: int | None = None,
-                 msg_type: int | None = None, session: int | None = None):
+                 msg_type: int | None = None, session: int | None = None, seq: int | None = None):
         super().__init__(f"{reason}: {message}")
         self.reason = reason
         self.version = version
         self.msg_type = msg_type
         self.session = session
+        self.seq = seq
 
 
 # -- payload layouts (offsets are from the start of the packet) --------------
@@ -174,6 +180,10 @@ def packet_size(msg_type: int, n: int = 1) -> int:
     else:  # STATUS
         payload = STATUS_P.size
     return HEADER_SIZE + payload + CRC_SIZE
+
+
+#: the largest packet of the protocol: HELLO_ACK with n = 16 [bytes]
+MAX_SIZE = packet_size(MsgType.HELLO_ACK, MAX_IFACE)
 
 
 # -- message dataclasses -----------------------------------------------------
@@ -323,20 +333,30 @@ def seq_newer(a: int, b: int) -> bool:
 class SeqWindow:
     """A receiver's view of the sender's sequence numbers: the highest seen and a 64-wide window.
 
-    :meth:`check` says whether a packet is ``"new"`` (newer than any seen; it
-    becomes the highest), ``"dup"`` (seen before, within the window) or
-    ``"old"`` (older than the highest; remembered if within the window).
+    :meth:`check` says whether a packet is ``"new"`` (newer than any seen, by at
+    most ``max_jump``; it becomes the highest), ``"far"`` (newer by more than
+    ``max_jump``: dropped, the window does not move), ``"dup"`` (seen before,
+    within the window) or ``"old"`` (older than the highest; remembered if within
+    the window). Only ``"new"`` packets are processed (docs/hil-protocol.md 5.1).
+
+    Parameters
+    ----------
+    max_jump : largest accepted forward step of the sequence number (default
+        :data:`MAX_SEQ_JUMP`); the first packet seen is always ``"new"``.
     """
 
-    __slots__ = ("hi", "mask")
+    __slots__ = ("hi", "mask", "max_jump")
     WIDTH = 64
 
-    def __init__(self):
+    def __init__(self, max_jump: int = MAX_SEQ_JUMP):
+        if not 1 <= max_jump < (1 << 31):
+            raise ValueError(f"max_jump must be in 1..2**31-1, got {max_jump}")
         self.hi: int | None = None   # highest seq received
         self.mask = 0                # bit i: seq hi - i seen
+        self.max_jump = max_jump
 
     def check(self, seq: int) -> str:
-        """``'new'``, ``'dup'`` or ``'old'`` for sequence number ``seq`` (RFC 1982 arithmetic)."""
+        """``'new'``, ``'far'``, ``'dup'`` or ``'old'`` for sequence number ``seq`` (RFC 1982 arithmetic)."""
         w = self.WIDTH
         if self.hi is None:
             self.hi, self.mask = seq, 1
@@ -345,6 +365,8 @@ class SeqWindow:
         if d == 0:
             return "dup"
         if d < (1 << 31):
+            if d > self.max_jump:
+                return "far"
             self.mask = ((self.mask << d) | 1) & ((1 << w) - 1) if d < w else 1
             self.hi = seq
             return "new"
@@ -491,6 +513,18 @@ def pack_status(session: int, seq: int, t_send_ns: int, *, ack_type: int, result
                                    sample & U64, *counters, raw))
 
 
+def pack_reply(session: int, ack_seq: int, t_send_ns: int, *, result: int, reason: str) -> bytes:
+    """A reply outside a session: the STATUS answering a HELLO that opens no session (REFUSED, BUSY, VERSION).
+
+    Its header and fields are those of the table in docs/hil-protocol.md section 4.8: ``session``
+    the HELLO's, ``seq`` 0 (it is no packet of any session), ``ack_type`` HELLO, ``ack_seq`` the
+    HELLO's ``seq``, ``state`` IDLE (the requester has no session), ``trip``, ``status``,
+    ``sample`` and every counter 0.
+    """
+    return pack_status(session, 0, t_send_ns, ack_type=MsgType.HELLO, result=result, state=TargetState.IDLE,
+                       trip=Trip.NONE, ack_seq=ack_seq, status=0, sample=0, reason=reason)
+
+
 # -- unpacking ---------------------------------------------------------------
 _KNOWN_TYPES = {int(t) for t in MsgType}
 _FIXED_SIZES = {int(t): packet_size(t) for t in (MsgType.HELLO, MsgType.ENABLE, MsgType.DISABLE,
@@ -498,22 +532,27 @@ _FIXED_SIZES = {int(t): packet_size(t) for t in (MsgType.HELLO, MsgType.ENABLE, 
 
 
 def peek_header(data) -> Header:
-    """The header fields of a datagram after the magic, version, length and CRC checks."""
+    """The header fields of a datagram after the size, magic, length, CRC, version, type and session checks.
+
+    The header and the CRC trailer are the same in every protocol version, so the length and the
+    CRC are checked before the version: a ``version`` error is raised only for an intact datagram
+    (with its ``msg_type``, ``session`` and ``seq``), never for a corrupted one.
+    """
     n = len(data)
     if n < MIN_SIZE:
         raise ProtocolError("length", f"datagram of {n} bytes is shorter than the {MIN_SIZE}-byte minimum")
     magic, version, msg_type, length, session, seq, t_send = HEADER.unpack_from(data, 0)
     if magic != MAGIC:
         raise ProtocolError("magic", f"bad magic {bytes(magic)!r}, expected {MAGIC!r}")
-    if version != VERSION:
-        raise ProtocolError("version", f"protocol version {version}, this side speaks {VERSION}",
-                            version=version, msg_type=msg_type, session=session)
     if length != n:
         raise ProtocolError("length", f"length field says {length} bytes, the datagram has {n}")
     (crc,) = CRC.unpack_from(data, n - CRC_SIZE)
     got = zlib.crc32(memoryview(data)[: n - CRC_SIZE])
     if crc != got:
         raise ProtocolError("crc", f"CRC-32 0x{crc:08x} in the packet, 0x{got:08x} computed")
+    if version != VERSION:
+        raise ProtocolError("version", f"protocol version {version}, this side speaks {VERSION}",
+                            version=version, msg_type=msg_type, session=session, seq=seq)
     if msg_type not in _KNOWN_TYPES:
         raise ProtocolError("type", f"unknown message type 0x{msg_type:02x}", msg_type=msg_type)
     if session == 0:

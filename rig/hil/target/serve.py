@@ -103,9 +103,12 @@ class Emulator:
 
     Attributes
     ----------
+    session_class : the :class:`~rig.hil.target.session.Session` (sub)class each session is made of.
     stop_requested : set it to end serving (the drive is ramped down first).
     last_summary : the summary of the last session (also logged as ``session over: {json}``).
     """
+
+    session_class = Session
 
     def __init__(self, make_rig: Callable[[], RigDriver], settings=None, *, limits: TargetLimits | None = None,
                  host: str = "127.0.0.1", port: int = 0, once: bool = False, max_seconds: float = 0.0,
@@ -177,12 +180,12 @@ class Emulator:
         d = rig.describe()
         self.name = f"{d.get('driver', type(rig).__name__)}:{d.get('model', '')}".rstrip(":")
         s = self.settings
-        self.session = Session(SessionParams(dt=self.dt, n_iface=n, name=self.name, limits=self.limits,
-                                             watchdog_ns=int(round(s.watchdog_s * 1e9)),
-                                             ramp_ns=int(round(s.ramp_s * 1e9)),
-                                             session_timeout_ns=int(round(s.session_timeout_s * 1e9)),
-                                             extrapolate_s=s.extrapolate_s),
-                               log=self.log_line)
+        self.session = self.session_class(
+            SessionParams(dt=self.dt, n_iface=n, name=self.name, limits=self.limits,
+                          watchdog_ns=int(round(s.watchdog_s * 1e9)), ramp_ns=int(round(s.ramp_s * 1e9)),
+                          session_timeout_ns=int(round(s.session_timeout_s * 1e9)),
+                          extrapolate_s=s.extrapolate_s, ramp_max_ns=int(round(s.ramp_max_s * 1e9))),
+            log=self.log_line)
 
     def close(self) -> None:
         """Close the rig and the socket (safe to call more than once)."""

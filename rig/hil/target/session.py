@@ -22,14 +22,17 @@ Outputs:
 
 * :attr:`Session.outbox` - the packets to send, in order, as
   ``(data, address, reply)`` tuples; ``reply`` is True for an answer outside
-  the session (a refused, busy or wrong-version HELLO), False for the
-  session's own traffic to its host. The caller sends and clears it.
+  the session (a refused, busy or wrong-version HELLO, section 4.8), False for
+  the session's own traffic to its host. The caller sends and clears it.
 * :meth:`Session.sample` returns the drive's enable for the coming period,
   and :attr:`Session.demand` holds its position demand [m].
 * :meth:`Session.check` says when the session is over, :meth:`Session.close`
   returns its summary.
 
-Times on the wire are integer nanoseconds; positions m, forces N.
+Times on the wire are integer nanoseconds; positions m, forces N. The
+watchdog counts the target's own samples (section 8.2), the session timeout
+the target's clock. The rules this module implements are numbered in
+docs/hil-protocol.md (R1, R2, ...); ``rig conformance`` checks them on the wire.
 """
 from __future__ import annotations
 
@@ -81,10 +84,12 @@ class SessionParams:
     n_iface : interface DOF, 1..16.
     name : the target's name in HELLO_ACK (``driver:model``).
     limits : :class:`TargetLimits`.
-    watchdog_ns : no valid command for this long while ENABLED: trip [ns] (a HELLO may ask for less).
-    ramp_ns : default ramp time to the hold position [ns].
+    watchdog_ns : no valid command for this long while ENABLED: trip [ns] (a HELLO may ask for less);
+        counted in whole samples, ``ceil(watchdog_ns / dt_ns)``, at least 2.
+    ramp_ns : default ramp time to the hold position [ns] (DISABLE without a time, BYE, trips).
     session_timeout_ns : no packet from the host for this long, drive off: the session ends [ns].
     extrapolate_s : horizon of the projection of late and missing commands [s] (0: never).
+    ramp_max_ns : the longest ramp a DISABLE may ask for; a longer one is cut to this [ns].
     """
 
     dt: float
@@ -95,6 +100,7 @@ class SessionParams:
     ramp_ns: int = 100_000_000
     session_timeout_ns: int = 5_000_000_000
     extrapolate_s: float = 0.005
+    ramp_max_ns: int = 1_000_000_000
 
     @property
     def dt_ns(self) -> int:
@@ -120,6 +126,7 @@ class Session:
     demand : position demand for the coming period [m] (valid after :meth:`sample`).
     counters : the target's counters of this session (docs/hil-protocol.md section 9).
     k_sent : the last sample whose MEASUREMENT was sent (-1: none).
+    wd_samples : the watchdog of this session [samples] (HELLO_ACK announces ``wd_samples * dt_ns``).
     rig_stopped : the rig stopped on its own (its write failed): do not write it again.
     outbox : packets to send, ``(data, address, reply)``.
     """
@@ -128,6 +135,9 @@ class Session:
         n = int(params.n_iface)
         if not 1 <= n <= P.MAX_IFACE:
             raise ValueError(f"n_iface = {n} outside 1..{P.MAX_IFACE}")
+        if params.ramp_max_ns < params.ramp_ns:
+            raise ValueError(f"ramp_max_ns = {params.ramp_max_ns} ns is shorter than the default ramp "
+                             f"ramp_ns = {params.ramp_ns} ns")
         L = params.limits
         self.params = params
         self.limits = L
@@ -138,11 +148,12 @@ class Session:
         self.outbox: list[tuple[bytes, tuple, bool]] = []
         self.idle_counters = {"malformed": 0, "foreign": 0}
         self.shaper = Shaper(self.dt, L.position_min, L.position_max, L.demand_rate_max, params.extrapolate_s)
+        self._ramp_step = L.demand_rate_max * self.dt          # [m] per period: a ramp is never faster
         # the session (set by HELLO)
         self.sid = 0
         self.peer: tuple | None = None
-        self.watchdog_ns = params.watchdog_ns
-        self.seq_check = P.SeqWindow().check   # the host's sequence numbers: 'new', 'dup' or 'old'
+        self.wd_samples = self._watchdog_samples(0)
+        self.seq_check = P.SeqWindow().check   # the host's sequence numbers: 'new', 'far', 'dup' or 'old'
         self.tx_seq = 0
         self.state = TargetState.IDLE
         self.trip_code = Trip.NONE
@@ -151,14 +162,16 @@ class Session:
         self.k_sent = -1
         self.enable_k = 0
         self.t_enable_ns: int | None = None    # first ENABLE of the session
-        self.last_cmd_ns = 0
+        self.last_cmd_k = 0                    # the sample the last valid command (or ENABLE) counts for
+        self.last_rx_k = 0                     # the same for any valid packet of the session
         self.last_rx_ns = 0
         self.echo_seq = self.echo_t = self.echo_rx_ns = 0
         self.demand = [0.0] * n                # u: demand applied over the current period
-        self.hold = [0.0] * n                  # the hold position (rest: zero)
+        self.hold = (0.0,) * n                 # the hold position: 0 m, the rig's rest (section 7.3)
         self.saturated = False
         self.ramp: Ramp | None = None
         self.ramp_end = TargetState.DISABLED
+        self._ramp_cut = False                 # the ramp was shortened by the watchdog
         self.bye = False
         self.bye_seq = 0
         self.announce_k = -1                   # repeat the trip STATUS at this sample (-1: no)
@@ -178,6 +191,21 @@ class Session:
     def finished(self) -> bool:
         """The host said BYE and the drive is off: the session is over."""
         return self.bye and self.state not in ENABLED_STATES
+
+    @property
+    def watchdog_ns(self) -> int:
+        """The watchdog in force [ns]: :attr:`wd_samples` whole periods."""
+        return self.wd_samples * self.dt_ns
+
+    def _watchdog_samples(self, requested_ns: int) -> int:
+        """The watchdog [samples] for a HELLO asking for ``requested_ns`` [ns] (0: the target's own).
+
+        ``max(2, ceil(min(requested, configured) / dt_ns))``: a host may shorten it, never lengthen it.
+        """
+        wd = self.params.watchdog_ns
+        if requested_ns:
+            wd = min(int(requested_ns), wd)
+        return max(2, -(-wd // self.dt_ns))
 
     def status_word(self) -> int:
         """The session's :class:`rig.driver.Status` flags: the latched trip flags, ENABLED, DEMAND_SATURATED."""
@@ -238,37 +266,39 @@ class Session:
             self.idle_counters[key] += 1
 
     def reject(self, error: ProtocolError, addr, now_ns: int) -> None:
-        """A datagram the codec refused: counted malformed; a HELLO of another version is answered
-        (STATUS ``VERSION``, in our version, so that the host can say what is wrong)."""
+        """A datagram the codec refused: counted malformed (R8). An intact HELLO of another version
+        is answered (R9: STATUS ``VERSION``, in our version, so that the host can say what is wrong)."""
         self._count("malformed")
         if error.reason == "version" and error.msg_type == MsgType.HELLO and error.session:
-            self._reply(P.pack_status(error.session, 0, now_ns, ack_type=MsgType.HELLO, result=Result.VERSION,
-                                      state=TargetState.IDLE, trip=0, ack_seq=0, status=0, sample=0,
-                                      reason=f"target speaks protocol version {P.VERSION}"), addr)
+            self._reply(P.pack_reply(error.session, error.seq or 0, now_ns, result=Result.VERSION,
+                                     reason=f"target speaks protocol version {P.VERSION}"), addr)
 
     def receive(self, msg, addr, now_ns: int) -> None:
-        """A decoded message from ``addr``, read at ``now_ns`` [ns]."""
-        if msg.msg_type not in P.HOST_TYPES:
+        """A decoded message from ``addr``, read at ``now_ns`` [ns] (the validation order of section 3.2)."""
+        t = msg.msg_type
+        if t not in P.HOST_TYPES:
             self._count("malformed")
             return
         if self.state == TargetState.IDLE:
-            if msg.msg_type == MsgType.HELLO:
+            if t == MsgType.HELLO:
                 self._open(msg, addr, now_ns)
             else:
                 self._count("foreign")
             return
         if addr != self.peer or msg.session != self.sid:
-            if msg.msg_type == MsgType.HELLO:
-                self._reply(P.pack_status(msg.session, 0, now_ns, ack_type=MsgType.HELLO, result=Result.BUSY,
-                                          state=self.state, trip=0, ack_seq=msg.seq, status=0, sample=0,
-                                          reason=f"busy: serving {self.peer[0]}:{self.peer[1]}"), addr)
+            if t == MsgType.HELLO:        # one session at a time (R16); the reply names no one
+                self._reply(P.pack_reply(msg.session, msg.seq, now_ns, result=Result.BUSY,
+                                         reason="busy: another session is open"), addr)
             self.counters["foreign"] += 1
             return
-        if self.seq_check(msg.seq) != "new":
+        if t == MsgType.COMMAND and (msg.demand.size != self.n or msg.sample > self.k_sent):
+            self.counters["malformed"] += 1  # another n, or a sample not sent yet (R5, R8): invalid
+            return
+        if self.seq_check(msg.seq) != "new":  # duplicate, old, or too far ahead (R12, R13)
             self.counters["duplicate_or_old"] += 1
             return
         self.last_rx_ns = now_ns
-        t = msg.msg_type
+        self.last_rx_k = self.k_sent + 1
         if t == MsgType.COMMAND:
             self._on_command(msg, now_ns)
             return
@@ -279,8 +309,7 @@ class Session:
             self._on_enable(msg, now_ns)
         elif t == MsgType.DISABLE:
             if self.state == TargetState.ENABLED:
-                self._start_ramp(TargetState.DISABLED, int(msg.ramp_ns))
-                self._log("disable: ramping to the hold position")
+                self._start_ramp(TargetState.DISABLED, int(msg.ramp_ns), "disable")
             self._ack(msg, now_ns)
         elif t == MsgType.ESTOP:
             if not (self.state == TargetState.TRIPPED and self.trip_flags & Status.ESTOP):   # idempotent
@@ -294,7 +323,7 @@ class Session:
             self.bye = True
             self.bye_seq = msg.seq
             if self.state == TargetState.ENABLED:
-                self._start_ramp(TargetState.DISABLED)
+                self._start_ramp(TargetState.DISABLED, 0, "bye")
             self._ack(msg, now_ns, reason="bye")
 
     # -- requests --------------------------------------------------------------------
@@ -305,22 +334,19 @@ class Session:
         elif msg.n_iface and msg.n_iface != self.n:
             reason = f"n_iface mismatch: target has {self.n}, host expects {msg.n_iface}"
         if reason:
-            self._reply(P.pack_status(msg.session, 0, now, ack_type=MsgType.HELLO, result=Result.REFUSED,
-                                      state=TargetState.IDLE, trip=0, ack_seq=msg.seq, status=0, sample=0,
-                                      reason=reason), addr)
+            self._reply(P.pack_reply(msg.session, msg.seq, now, result=Result.REFUSED, reason=reason), addr)
             self._log(f"refused HELLO from {addr[0]}:{addr[1]}: {reason}")
             return
-        wd = self.params.watchdog_ns
-        if msg.watchdog_ns:
-            wd = max(2 * self.dt_ns, min(int(msg.watchdog_ns), wd))
-        self.watchdog_ns = wd
+        self.wd_samples = self._watchdog_samples(msg.watchdog_ns)
         self.sid, self.peer = msg.session, addr
         self.state = TargetState.DISABLED
         self.seq_check(msg.seq)
         self.last_rx_ns = now
+        self.last_rx_k = self.k_sent + 1
         self._hello_ack(now)
         self._log(f"session 0x{self.sid:08x} from {addr[0]}:{addr[1]}: dt = {self.dt * 1e3:g} ms, "
-                  f"n_iface = {self.n}, watchdog = {wd * 1e-6:g} ms, rig {self.params.name}")
+                  f"n_iface = {self.n}, watchdog = {self.watchdog_ns * 1e-6:g} ms ({self.wd_samples} samples), "
+                  f"rig {self.params.name}")
 
     def _on_enable(self, msg, now: int) -> None:
         st = self.state
@@ -331,13 +357,12 @@ class Session:
                 self._ack(msg, now, Result.REFUSED, "the rig is stopped (its own interlock): open a new session")
                 return
             self.state = TargetState.ENABLED
-            self.hold = [0.0] * self.n
             # demand := measured position: the position of the next sample, the one taken just before
             # the drive is first written enabled (bumpless), set by sample()
             self._bumpless = True
             self.shaper.reset()
             self.enable_k = self.k_sent + 1
-            self.last_cmd_ns = now
+            self.last_cmd_k = self.enable_k      # the watchdog starts at ENABLE
             if self.t_enable_ns is None:
                 self.t_enable_ns = now
             self._ack(msg, now, reason="enabled")
@@ -376,25 +401,35 @@ class Session:
         self._ack(msg, now)
 
     def _on_command(self, msg: P.CommandMsg, now: int) -> None:
+        """A valid COMMAND (right n, a sample already sent, a new seq): counted, echoed, offered if ENABLED."""
         c = self.counters
         c["commands_received"] += 1
-        if msg.demand.size != self.n:
-            c["malformed"] += 1
-            return
         if msg.sample < self.k_sent:
             c["commands_late"] += 1
         self.echo_seq, self.echo_t, self.echo_rx_ns = msg.seq, msg.t_send_ns, now
         if self.state == TargetState.ENABLED:
             self.shaper.offer(msg.sample, msg.demand.tolist(), msg.enable)
-            self.last_cmd_ns = now           # a valid command feeds the watchdog
+            self.last_cmd_k = self.k_sent + 1    # a valid command feeds the watchdog, ENABLE flag or not
 
     # -- safety ----------------------------------------------------------------------
-    def _start_ramp(self, end_state: TargetState, ramp_ns: int = 0) -> None:
+    def _start_ramp(self, end_state: TargetState, ramp_ns: int = 0, why: str = "trip") -> None:
+        """RAMPING from the next sample: to the hold position, then ``end_state``.
+
+        ``ramp_ns`` [ns] (0: the default) is cut to ``ramp_max_ns``; the ramp is never faster than the
+        demand-rate limit (R26).
+        """
+        p = self.params
+        want = ramp_ns or p.ramp_ns
+        use = min(want, p.ramp_max_ns)
         self.state = TargetState.RAMPING
-        start = None if self._bumpless else list(self.demand)     # (set by the next sample)
-        self.ramp = Ramp(start, self.hold, self.k_sent + 1,
-                         ramp_samples(ramp_ns or self.params.ramp_ns, self.dt_ns))
+        start = None if self._bumpless else self.demand     # (set by the next sample)
+        self.ramp = Ramp(start, self.hold, self.k_sent + 1, ramp_samples(use, self.dt_ns), self._ramp_step)
         self.ramp_end = end_state
+        self._ramp_cut = False
+        self.saturated = False
+        if why != "trip":
+            cut = f", {want * 1e-6:g} ms asked for, cut to {use * 1e-6:g} ms" if use < want else ""
+            self._log(f"{why}: ramping to the hold position from sample {self.k_sent + 1}{cut}")
 
     def trip(self, trip: Trip, flags: int, reason: str, now_ns: int, immediate: bool = False) -> None:
         """Trip: latch ``trip`` (the first one keeps its reason) and ``flags``, go to the safe state,
@@ -402,13 +437,14 @@ class Session:
         host sends a request).
 
         ``immediate``: drive off at once (TRIPPED); else ENABLED ramps to the hold position
-        (RAMPING, then TRIPPED), RAMPING finishes its ramp in TRIPPED.
+        (RAMPING, then TRIPPED), RAMPING finishes its ramp in TRIPPED, a drive already off trips at once.
         """
         if self.trip_code == Trip.NONE:
             self.trip_code, self.reason = trip, reason[: P.REASON_SIZE]
         self.trip_flags |= flags
         if immediate or self.state not in ENABLED_STATES:
             self.state = TargetState.TRIPPED
+            self.saturated = False
         elif self.state == TargetState.ENABLED:
             self._start_ramp(TargetState.TRIPPED)
         else:
@@ -418,13 +454,25 @@ class Session:
         self.announce_k = self.k_sent + 1 + ANNOUNCE_EVERY
 
     def _check(self, pos: list, force: list, now: int) -> None:
-        """The watchdog, then position, force and velocity of every DOF (the first failure trips)."""
-        if self.state == TargetState.ENABLED and now - self.last_cmd_ns > self.watchdog_ns:
-            self.trip(Trip.WATCHDOG, int(Status.WATCHDOG),
-                      f"watchdog: no valid command for {(now - self.last_cmd_ns) * 1e-6:.1f} ms "
-                      f"(limit {self.watchdog_ns * 1e-6:g} ms)", now)
-        prev = self.prev_pos
-        if self.state in ENABLED_STATES and self.trip_code == Trip.NONE:
+        """Sample k's watchdog, then position, force and velocity of every DOF (the first failure trips).
+
+        The watchdog counts samples: ENABLED trips at the ``wd_samples``-th sample in a row taken
+        without a valid command (R29); RAMPING with a silent host cuts a long ramp to the default one
+        (R27). The limits are checked at every sample of the session until a trip is latched, whatever
+        the state: a rig that still moves after its drive went off is still watched (R30).
+        """
+        k = self.k_sent + 1
+        st = self.state
+        if st == TargetState.ENABLED:
+            if k - self.last_cmd_k >= self.wd_samples:
+                self.trip(Trip.WATCHDOG, int(Status.WATCHDOG),
+                          f"watchdog: no valid command for {k - self.last_cmd_k} samples "
+                          f"({(k - self.last_cmd_k) * self.dt * 1e3:.1f} ms, limit {self.watchdog_ns * 1e-6:g} ms)",
+                          now)
+        elif st == TargetState.RAMPING and not self._ramp_cut and k - self.last_rx_k >= self.wd_samples:
+            self._cut_ramp(k, now)
+        if self.trip_code == Trip.NONE:
+            prev = self.prev_pos
             L, dt = self.limits, self.dt
             lo, hi, fmax, vmax = L.position_min, L.position_max, L.force_max, L.velocity_max
             for i, x in enumerate(pos):
@@ -442,6 +490,22 @@ class Session:
                                   f"velocity {abs(v):.4g} m/s > {vmax:g} m/s (DOF {i})", now)
                     break
 
+    def _cut_ramp(self, k: int, now: int) -> None:
+        """The host has sent nothing for the watchdog time during a ramp: a ramp that would end later
+        than the default one from here is replaced by the default one (R27), announced and logged."""
+        self._ramp_cut = True
+        r = self.ramp
+        n_default = ramp_samples(self.params.ramp_ns, self.dt_ns)
+        if r.start is None or r.n_min <= n_default:      # no longer than the default: nothing to cut
+            return
+        short = Ramp(self.demand, self.hold, k, n_default, self._ramp_step)
+        if short.end < r.end:
+            self.ramp = short
+            text = (f"watchdog: no packet from the host for {k - self.last_rx_k} samples while ramping: "
+                    f"ramp cut to {short.n} samples")
+            self._log(text)
+            self._status(now, reason=text[: P.REASON_SIZE])
+
     # -- the sample ------------------------------------------------------------------
     def sample(self, position: list, force: list, rig_status: int, t_sample_ns: int, now_ns: int) -> bool:
         """Sample k = :attr:`k_sent` + 1 was taken: check it, send its MEASUREMENT, shape the demand.
@@ -451,7 +515,7 @@ class Session:
         position, force : the measured position [m] and force [N], one float per DOF.
         rig_status : the rig's own :class:`rig.driver.Status` flags (its interlocks trip the session).
         t_sample_ns : the rig's time of the sample [ns].
-        now_ns : the target's clock now [ns] (watchdog; the MEASUREMENT's send time).
+        now_ns : the target's clock now [ns] (the MEASUREMENT's send time, the command's dwell).
 
         Returns
         -------
@@ -461,11 +525,16 @@ class Session:
             self._bumpless = False
             self.demand = list(position)
             if self.ramp is not None and self.ramp.start is None:
-                self.ramp.start = list(position)
+                self.ramp.begin(position)
         self._check(position, force, now_ns)
         if rig_status & _TRIP_FLAGS and self.trip_code == Trip.NONE and not self.rig_stopped:
             self.trip(Trip.RIG, rig_status & _TRIP_FLAGS, "the rig reports an interlock", now_ns)
         k = self.k_sent + 1
+        if self.state == TargetState.RAMPING and k >= self.ramp.end:
+            # the hold position was applied over the last period and this sample checked: drive off
+            self.state = self.ramp_end
+            self._log(f"ramp done at sample {k}: {self.state.name.lower()}")
+            self._status(now_ns, reason=self.reason or "disabled")
         status = self.status_word() | (rig_status & _TRIP_FLAGS)
         if not self.shaper.pending and self.state == TargetState.ENABLED and k > self.enable_k:
             self.counters["samples_without_command"] += 1
@@ -481,7 +550,8 @@ class Session:
 
     def _shape(self, now: int) -> bool:
         """Set :attr:`demand` for the coming period; return the drive's enable."""
-        if self.state == TargetState.ENABLED:
+        st = self.state
+        if st == TargetState.ENABLED:
             d = self.shaper.select(self.k_sent - 1)     # the command due now answers the sample before
             if d is None:
                 return True                              # hold the demand
@@ -491,12 +561,8 @@ class Session:
                 self.trip(e.trip, e.flags, e.reason, now)
                 return self._shape(now)                  # (ramping now)
             return True
-        if self.state == TargetState.RAMPING:
-            self.demand, done = self.ramp.at(self.k_sent + 1)
-            if done:
-                self.state = self.ramp_end
-                self._log(f"ramp done at sample {self.k_sent + 1}: {self.state.name.lower()}")
-                self._status(now, reason=self.reason or "disabled")
+        if st == TargetState.RAMPING:
+            self.demand = self.ramp.at(self.k_sent)
             return True
         return False                                     # drive off: the rig holds
 
@@ -533,7 +599,7 @@ class Session:
     def check(self, now_ns: int, stopping: bool = False) -> str | None:
         """Whether the session is over, and why (None: not over).
 
-        Over after ``session_timeout_ns`` without a packet from the host with the drive off; when
+        Over after ``session_timeout_ns`` without a valid packet from the host with the drive off; when
         ``stopping`` (the target shuts down), as soon as the drive is off: ENABLED trips first
         (``FAULT``, "target shutting down") and ramps down.
         """
@@ -550,12 +616,13 @@ class Session:
     def close(self, end: str, now_ns: int) -> dict:
         """End the session; return its summary (``session``, ``end``, ``samples``, ``counters``).
 
-        After a BYE a last STATUS goes out (``ack_type`` BYE, reason "session over", the final
-        counters), since the BYE's acknowledgement may have been lost. The session is IDLE after.
+        After a BYE a last STATUS goes out (R24: ``ack_type`` BYE, ``ack_seq`` of the BYE, state IDLE,
+        reason "session over", the final counters): the last packet of the session. The session is
+        IDLE after.
         """
+        self.state = TargetState.IDLE
         if end == "bye":
             self._status(now_ns, MsgType.BYE, self.bye_seq, Result.OK, "session over")
         summary = {"session": f"0x{self.sid:08x}", "end": end, "samples": self.k_sent + 1,
                    "counters": dict(self.counters)}
-        self.state = TargetState.IDLE
         return summary

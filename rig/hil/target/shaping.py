@@ -1,6 +1,6 @@
 """Command shaping on the target: the demand the drive gets for each period.
 
-What docs/hil-protocol.md (sections 1 and 8.3) asks of the demand, and
+What docs/hil-protocol.md (sections 1, 7.3 and 8.3) asks of the demand, and
 nothing else: no packets, no clock, no rig.
 
 * :class:`Shaper` - the newest command of the period, the projection of a
@@ -8,7 +8,8 @@ nothing else: no packets, no clock, no rig.
   ``extrapolate_s`` horizon), the clip to the position limits and the
   demand-rate check (:meth:`Shaper.limit`, which raises :class:`DemandFault`).
 * :class:`Ramp` - the linear ramp from the current demand to the hold
-  position (DISABLE, BYE, trips), :func:`ramp_samples` its length.
+  position (DISABLE, BYE, trips), never faster than the demand-rate limit;
+  :func:`ramp_samples` its length from its time.
 
 Demands are plain lists of floats [m], one per interface DOF (cheaper than
 numpy arrays at this size); samples are the target's sample numbers.
@@ -71,7 +72,7 @@ class Shaper:
         self.reset()
 
     def reset(self) -> None:
-        """Forget every command: hold until two new ones have come (ENABLE)."""
+        """Forget every command (ENABLE): the next one is applied as it is, projection needs a second."""
         self.pending = False         # a command was offered since the last select()
         self._sample = -1
         self._enable = True
@@ -163,23 +164,58 @@ def ramp_samples(ramp_ns: int, dt_ns: int) -> int:
 
 
 class Ramp:
-    """A linear ramp of the demand from ``start`` to ``hold`` [m] over ``n`` samples from sample ``k0``.
+    """A linear ramp of the demand from ``start`` to ``hold`` [m], from sample ``k0`` on.
+
+    The ramp takes ``n`` periods: the demand chosen at sample ``k0 + i`` (for the
+    period ``[t_k0+i, t_k0+i+1)``) is ``start + (hold - start) (i + 1) / n`` for
+    ``i = 0 .. n - 1``, so the hold position is applied over the period that ends
+    at sample :attr:`end` ``= k0 + n``, the first sample taken with the drive
+    about to go off (docs/hil-protocol.md section 7.3). ``n`` is the larger of
+    ``n_min`` and the number of steps that keeps every step within ``max_step``
+    [m] (the demand-rate limit times the period): a ramp is never faster than
+    the target would let the host move the demand.
 
     ``start`` may be None while the demand it starts from is not known yet
-    (the session sets it at the next sample, see :class:`~rig.hil.target.session.Session`).
+    (ENABLE and DISABLE read in the same period: it is the measured position of
+    the next sample); :meth:`begin` sets it, and ``n`` with it.
+
+    Parameters
+    ----------
+    start : the demand applied when the ramp begins [m], one per DOF, or None.
+    hold : the hold position [m], one per DOF.
+    k0 : the first sample whose MEASUREMENT shows RAMPING.
+    n_min : the ramp's length from its time [samples], at least 1.
+    max_step : the largest change of the demand per period [m] (inf: no rate limit).
     """
 
-    __slots__ = ("start", "hold", "k0", "n")
+    __slots__ = ("start", "hold", "k0", "n_min", "max_step", "n")
 
-    def __init__(self, start: list | None, hold: list, k0: int, n: int):
-        self.start, self.hold, self.k0, self.n = start, hold, k0, n
+    def __init__(self, start: list | None, hold: list, k0: int, n_min: int, max_step: float = _INF):
+        self.hold, self.k0, self.n_min, self.max_step = hold, k0, max(1, int(n_min)), float(max_step)
+        self.start = None
+        self.n = self.n_min
+        if start is not None:
+            self.begin(start)
 
-    def at(self, k: int) -> tuple[list, bool]:
-        """The demand over the period that ends at sample ``k`` (MEASUREMENT k reports it) [m],
-        and whether the ramp is complete.
+    def begin(self, start: list) -> None:
+        """Set the demand the ramp starts from [m], and the ramp's length with it."""
+        self.start = list(start)
+        n = self.n_min
+        if self.max_step < _INF:
+            dist = max((abs(h - f) for f, h in zip(self.start, self.hold)), default=0.0)
+            n = max(n, int(math.ceil(dist / self.max_step - 1e-9)))
+        self.n = n
 
-        That is step ``k - k0 + 1`` of ``n``: the hold position is reached at
-        sample ``k0 + n - 1``.
+    @property
+    def end(self) -> int:
+        """The first sample after the ramp: the drive goes off there (its MEASUREMENT shows the end state)."""
+        return self.k0 + self.n
+
+    def at(self, k: int) -> list:
+        """The demand chosen at sample ``k`` for the period ``[t_k, t_k+1)`` [m].
+
+        Step ``k - k0 + 1`` of ``n`` (before ``k0``: the start; from ``end - 1`` on: the hold position).
         """
-        a = min(1.0, (k - self.k0 + 1) / self.n)
-        return [f + (h - f) * a for f, h in zip(self.start, self.hold)], a >= 1.0
+        a = (k - self.k0 + 1) / self.n
+        a = 0.0 if a < 0.0 else (1.0 if a > 1.0 else a)
+        return [f + (h - f) * a for f, h in zip(self.start, self.hold)]
