@@ -142,9 +142,12 @@ def test_clean_session(tmp_path):
     assert s["tx_commands"] == 600 and s["rx_measurements"] >= 600 - s["lost"]
     assert s["rtt"]["n"] > 0 and s["rtt"]["p50_us"] > 0
     assert s["target"]["commands_received"] == 600
-    assert {"hil.session", "hil.enable", "hil.disable"} <= kinds(ev)
+    assert {"hil.session", "hil.enable", "hil.disable"} <= kinds(ev) and "hil.bye" not in kinds(ev)
     summary = session_summary(log)
     assert summary["end"] == "bye" and summary["counters"]["malformed"] == 0
+    # close() waited for the session's last STATUS (R24): the host has the target's final counters
+    assert s["session_over"] and {k: v for k, v in s["target"].items() if k != "commands_late_last"} == \
+        summary["counters"]
 
 
 def test_no_target_is_a_clear_error():

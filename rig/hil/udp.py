@@ -8,7 +8,11 @@ for the target's next sample, so the loop needs no pacer of its own.
 Lifecycle: ``configure`` = HELLO handshake (learns ``dt``, ``n_iface``, the
 limits), ``activate`` = ENABLE handshake, ``write`` = one COMMAND,
 ``read`` = the MEASUREMENT of the current tick, ``deactivate`` = DISABLE
-handshake (the target ramps to its hold position), ``close`` = BYE.
+handshake (the target ramps to its hold position), ``close`` = BYE, then
+the session's last STATUS (state IDLE, the target's final counters in
+:meth:`stats`). Every request is sent again, with a new ``seq``, every
+``handshake_timeout_s`` (0.1 s) until acknowledged, ``handshake_attempts``
+(20) times; BYE 3 times; ESTOP goes out 3 times at once.
 
 Policy on the hot path (each case is counted in :meth:`stats` and reported in
 :meth:`events`):
@@ -22,7 +26,8 @@ Policy on the hot path (each case is counted in :meth:`stats` and reported in
   it is the newest one (flagged STALE when its tick has already passed).
 * **superseded**: several new measurements at once (the host fell behind):
   the newest is used, the others are counted.
-* **duplicate / reordered**: dropped by sequence number (64-packet window).
+* **duplicate / reordered / seq jump**: dropped by sequence number (64-packet
+  window; a jump ahead of more than 2**16 is dropped too, docs/hil-protocol.md 5.1).
 * **malformed / foreign**: bad magic, version, length, CRC, type or another
   session id: dropped and counted.
 * a measurement with a trip flag (watchdog, limit, e-stop, fault), or a
@@ -129,8 +134,8 @@ class UdpRigDriver(RigDriver):
         self._events_dropped = 0
         self._rtt = BlockArray(np.int64, 1 << 14)
         self.counters = dict.fromkeys(
-            ("rx_measurements", "lost", "late", "superseded", "gaps", "duplicate", "reordered", "malformed",
-             "foreign", "refused", "tx_commands"), 0)
+            ("rx_measurements", "lost", "late", "superseded", "gaps", "duplicate", "reordered", "seq_jump",
+             "malformed", "foreign", "refused", "tx_commands"), 0)
         self._reset_link()
 
     def _reset_link(self) -> None:
@@ -149,6 +154,7 @@ class UdpRigDriver(RigDriver):
         self._last_unsolicited = None
         self._hello: P.HelloAckMsg | None = None
         self._hello_refusal: P.StatusMsg | None = None
+        self._final: P.StatusMsg | None = None     # the session's last STATUS (after BYE: state IDLE)
         self._version_error: ProtocolError | None = None
         self._refused_recent = False
         self._lost_consec = 0
@@ -192,15 +198,21 @@ class UdpRigDriver(RigDriver):
             c["malformed"] += 1
             self._event("hil.malformed", f"dropped a {MsgType(msg.msg_type).name} packet: not a target message")
             return
+        t = msg.msg_type
+        if t == MsgType.STATUS and msg.ack_type == MsgType.HELLO and msg.result != Result.OK:
+            # a reply outside a session (REFUSED, BUSY, VERSION: seq 0, no packet of the session,
+            # docs/hil-protocol.md 4.8): it never enters the sequence window
+            if self._hello is None:
+                self._on_status(msg)
+            return
         v = self._seq_check(msg.seq)
         if v != "new":
-            key = "duplicate" if v == "dup" else "reordered"
+            key = {"dup": "duplicate", "far": "seq_jump"}.get(v, "reordered")
             c[key] += 1
             self._event(f"hil.{key}", f"dropped {MsgType(msg.msg_type).name} seq {msg.seq}: {key}")
             return
         self._t_last_rx = t_rx
         self._refused_recent = False
-        t = msg.msg_type
         if t == MsgType.MEASUREMENT:
             self._on_measurement(msg, t_rx)
         elif t == MsgType.STATUS:
@@ -238,6 +250,8 @@ class UdpRigDriver(RigDriver):
 
     def _on_status(self, msg: P.StatusMsg) -> None:
         self._status = msg
+        if msg.ack_type == MsgType.BYE and msg.state == TargetState.IDLE:
+            self._final = msg
         if msg.ack_type:
             self._acks[msg.ack_type] = msg
             if msg.ack_type == MsgType.HELLO and msg.result != Result.OK:
@@ -423,9 +437,16 @@ class UdpRigDriver(RigDriver):
                 self._send(P.pack_bye(self.sid, self._seq(), self.clock()))
             else:
                 try:
-                    self._request(MsgType.BYE, lambda seq: P.pack_bye(self.sid, seq, self.clock()), attempts=3)
+                    ack = self._request(MsgType.BYE, lambda seq: P.pack_bye(self.sid, seq, self.clock()),
+                                        attempts=3)
                 except DriverError as e:
                     self._event("hil.bye", str(e))
+                else:
+                    # the session's last STATUS (state IDLE, the final counters) follows the drive's ramp
+                    ramp = self.target.ramp_ns if ack.state == TargetState.RAMPING and self.target else 0
+                    wait = ramp + int(self.handshake_timeout_s * 1e9)
+                    if not self._pump(self.clock() + wait, lambda: self._final is not None):
+                        self._event("hil.bye", f"BYE acknowledged, no final STATUS within {wait * 1e-9:g} s")
         finally:
             self.sock.close()
             self.sock = None
@@ -561,7 +582,11 @@ class UdpRigDriver(RigDriver):
         return d
 
     def stats(self) -> dict:
-        """Link figures: round trip [us] and the counts of every anomaly."""
+        """Link figures: round trip [us], the counts of every anomaly, the target's counters.
+
+        ``target`` holds the counters of the target's newest STATUS; ``session_over`` says whether that
+        is the session's last one (after :meth:`close`: the final counters).
+        """
         rtt = self._rtt.values().astype(np.float64) * 1e-3
         if rtt.size:
             p50, p99 = np.percentile(rtt, [50, 99])
@@ -569,7 +594,7 @@ class UdpRigDriver(RigDriver):
                  "max_us": round(float(rtt.max()), 1)}
         else:
             r = {"n": 0, "p50_us": None, "p99_us": None, "max_us": None}
-        out = {"rtt": r, **self.counters}
+        out = {"rtt": r, **self.counters, "session_over": self._final is not None}
         if self._status is not None:
             out["target"] = self._status.counter_dict()
         if self._rx is not None:
