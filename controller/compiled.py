@@ -42,12 +42,24 @@ def kernel_of(c: HybridController) -> K.CtrlKernel:
     f[K.F_HOLD_SHARE], f[K.F_HOLD_CAP] = sup.hold_share_max, float(sup.hold_capacity_ticks)
     f[K.F_LAM_MAX] = lms.lambda_max if lms is not None else 1.0
     f[K.F_ID_AMP] = ident.amplitude if ident is not None else 0.0
+    if sup.energy_aware:
+        f[K.F_E_LIM], f[K.F_E_RHO] = sup._e_lim, sup._rho
+    reid = c.reid
+    if reid is not None:
+        rp = reid.params
+        f[K.F_RE_MU], f[K.F_RE_GAP], f[K.F_RE_AMP], f[K.F_RE_ULIM] = (rp.mu_thresh, rp.gap_thresh_m, rp.amplitude_m,
+                                                                     rp.u_limit_m)
     i = np.zeros(K.I_SIZE, dtype=np.int64)
     i[K.I_NI], i[K.I_ND], i[K.I_NTH], i[K.I_NOM] = ni, nd, nth, len(c.omegas)
     i[K.I_HAS_LP], i[K.I_ENABLED], i[K.I_HOLD_CAP] = lp is not None, sup.enabled, sup.hold_capacity_ticks
     i[K.I_PEAK] = K.PEAK_NONE if peak is None else (K.PEAK_SINGLE if peak._single else K.PEAK_MULTI)
     i[K.I_NS] = 0 if peak is None else len(peak.sections)
     i[K.I_PHASE] = K.ADAPTATION if c.phase == ADAPTATION else K.IDENTIFICATION
+    i[K.I_ENERGY] = sup.energy_aware
+    if reid is not None:
+        i[K.I_RE], i[K.I_RE_PERIOD], i[K.I_RE_NTRIG] = 1, reid.period, reid.n_trigger
+        i[K.I_RE_NSEG], i[K.I_RE_NSETTLE], i[K.I_RE_NRAMP] = reid.n_segment, reid.n_settle, reid.n_ramp
+        i[K.I_RE_NTICKS], i[K.I_RE_NSEGS] = reid.n_ticks, reid.n_segments
     if ident is not None:
         i[K.I_ID_NTICKS], i[K.I_ID_NSEG], i[K.I_ID_NSETTLE] = ident.n_ticks, ident.n_segment, ident.n_settle
         i[K.I_ID_NRECORD], i[K.I_ID_NRAMP] = ident.n_record, ident.n_ramp
@@ -59,16 +71,20 @@ def kernel_of(c: HybridController) -> K.CtrlKernel:
                       ("O_GR", "gap_rate"), ("O_FORCE", "force"), ("O_U", "u"), ("O_UFF", "u_ff"),
                       ("O_PIN", "power_in"), ("O_EIN", "energy_in"), ("O_MU", "mu"), ("O_MUBAR", "mu_bar"),
                       ("O_GAMMA", "gamma"), ("O_NU", "nu"), ("O_AMU", "a_mu"), ("O_AGAM", "a_gamma"),
-                      ("O_VIOL", "violation"), ("O_THETA", "theta")):
+                      ("O_VIOL", "violation"), ("O_THETA", "theta"), ("O_EOBS", "energy_obs"),
+                      ("O_REID", "reidentify")):
         i[getattr(K, "I_" + name)] = o[key]
     s = np.zeros(K.S_SIZE)
     s[K.S_P_IN], s[K.S_E_IN], s[K.S_MU], s[K.S_GAMMA] = c.monitor.p_in, c.monitor.e_in, c.mu, c.gamma
     s[K.S_MU_BAR], s[K.S_NU], s[K.S_A_MU], s[K.S_A_GAMMA] = c.mu_bar, c.nu, sup.a_mu, sup.a_gamma
     s[K.S_HOLD_BUDGET], s[K.S_SUP_MU], s[K.S_SUP_GAMMA] = sup._hold_budget, sup.mu, sup.gamma
+    s[K.S_E_OBS] = sup.e_obs
     n = np.zeros(K.N_SIZE, dtype=np.int64)
     n[K.N_K], n[K.N_PRIMED], n[K.N_VIOLATED], n[K.N_HELD] = c.k, rate._primed, sup.violated, sup.held
     n[K.N_VIOLATIONS], n[K.N_HELD_TICKS] = sup.violations, sup.held_ticks
     n[K.N_HELD_VIOLATIONS], n[K.N_HOLDS_CUT], n[K.N_HOLD_LEFT] = sup.held_violations, sup.holds_cut, sup._hold_left
+    if reid is not None:
+        _reid_to_kernel(reid, s, n)
     if ni == 1:
         prev = np.array([rate._prev])
         lps = np.array([lp._y if lp is not None else 0.0])
@@ -94,7 +110,22 @@ def kernel_of(c: HybridController) -> K.CtrlKernel:
         y_vir=np.array(c.y_vir, dtype=float).reshape(ni), W=np.zeros((ni, nth)), wg=np.zeros(nth), zb=np.zeros(nth),
         tmp_in=np.zeros(ni), tmp_out=np.zeros(ni), z=np.zeros(2 * nd + ni + nd),
         rec=ident._rec if ident is not None else np.zeros((1, 1, 1)),
-        seen=ident._seen if ident is not None else np.zeros((1, 1), dtype=np.bool_))
+        seen=ident._seen if ident is not None else np.zeros((1, 1), dtype=np.bool_),
+        re_rec=reid.rec if reid is not None else np.zeros((1, 1, 1)),
+        re_pmax=reid._pmax if reid is not None else np.zeros(ni), re_pmin=reid._pmin if reid is not None else np.zeros(ni))
+
+
+def _reid_to_kernel(reid, s: np.ndarray, n: np.ndarray) -> None:
+    """The re-identifier's scalar state into the kernel's (its arrays are shared)."""
+    s[K.S_RE_UMAX], s[K.S_RE_AMP] = reid.u_max, reid.last_amp
+    n[K.N_RE_STATE], n[K.N_RE_K0], n[K.N_RE_COUNT] = reid.state, reid.k0, reid.count
+    n[K.N_RE_INPER], n[K.N_RE_NOTIFY], n[K.N_RE_ATTEMPTS] = reid.in_period, reid.notify, reid.attempts
+
+
+def _reid_from_kernel(reid, s: np.ndarray, n: np.ndarray) -> None:
+    reid.u_max, reid.last_amp = float(s[K.S_RE_UMAX]), float(s[K.S_RE_AMP])
+    reid.state, reid.k0, reid.count = int(n[K.N_RE_STATE]), int(n[K.N_RE_K0]), int(n[K.N_RE_COUNT])
+    reid.in_period, reid.notify, reid.attempts = int(n[K.N_RE_INPER]), bool(n[K.N_RE_NOTIFY]), int(n[K.N_RE_ATTEMPTS])
 
 
 class _SupervisorView:
@@ -113,6 +144,7 @@ class _SupervisorView:
     held_ticks = property(lambda self: int(self._k.n[K.N_HELD_TICKS]))
     held_violations = property(lambda self: int(self._k.n[K.N_HELD_VIOLATIONS]))
     holds_cut = property(lambda self: int(self._k.n[K.N_HOLDS_CUT]))
+    e_obs = property(lambda self: float(self._k.s[K.S_E_OBS]))
 
 
 class CompiledController:
@@ -205,3 +237,33 @@ class CompiledController:
     @property
     def siso(self) -> bool:
         return self.ref.siso
+
+    # -- online re-identification: the reference's fit on the kernel's record ----------
+    @property
+    def reid(self):
+        return self.ref.reid
+
+    @property
+    def needs_service(self) -> bool:
+        """The re-identification changed state in the last tick: call :meth:`service`."""
+        return bool(self.kernel.n[K.N_RE_NOTIFY])
+
+    def service(self) -> list[tuple[str, str, dict]]:
+        """:meth:`HybridController.service` on the kernel's state (the fit is the reference's one function)."""
+        reid = self.ref.reid
+        k = self.kernel
+        if reid is None or not k.n[K.N_RE_NOTIFY]:
+            return []
+        _reid_from_kernel(reid, k.s, k.n)
+        ref = self.ref
+        ref.k = self.k
+        sup = ref.supervisor
+        sup.mu = float(k.s[K.S_SUP_MU])
+        events = ref.service()
+        _reid_to_kernel(reid, k.s, k.n)
+        if any(e[2].get("state") == "installed" for e in events):   # ref installed P_gu and restarted Algorithm 1
+            k.P[:] = ref.lms.p_gu
+            k.f[K.F_LAM_MAX] = ref.lms.lambda_max
+            k.s[K.S_A_MU], k.s[K.S_A_GAMMA] = sup.a_mu, sup.a_gamma
+            k.s[K.S_SUP_MU], k.s[K.S_SUP_GAMMA], k.s[K.S_E_OBS] = sup.mu, sup.gamma, sup.e_obs
+        return events

@@ -30,6 +30,7 @@ from controller.filters import Differentiator, PeakFilter
 from controller.identification import HarmonicIdentifier
 from controller.lms import LMSFilter
 from controller.record import ADAPTATION, IDENTIFICATION, STOPPED, TickLayout
+from controller.reidentify import FIT_DUE, PROBING, REFUSED, ReIdentifier, ReidentifyParams
 from controller.supervisor import PowerFlowSupervisor, PowerMonitor, SupervisorParams
 from controller.virtual import VirtualSubstructure
 
@@ -72,12 +73,17 @@ class HybridController:
         ten such holds, refilled at ``hold_share_max`` per tick.
     hold_share_max : float
         Largest long-run share of held ticks, in [0, 1).
+    reidentify : ReidentifyParams or None
+        Online re-identification of P_gu (:mod:`controller.reidentify`); None: off (the paper).
+        While it probes, theta is frozen and the probe adds to ``u_ff``; when it wants the
+        caller's attention (:attr:`needs_service`) the caller calls :meth:`service` after the tick.
     """
 
     def __init__(self, virtual: VirtualSubstructure, omega0: float, f_ext_amp, dt: float,
                  supervisor: SupervisorParams, supervised: bool = True, n_harmonics: int = 1,
                  peak_q: float | None = 2.0, gap_rate_cutoff_hz: float = 0.0, ramp_s: float = 0.0,
-                 hold_after_glitch_s: float = 0.0, hold_share_max: float = 0.5):
+                 hold_after_glitch_s: float = 0.0, hold_share_max: float = 0.5,
+                 reidentify: ReidentifyParams | None = None):
         self.virtual = virtual
         self.dt = float(dt)
         self.n_iface = virtual.n_iface
@@ -90,7 +96,10 @@ class HybridController:
             raise ValueError(f"hold_after_glitch_s must be >= 0 s, got {hold_after_glitch_s!r}")
         self.hold_ticks = int(math.ceil(hold_after_glitch_s / self.dt - 1e-9))
         self.supervisor = PowerFlowSupervisor(supervisor, enabled=supervised, hold_share_max=hold_share_max,
-                                              hold_capacity_ticks=10 * self.hold_ticks)
+                                              hold_capacity_ticks=10 * self.hold_ticks, dt=self.dt)
+        period = max(1, int(round(2 * math.pi / (self.omega0 * self.dt))))
+        self.reid = (ReIdentifier(reidentify, self.omegas, self.n_iface, self.dt, period)
+                     if reidentify is not None else None)
         self.monitor = PowerMonitor(self.dt)
         self.peak = PeakFilter(self.omegas, peak_q, self.dt, n_ch=self.n_iface) if peak_q else None
         self.rate = Differentiator(self.dt, cutoff_hz=gap_rate_cutoff_hz or None, n_ch=self.n_iface)
@@ -146,6 +155,8 @@ class HybridController:
         self._lam_max = self.lms.lambda_max
         self._pt = self.lms.p_gu.T.tolist()
         self.supervisor.reset()
+        if self.reid is not None:
+            self.reid.reset()
         self._restart(ADAPTATION)
 
     def _restart(self, phase: int) -> None:
@@ -172,7 +183,9 @@ class HybridController:
         """A function writing this tick's signals into a row at :attr:`layout`'s offsets."""
         ofs = self.layout.offset
         scalars = [(ofs[k], k) for k in ("power_in", "energy_in", "mu", "mu_bar", "gamma", "nu")]
-        o_amu, o_agam, o_viol = ofs["a_mu"], ofs["a_gamma"], ofs["violation"]
+        o_amu, o_agam, o_viol, o_eobs, o_reid = (ofs["a_mu"], ofs["a_gamma"], ofs["violation"], ofs["energy_obs"],
+                                                 ofs["reidentify"])
+        reid = self.reid
         vectors = [(self.layout.slice(k), k) for k in ("f_ext", "y_vir", "y_exp", "gap", "gap_rate", "force",
                                                        "u", "u_ff")]
         s_theta = self.layout.slice("theta")
@@ -187,6 +200,8 @@ class HybridController:
             row[o_amu] = sup.a_mu
             row[o_agam] = sup.a_gamma
             row[o_viol] = 1.0 if sup.violated else 0.0
+            row[o_eobs] = sup.e_obs
+            row[o_reid] = float(reid.state) if reid is not None else 0.0
             for s, a in vnames:
                 row[s] = getattr(self, a)
             row[s_theta] = self.theta
@@ -270,9 +285,13 @@ class HybridController:
         if self.phase == ADAPTATION:
             mu, gamma = self.supervisor.step(self.p_in)
             W = self.basis.matrix(t)
-            self.mu_bar, self.nu = self.lms.update(W, gap, 0.0 if self.supervisor.held else mu, gamma)
+            reid = self.reid
+            frozen = self.supervisor.held or (reid is not None and reid.probing)
+            self.mu_bar, self.nu = self.lms.update(W, gap, 0.0 if frozen else mu, gamma)
             self.mu, self.gamma = mu, gamma
             u_ff = self.basis.output(t, self.lms.theta, out=self._u_ff)
+            if reid is not None:
+                reid.step(k, gap, u_ff, mu)
             ramp = 1.0 if t >= self.ramp_s else t / self.ramp_s
             np.multiply(self.f_ext_amp * ramp, math.cos(self.omega0 * t), out=self.f_ext)
         else:  # identification: probe the plant, excitation off
@@ -287,3 +306,48 @@ class HybridController:
         if row is not None:
             self._fill(row)
         return self.u
+
+    # -- online re-identification ------------------------------------------------
+    @property
+    def needs_service(self) -> bool:
+        """The re-identification changed state: call :meth:`service` after this tick."""
+        return self.reid is not None and self.reid.notify
+
+    def service(self) -> list[tuple[str, str, dict]]:
+        """Act on the re-identification's change of state; return what to log, ``(kind, message, data)``.
+
+        A probe that ended is fitted (:func:`controller.reidentify.fit_segments`); a usable
+        P_gu is installed and Algorithm 1 restarts from a fresh mu, theta kept.
+        """
+        reid = self.reid
+        if reid is None or not reid.notify:
+            return []
+        reid.notify = False
+        t = self.k * self.dt
+        if reid.state == PROBING:
+            return [("reidentify", f"re-identification {reid.attempts + 1}: mu = {self.supervisor.mu:.3g} 1/s "
+                                   f"and gap amplitude {reid.last_amp:.3g} m for {reid.n_trigger * self.dt:.3g} s: "
+                                   f"theta frozen, probing for {reid.n_ticks * self.dt:.3g} s from the next tick",
+                     {"state": "probing", "adaptation_t_s": reid.k0 * self.dt})]
+        if reid.state == REFUSED:
+            return [("reidentify", "re-identification not tried: the feedforward reached "
+                                   f"{reid.u_max:.3g} m, a probe of {reid.params.amplitude_m:g} m per harmonic "
+                                   f"could pass the demand limit {reid.params.u_limit_m:g} m",
+                     {"state": "refused"})]
+        if reid.state != FIT_DUE:
+            return []
+        P, info = reid.finish(self.lms.p_gu)
+        if P is None:
+            return [("reidentify", f"re-identification failed ({info['reason']}): adaptation resumes with "
+                                   "the P_gu it had", {"state": "failed", **info})]
+        self._install(P)
+        return [("reidentify", f"P_gu re-identified ({reid.attempts} of {reid.params.max_attempts}); adaptation "
+                               f"resumes from mu = {self.params.mu_init:g} 1/s",
+                 {"state": "installed", "adaptation_t_s": t, "p_gu": P.tolist(), **info})]
+
+    def _install(self, P: np.ndarray) -> None:
+        """Adapt with ``P`` from the next tick, Algorithm 1 from a fresh start."""
+        self.lms.set_p_gu(P)
+        self._lam_max = self.lms.lambda_max
+        self._pt = self.lms.p_gu.T.tolist()
+        self.supervisor.restart()

@@ -35,6 +35,7 @@ __all__ = [
     "fit_harmonics",
     "p_gu_from_response",
     "response_from_p_gu",
+    "scale_response",
     "HarmonicIdentifier",
 ]
 
@@ -163,6 +164,23 @@ def response_from_p_gu(P_gu, n_omega, n_iface):
         o = 2 * n * i
         H[i] = P[o:o + n, o:o + n] + 1j * P[o + n:o + 2 * n, o:o + n]
     return H
+
+
+def scale_response(P_gu, n_omega, n_iface, gain, phase_rad):
+    """``P_gu`` of ``gain exp(j phase_rad) H_u``: an identification error of known size (robustness studies).
+
+    Parameters
+    ----------
+    P_gu : array_like
+        ``(n_theta, n_theta)``, of the form of Eq. (8).
+    n_omega, n_iface : int
+    gain : float
+        Factor on every ``|H_u|``, > 0.
+    phase_rad : float
+        Added to every phase of ``H_u`` [rad].
+    """
+    H = response_from_p_gu(P_gu, n_omega, n_iface)
+    return p_gu_from_response(H * (float(gain) * np.exp(1j * float(phase_rad))))
 
 
 class HarmonicIdentifier:

@@ -44,7 +44,13 @@ F_HOLD_SHARE = 14
 F_HOLD_CAP = 15
 F_LAM_MAX = 16
 F_ID_AMP = 17
-F_SIZE = 18
+F_E_LIM = 18
+F_E_RHO = 19
+F_RE_MU = 20
+F_RE_GAP = 21
+F_RE_AMP = 22
+F_RE_ULIM = 23
+F_SIZE = 24
 
 # Indices of the int constants ``k.i`` (numba reads module-level ints as constants)
 I_NI = 0
@@ -82,7 +88,18 @@ I_O_AMU = 31
 I_O_AGAM = 32
 I_O_VIOL = 33
 I_O_THETA = 34
-I_SIZE = 35
+I_ENERGY = 35
+I_RE = 36
+I_RE_PERIOD = 37
+I_RE_NTRIG = 38
+I_RE_NSEG = 39
+I_RE_NSETTLE = 40
+I_RE_NRAMP = 41
+I_RE_NTICKS = 42
+I_RE_NSEGS = 43
+I_O_EOBS = 44
+I_O_REID = 45
+I_SIZE = 46
 
 # Indices of the float state ``k.s``: the logged signals, then Algorithm 1's own variables (numba reads module-level ints as constants)
 S_P_IN = 0
@@ -96,7 +113,10 @@ S_A_GAMMA = 7
 S_HOLD_BUDGET = 8
 S_SUP_MU = 9
 S_SUP_GAMMA = 10
-S_SIZE = 11
+S_E_OBS = 11
+S_RE_UMAX = 12
+S_RE_AMP = 13
+S_SIZE = 14
 
 # Indices of the int state ``k.n`` (numba reads module-level ints as constants)
 N_K = 0
@@ -108,13 +128,21 @@ N_HELD_TICKS = 5
 N_HELD_VIOLATIONS = 6
 N_HOLDS_CUT = 7
 N_HOLD_LEFT = 8
-N_SIZE = 9
+N_RE_STATE = 9
+N_RE_K0 = 10
+N_RE_COUNT = 11
+N_RE_INPER = 12
+N_RE_NOTIFY = 13
+N_RE_ATTEMPTS = 14
+N_SIZE = 15
 
 #: values of I_PEAK / I_LMS / I_BASIS: the paths of the reference components
 PEAK_NONE, PEAK_SINGLE, PEAK_MULTI = 0, 1, 2
 LMS_TINY, LMS_SMALL, LMS_LARGE = 0, 1, 2
 BASIS_SINGLE, BASIS_SCALAR, BASIS_VECTOR = 0, 1, 2
 IDENTIFICATION, ADAPTATION = 0, 1
+#: states of the re-identification (controller.reidentify)
+RE_WATCHING, RE_PROBING, RE_FIT_DUE, RE_DONE, RE_REFUSED = 0, 1, 2, 3, 4
 
 
 class CtrlKernel(NamedTuple):
@@ -150,6 +178,9 @@ class CtrlKernel(NamedTuple):
     z: np.ndarray          # (2 n_dof + n_iface + n_dof,) scratch
     rec: np.ndarray        # (n_iface, n_record, n_iface) identification record
     seen: np.ndarray       # (n_iface, n_record) bool
+    re_rec: np.ndarray     # (1 + n_iface, n_record, n_iface) re-identification record (NaN: not delivered)
+    re_pmax: np.ndarray    # (n_iface,) the watcher's running max / min of the gap over the period
+    re_pmin: np.ndarray
 
 
 @njit(inline="always")
@@ -158,6 +189,11 @@ def _supervisor(k: CtrlKernel, p_in: float):
     f, i, s, n = k.f, k.i, k.s, k.n
     p_lim = f[F_P_LIM]
     enabled = i[I_ENABLED] != 0
+    ev = False
+    if i[I_ENERGY]:                       # the energy-aware test (beyond the paper)
+        e = f[F_E_RHO] * s[S_E_OBS] + p_in * f[F_DT]
+        s[S_E_OBS] = e
+        ev = not e >= f[F_E_LIM]
     cap = i[I_HOLD_CAP]
     if cap:
         b = s[S_HOLD_BUDGET] + f[F_HOLD_SHARE]
@@ -169,7 +205,7 @@ def _supervisor(k: CtrlKernel, p_in: float):
                 s[S_HOLD_BUDGET] = b - 1.0
                 n[N_HELD_TICKS] += 1
                 n[N_HELD] = 1
-                v = (not p_in > p_lim) and p_in != p_lim
+                v = ev or ((not p_in > p_lim) and p_in != p_lim)
                 n[N_VIOLATED] = 1 if v else 0
                 if v:
                     n[N_VIOLATIONS] += 1
@@ -180,17 +216,17 @@ def _supervisor(k: CtrlKernel, p_in: float):
             n[N_HOLD_LEFT] = 0
             n[N_HOLDS_CUT] += 1
         n[N_HELD] = 0
-    if p_in > p_lim:
+    if p_in > p_lim and not ev:
         n[N_VIOLATED] = 0
         if not enabled:
             return f[F_MU_INIT], 0.0
         a = s[S_A_GAMMA] - f[F_DA_GAMMA_DOWN]
         s[S_A_GAMMA] = a if a > 0.0 else 0.0
-    elif p_in == p_lim:
+    elif p_in == p_lim and not ev:
         n[N_VIOLATED] = 0
         if not enabled:
             return f[F_MU_INIT], 0.0
-    else:  # p_in < p_lim, or NaN
+    else:  # p_in < p_lim, or NaN, or E_obs < energy_limit_j
         n[N_VIOLATED] = 1
         n[N_VIOLATIONS] += 1
         if not enabled:
@@ -329,6 +365,80 @@ def _record(k: CtrlKernel, kk: int) -> None:
 
 
 @njit(inline="always")
+def _re_ramp(m: int, nramp: int) -> float:
+    return 1.0 if m >= nramp else 0.5 - 0.5 * math.cos(math.pi * m / nramp)
+
+
+@njit(inline="always")
+def _reidentify(k: CtrlKernel, kk: int, mu: float) -> None:
+    """The re-identification's tick: watch, or record and add the probe to k.u_ff (ReIdentifier.step)."""
+    f, i, s, n = k.f, k.i, k.s, k.n
+    st = n[N_RE_STATE]
+    ni = i[I_NI]
+    gap, u = k.gap, k.u_ff
+    if st == RE_WATCHING:
+        for r in range(ni):
+            g = gap[r]
+            if g > k.re_pmax[r]:
+                k.re_pmax[r] = g
+            if g < k.re_pmin[r]:
+                k.re_pmin[r] = g
+            a = abs(u[r])
+            if a > s[S_RE_UMAX]:
+                s[S_RE_UMAX] = a
+        n[N_RE_INPER] += 1
+        period = i[I_RE_PERIOD]
+        if n[N_RE_INPER] == period:
+            amp = -np.inf
+            for r in range(ni):
+                amp = max(amp, 0.5 * (k.re_pmax[r] - k.re_pmin[r]))
+            s[S_RE_AMP] = amp
+            if mu < f[F_RE_MU] and amp > f[F_RE_GAP]:
+                n[N_RE_COUNT] += period
+            else:
+                n[N_RE_COUNT] = 0
+            if n[N_RE_COUNT] >= i[I_RE_NTRIG]:
+                if s[S_RE_UMAX] + f[F_RE_AMP] * k.omegas.shape[0] > f[F_RE_ULIM]:
+                    n[N_RE_STATE] = RE_REFUSED
+                else:
+                    n[N_RE_STATE] = RE_PROBING
+                    n[N_RE_K0] = kk + 1
+                    k.re_rec[:] = np.nan
+                n[N_RE_NOTIFY] = 1
+            n[N_RE_INPER] = 0
+            s[S_RE_UMAX] = 0.0
+            for r in range(ni):
+                k.re_pmax[r] = -np.inf
+                k.re_pmin[r] = np.inf
+        return
+    if st != RE_PROBING:
+        return
+    m = kk - n[N_RE_K0]
+    if m < 0:
+        return
+    nseg = i[I_RE_NSEG]
+    sg = m // nseg
+    mm = m - sg * nseg
+    nsettle = i[I_RE_NSETTLE]
+    if sg < i[I_RE_NSEGS] and mm >= nsettle:
+        for r in range(ni):
+            k.re_rec[sg, mm - nsettle, r] = gap[r]
+    t = kk * f[F_DT]
+    c = 0.0
+    for h in range(k.omegas.shape[0]):
+        c += math.cos(k.omegas[h] * t)
+    c *= f[F_RE_AMP]
+    nramp = i[I_RE_NRAMP]
+    if sg >= 1 and sg <= ni:
+        u[sg - 1] += _re_ramp(mm, nramp) * c
+    if mm < nramp and sg >= 2:
+        u[sg - 2] += (1.0 - _re_ramp(mm, nramp)) * c
+    if m == i[I_RE_NTICKS] - 1:
+        n[N_RE_STATE] = RE_FIT_DUE
+        n[N_RE_NOTIFY] = 1
+
+
+@njit(inline="always")
 def _peak(k: CtrlKernel, x: np.ndarray, out: np.ndarray) -> None:
     """The peak filter at the actuator input (controller.filters.PeakFilter.step), channel by channel."""
     kind = k.i[I_PEAK]
@@ -425,7 +535,9 @@ def tick(k: CtrlKernel, y_exp: np.ndarray, force: np.ndarray, row: np.ndarray) -
         # 4. Algorithm 1; 5. LMS (Eqs. 10-11); 6. u_ff = W theta
         mu, gamma = _supervisor(k, p_in)
         _basis(k, t)
-        mb, nu = _lms(k, 0.0 if n[N_HELD] else mu, gamma)
+        re_on = i[I_RE] != 0
+        frozen = n[N_HELD] != 0 or (re_on and (n[N_RE_STATE] == RE_PROBING or n[N_RE_STATE] == RE_FIT_DUE))
+        mb, nu = _lms(k, 0.0 if frozen else mu, gamma)
         s[S_MU_BAR] = mb
         s[S_NU] = nu
         s[S_MU] = mu
@@ -439,6 +551,8 @@ def tick(k: CtrlKernel, y_exp: np.ndarray, force: np.ndarray, row: np.ndarray) -
                 for q in range(th.shape[0]):
                     acc += W[r, q] * th[q]
                 k.u_ff[r] = acc
+        if re_on:
+            _reidentify(k, kk, mu)
         ramp = 1.0 if t >= f[F_RAMP_S] else t / f[F_RAMP_S]
         c = math.cos(f[F_OMEGA0] * t)
         for q in range(nd):
@@ -479,6 +593,8 @@ def _fill(k: CtrlKernel, y_exp: np.ndarray, force: np.ndarray, row: np.ndarray) 
     row[i[I_O_AMU]] = s[S_A_MU]
     row[i[I_O_AGAM]] = s[S_A_GAMMA]
     row[i[I_O_VIOL]] = 1.0 if n[N_VIOLATED] else 0.0
+    row[i[I_O_EOBS]] = s[S_E_OBS]
+    row[i[I_O_REID]] = float(n[N_RE_STATE])
     for q in range(k.theta.shape[0]):
         row[i[I_O_THETA] + q] = k.theta[q]
 

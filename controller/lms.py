@@ -213,6 +213,23 @@ class LMSFilter:
         th -= b2
         return mb, nu
 
+    def set_p_gu(self, p_gu):
+        """Adapt from now on with another ``P_gu`` (a re-identification); :attr:`theta` is kept.
+
+        Parameters
+        ----------
+        p_gu : array_like
+            The new ``(n_theta, n_theta)`` matrix, finite.
+        """
+        P = np.array(p_gu, dtype=float)
+        if P.shape != (self.n_theta, self.n_theta) or not np.all(np.isfinite(P)):
+            raise ValueError(f"p_gu must be a finite {self.n_theta}x{self.n_theta} matrix, got {P!r}")
+        P.setflags(write=False)
+        self.p_gu = P
+        self.lambda_max = float(np.linalg.eigvalsh(P.T @ P)[-1])
+        self._p = [float(v) for v in P.ravel()] if self._tiny else None
+        self._pt = P.T.tolist() if self._small else None
+
     def reset(self):
         """Return :attr:`theta` to ``theta0``."""
         self._theta[:] = self._theta0

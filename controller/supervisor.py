@@ -6,6 +6,19 @@ The power flowing into the transfer system (control and actuation) is
 Algorithm 1 lowers the adaptation gain ``mu`` (Eq. 14) and raises the
 regularization ``gamma`` (Eq. 15), i.e. lowers the leakage factor
 ``nu = 1 - mu_bar gamma`` of Eq. (10).
+
+Beyond the paper, off by default: an energy-aware violation test. Algorithm 1
+reacts only to ``P_in < P_lim``, so an outflow just above ``P_lim`` builds up
+without limit. With ``energy_limit_j > -inf`` a leaky energy observer (in
+the manner of the time-domain passivity observer of Ryu and Hannaford, with
+a forgetting time) ::
+
+    E_obs[k] = rho E_obs[k-1] + P_in[k] dt,    rho = exp(-dt / energy_leak_s)
+
+also counts a tick as a violation while ``E_obs < energy_limit_j``: a steady
+outflow ``P`` is caught once ``P energy_leak_s < energy_limit_j``, whatever
+its level against ``P_lim``; a short burst is forgotten within a few
+``energy_leak_s``.
 """
 
 import math
@@ -33,6 +46,9 @@ class PowerFlowSupervisor:
     hold_capacity_ticks : int, optional
         Size of the hold budget in ticks; 0 (default) disables :meth:`hold`,
         i.e. Algorithm 1 exactly as the paper.
+    dt : float, optional
+        Control period [s]; needed by the energy-aware test
+        (``params.energy_limit_j > -inf``).
 
     Attributes
     ----------
@@ -55,6 +71,8 @@ class PowerFlowSupervisor:
     held_ticks, held_violations, holds_cut : int
         Ticks held, violations among them, and holds ended early by the
         budget, since the last reset.
+    e_obs : float
+        The leaky energy observer [J] (0 while the energy-aware test is off).
 
     Notes
     -----
@@ -70,7 +88,7 @@ class PowerFlowSupervisor:
     ``P_in`` of Eq. (12). All state is plain Python floats.
     """
 
-    def __init__(self, params, enabled=True, hold_share_max=0.5, hold_capacity_ticks=0):
+    def __init__(self, params, enabled=True, hold_share_max=0.5, hold_capacity_ticks=0, dt=None):
         if not isinstance(params, SupervisorParams):
             raise ValueError(f"params must be a SupervisorParams, got {params!r}")
         share = float(hold_share_max)
@@ -91,6 +109,13 @@ class PowerFlowSupervisor:
         self._gamma_max = params.gamma_max
         self._b_gamma = params.b_gamma
         self._p_lim = params.p_lim
+        self._e_lim = params.energy_limit_j
+        self.energy_aware = self._e_lim > -math.inf
+        if self.energy_aware:
+            if dt is None or not (math.isfinite(dt) and dt > 0.0):
+                raise ValueError(f"dt must be finite and > 0 s for the energy-aware test, got {dt!r}")
+            self._dt = float(dt)
+            self._rho = math.exp(-self._dt / params.energy_leak_s)
         self.reset()
 
     def __repr__(self):
@@ -111,6 +136,18 @@ class PowerFlowSupervisor:
         self.holds_cut = 0
         self._hold_left = 0
         self._hold_budget = float(self.hold_capacity_ticks)
+        self.e_obs = 0.0
+
+    def restart(self):
+        """A fresh start of the gain after a re-identification: ``a_mu = 1``, ``a_gamma = 0``, ``E_obs = 0``.
+
+        The counters (violations, holds) and the hold budget are kept: it is the same test.
+        """
+        self.a_mu = 1.0
+        self.a_gamma = 0.0
+        self.mu = self._mu_init
+        self.gamma = 0.0
+        self.e_obs = 0.0
 
     def hold(self, n_ticks):
         """Keep ``a_mu`` and ``a_gamma`` as they are for the next ``n_ticks`` ticks.
@@ -156,6 +193,10 @@ class PowerFlowSupervisor:
         gamma : float
             Regularization factor.
         """
+        ev = False
+        if self.energy_aware:
+            self.e_obs = e = self._rho * self.e_obs + p_in * self._dt
+            ev = not e >= self._e_lim          # NaN too
         if self.hold_capacity_ticks:
             b = self._hold_budget + self.hold_share_max
             self._hold_budget = b = b if b < self.hold_capacity_ticks else float(self.hold_capacity_ticks)
@@ -165,7 +206,7 @@ class PowerFlowSupervisor:
                     self._hold_budget = b - 1.0
                     self.held_ticks += 1
                     self.held = True
-                    self.violated = v = not p_in > self._p_lim and p_in != self._p_lim
+                    self.violated = v = ev or (not p_in > self._p_lim and p_in != self._p_lim)
                     if v:
                         self.violations += 1
                         self.held_violations += 1
@@ -175,17 +216,17 @@ class PowerFlowSupervisor:
                 self._hold_left = 0
                 self.holds_cut += 1
             self.held = False
-        if p_in > self._p_lim:
+        if p_in > self._p_lim and not ev:
             self.violated = False
             if not self.enabled:
                 return self._mu_init, 0.0
             a = self.a_gamma - self._da_gamma_down
             self.a_gamma = a if a > 0.0 else 0.0
-        elif p_in == self._p_lim:
+        elif p_in == self._p_lim and not ev:
             self.violated = False
             if not self.enabled:
                 return self._mu_init, 0.0
-        else:  # p_in < p_lim, or NaN
+        else:  # p_in < p_lim, or NaN, or E_obs < energy_limit_j
             self.violated = True
             self.violations += 1
             if not self.enabled:

@@ -18,12 +18,14 @@ import numpy as np
 import tickjit
 from controller.compiled import CompiledController
 from controller.hybrid import HybridController
+from controller.reidentify import ReidentifyParams
 from controller.virtual import VirtualSubstructure
 from rig.driver import RigDriver
 from rig.make import make_driver
 from testconfig import ConfigError, TestConfig
 
-__all__ = ["build_controller", "make_rig", "p_gu_of", "load_p_gu", "save_p_gu", "preflight", "tick_fields", "warm_up"]
+__all__ = ["build_controller", "make_rig", "p_gu_of", "load_p_gu", "save_p_gu", "preflight", "tick_fields", "warm_up",
+           "reidentify_params", "with_identification_error"]
 
 
 def build_controller(cfg: TestConfig, compiled: bool | None = None):
@@ -45,7 +47,30 @@ def build_controller(cfg: TestConfig, compiled: bool | None = None):
         supervisor=cfg.supervisor.params(cfg.adaptation.mu_init), supervised=cfg.supervisor.enabled,
         n_harmonics=cfg.adaptation.n_harmonics, peak_q=pf.q if pf.enabled else None,
         gap_rate_cutoff_hz=cfg.gap_rate.cutoff_hz, ramp_s=cfg.excitation.ramp_s,
-        hold_after_glitch_s=cfg.adaptation.hold_after_glitch_s, hold_share_max=cfg.adaptation.hold_share_max)
+        hold_after_glitch_s=cfg.adaptation.hold_after_glitch_s, hold_share_max=cfg.adaptation.hold_share_max,
+        reidentify=reidentify_params(cfg))
+
+
+def reidentify_params(cfg: TestConfig) -> ReidentifyParams | None:
+    """``[reidentify]`` in the controller's absolute terms (None when off): the thresholds from mu_init and
+    y_amp^VIR, the demand limit from the rig's."""
+    r = cfg.reidentify
+    if not r.enabled:
+        return None
+    from runner.metrics import demand_limit, y_amp_vir
+    return ReidentifyParams(mu_thresh=r.mu_rel * cfg.adaptation.mu_init, gap_thresh_m=r.gap_rel * y_amp_vir(cfg),
+                            after_s=r.after_s, amplitude_m=r.amplitude_m, settle_s=r.settle_s, record_s=r.record_s,
+                            u_limit_m=demand_limit(cfg), max_attempts=r.max_attempts)
+
+
+def with_identification_error(cfg: TestConfig, p_gu: np.ndarray) -> np.ndarray:
+    """P_gu as the adaptation uses it: ``identification.error_gain`` and ``error_phase_deg`` applied to H_u."""
+    ident = cfg.identification
+    if ident.error_gain == 1.0 and ident.error_phase_deg == 0.0:
+        return p_gu
+    from controller.identification import scale_response
+    return scale_response(p_gu, cfg.adaptation.n_harmonics, cfg.virtual.n_iface, ident.error_gain,
+                          np.deg2rad(ident.error_phase_deg))
 
 
 def make_rig(cfg: TestConfig, compiled: bool | None = None) -> RigDriver:
@@ -155,8 +180,11 @@ def _as_config_error(e: Exception, section: str) -> ConfigError:
     return ConfigError(section, text)
 
 
-def preflight(cfg: TestConfig) -> np.ndarray | None:
+def preflight(cfg: TestConfig, warm: bool = True) -> np.ndarray | None:
     """Check everything that can be checked before the first tick; return P_gu from its source (or None).
+
+    ``warm``: also compile (or load from numba's cache) the tick, so that a numba failure shows
+    here (:func:`warm_up`); a sweep checks its points with ``warm=False`` and warms up once.
 
     Raises
     ------
@@ -183,5 +211,6 @@ def preflight(cfg: TestConfig) -> np.ndarray | None:
             make_driver(cfg, compiled=False)   # loads and compiles the model, binds the drive, resolves the events
         except (ValueError, TypeError) as e:
             raise _as_config_error(e, "rig") from None
-    warm_up(cfg)                               # the compiled tick: a numba failure is one JitError line, now
+    if warm:
+        warm_up(cfg)                           # the compiled tick: a numba failure is one JitError line, now
     return p_gu

@@ -8,7 +8,8 @@ tick row), the rig's step with the demand, the runner's fields of the row
 the host's interlocks (:func:`rig.limits.limit_flags`). It stops early, and
 says why, at what needs Python: the end of the phase, a scenario event's
 time, a sensor's next noise block, anything the rig's step reported (a
-limit, a trip), a divergence or an interlock. The rows are the block the log
+limit, a trip), a divergence or an interlock, and the controller's call for
+attention (its online re-identification changed state). The rows are the block the log
 and the metrics take (:class:`runner.loop._Rows`); the loop in Python
 (:func:`runner.loop._run_phase`) does the same tick by tick for any other rig.
 """
@@ -21,9 +22,9 @@ from rig.limits import limit_flags
 from rig.sim import kernel as R
 from tickjit import monotonic_ns, njit
 
-__all__ = ["run_block", "BLOCK_FULL", "PHASE_END", "EVENT_DUE", "NOISE", "RIG", "DIVERGED", "SAFETY"]
+__all__ = ["run_block", "BLOCK_FULL", "PHASE_END", "EVENT_DUE", "NOISE", "RIG", "DIVERGED", "SAFETY", "CONTROLLER"]
 
-BLOCK_FULL, PHASE_END, EVENT_DUE, NOISE, RIG, DIVERGED, SAFETY = range(7)
+BLOCK_FULL, PHASE_END, EVENT_DUE, NOISE, RIG, DIVERGED, SAFETY, CONTROLLER = range(8)
 
 
 @njit
@@ -95,5 +96,8 @@ def run_block(ck, rk, rows, n_ticks, next_event_t, phase_f, offsets, limits, lat
                 break
         if rc:
             why = RIG
+            break
+        if ck.n[C.N_RE_NOTIFY]:              # the re-identification changed state: Python fits, logs
+            why = CONTROLLER
             break
     return j, why, rc

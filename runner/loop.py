@@ -38,7 +38,7 @@ import numpy as np
 from controller.record import ADAPTATION, IDENTIFICATION, STOPPED
 from rig.driver import Command, DriverError, RigDriver, SafetyStop, Status
 from rig.limits import FORCE, POSITION, VELOCITY, limit_flags
-from runner.build import build_controller, make_rig, p_gu_of, tick_fields
+from runner.build import build_controller, make_rig, p_gu_of, tick_fields, with_identification_error
 from runner.metrics import RunMetrics, demand_limit, y_amp_vir
 from testconfig import TestConfig, dump_toml
 
@@ -215,8 +215,14 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
                         p_gu = _identified(controller, logger, rig.read().t)
                         _rest(rig, cmd, controller, rows, 1.0, pacer)
                     result.p_gu = p_gu.tolist()
-                    controller.start_adaptation(p_gu)
+                    used = with_identification_error(cfg, p_gu)
+                    controller.start_adaptation(used)
                     rows.flush()
+                    if logger and used is not p_gu:
+                        ie = cfg.identification
+                        logger.event(rig.read().t, "identification_error",
+                                     f"the adaptation uses P_gu with |H_u| x {ie.error_gain:g} and its phase "
+                                     f"{ie.error_phase_deg:+g} deg (identification.error_*)", p_gu=used.tolist())
                     if logger:
                         logger.event(rig.read().t, "phase", "adaptation")
                 elif logger:
@@ -375,6 +381,8 @@ def _run_phase_compiled(rig, ctrl, rows: _Rows, pacer, n_ticks, stats, cfg, prog
                 raise _diverged(ctrl, rig.read().t, div)
             elif why == RK.SAFETY:
                 _interlocks(rig.read(), ctrl, pos_lim, f_lim, v_lim, e_lim)
+            elif why == RK.CONTROLLER:
+                _service(ctrl, rows, rig.read().t)
             if ctrl.k - k0 >= next_report:
                 next_report += report_every
                 for ev in rig.events():
@@ -444,6 +452,8 @@ def _run_phase_python(rig, cmd, ctrl, rows: _Rows, pacer, n_ticks, stats, cfg: T
             row[o_late] = lateness
             row[o_comp] = compute
             rows.commit()
+            if ctrl.needs_service:
+                _service(ctrl, rows, m.t)
             if not float(np.max(np.abs(ctrl.gap))) <= div:     # also catches NaN; the tick is on record
                 raise _diverged(ctrl, m.t, div)
             if check_safety:
@@ -460,6 +470,12 @@ def _run_phase_python(rig, cmd, ctrl, rows: _Rows, pacer, n_ticks, stats, cfg: T
         stats["loop_ticks"] += i + 1
         stats["stale_ticks"] += n_stale
         stats["demand_held_ticks"] += n_held_demand
+
+
+def _service(ctrl, rows: _Rows, t: float) -> None:
+    """The controller asked for attention after a tick (the re-identification): act, and log what it did."""
+    for kind, message, data in ctrl.service():
+        rows.event(t, kind, message, **data)
 
 
 def _interlocks(m, ctrl, pos_lim, f_lim, v_lim, e_lim) -> None:

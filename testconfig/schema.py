@@ -26,7 +26,7 @@ from testconfig.spec import ConfigError, Matrix, Section, param, section
 
 __all__ = ["TestConfig", "Run", "RigConfig", "RigLimits", "Sensors", "SensorParams", "ScenarioEvent",
            "DirectDriveParams", "CascadedDriveParams", "DRIVE_PARAMS", "Virtual", "Excitation",
-           "Identification", "Adaptation", "Algorithm1", "SupervisorParams", "Supervisor", "PeakFilter",
+           "Identification", "Adaptation", "Algorithm1", "Reidentify", "SupervisorParams", "Supervisor", "PeakFilter",
            "GapRate", "Safety", "Realtime", "Log", "Target", "TargetFaults", "HIL_URL"]
 
 INF = math.inf
@@ -208,6 +208,10 @@ class Identification(Section):
     amplitude_m: float = param(1e-3, "probe amplitude of the actuator demand", unit="m", gt=0)
     settle_s: float = param(30.0, "settling time before recording, per input", unit="s", ge=0)
     record_s: float = param(20.0, "recording time, per input", unit="s", gt=0)
+    error_gain: float = param(1.0, "what-if: the adaptation uses P_gu with |H_u| times this (robustness "
+                                   "studies; 1: as identified)", gt=0)
+    error_phase_deg: float = param(0.0, "what-if: ... and the phase of H_u shifted by this (0: as identified)",
+                                   unit="deg", ge=-180, le=180)
 
     def check(self) -> None:
         if self.source == "file" and not self.file:
@@ -237,6 +241,11 @@ class Algorithm1(Section):
     gamma_max: float = param(1.0, "maximum regularization factor (Eq. 15)", ge=0)
     b_gamma: float = param(2.0, "exponent b_gamma (Eq. 15)", ge=1)
     p_lim: float = param(-1.0, "power-generation limit P_lim (Eq. 13)", unit="W", lt=0)
+    energy_limit_j: float = param(-INF, "beyond the paper: a tick is also a violation while the leaky energy "
+                                        "inflow E_obs is below this (-inf: off, Algorithm 1 as published)",
+                                  unit="J", lt=0, inf_ok=True)
+    energy_leak_s: float = param(1.0, "time constant of the leaky energy observer, "
+                                      "E_obs[k] = exp(-dt/energy_leak_s) E_obs[k-1] + P_in dt", unit="s", gt=0)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -272,6 +281,29 @@ class PeakFilter(Section):
 @dataclass(frozen=True, kw_only=True)
 class GapRate(Section):
     cutoff_hz: float = param(0.0, "low pass on the differentiated gap (0: none)", unit="Hz", ge=0)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Reidentify(Section):
+    """Beyond the paper, off by default: re-identify P_gu online when the supervisor has stopped a useless test.
+
+    Triggered when mu has been below ``mu_rel`` mu_init and the gap amplitude (half its peak-to-peak
+    over an excitation period) above ``gap_rel`` y_amp^VIR for ``after_s``: theta is frozen, the gap
+    is recorded without and then with a probe on top of the running feedforward (one segment per
+    interface input, ``settle_s`` then ``record_s`` each), H_u is the difference of the fitted
+    harmonics over the probe amplitude, and the adaptation resumes under the same supervisor from
+    a fresh mu (a_mu = 1, a_gamma = 0). It is not tried when the probe could take the demand past
+    the rig's limit, and at most ``max_attempts`` times.
+    """
+
+    enabled: bool = param(False, "online re-identification of P_gu")
+    mu_rel: float = param(0.05, "trigger: mu below this share of mu_init ...", gt=0, le=1)
+    gap_rel: float = param(0.2, "... and the gap amplitude above this many y_amp^VIR ...", gt=0)
+    after_s: float = param(2.0, "... for this long", unit="s", gt=0)
+    amplitude_m: float = param(1e-3, "probe amplitude per harmonic, on top of the feedforward", unit="m", gt=0)
+    settle_s: float = param(1.0, "settling time per segment (baseline, then each input)", unit="s", gt=0)
+    record_s: float = param(1.0, "recording time per segment", unit="s", gt=0)
+    max_attempts: int = param(1, "re-identifications per run at most", ge=1)
 
 
 # --------------------------------------------------------------------------- safety, time, log
@@ -366,6 +398,7 @@ class TestConfig(Section):
     identification: Identification = section(Identification)
     adaptation: Adaptation = section(Adaptation)
     supervisor: Supervisor = section(Supervisor)
+    reidentify: Reidentify = section(Reidentify, "online re-identification of P_gu (beyond the paper)")
     peak_filter: PeakFilter = section(PeakFilter)
     gap_rate: GapRate = section(GapRate)
     safety: Safety = section(Safety)

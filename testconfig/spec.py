@@ -67,7 +67,8 @@ def param(default: Any = dataclasses.MISSING, doc: str = "", *, unit: str = "", 
     doc : one line saying what the key means.
     unit : SI unit of the value ("" for none).
     gt, ge, lt, le : bounds (strictly greater, greater or equal, ...).
-    inf_ok : a float may be ``+inf`` (e.g. "no limit").
+    inf_ok : a float may be infinite (``inf``: e.g. "no limit"; ``-inf`` where the bounds let it:
+        e.g. "off" for a lower limit).
     variants, by : for a variant field, the section class of each value of
         the sibling field ``by``.
     """
@@ -106,7 +107,7 @@ def _real(v: Any, inf_ok: bool) -> float:
     if isinstance(v, (bool, np.bool_)) or not isinstance(v, (int, float, np.integer, np.floating)):
         raise ConfigError("", f"must be a real number, got {v!r}")
     x = float(v)
-    if math.isnan(x) or x == -math.inf or (x == math.inf and not inf_ok):
+    if math.isnan(x) or (math.isinf(x) and not inf_ok):
         raise ConfigError("", f"must be finite, got {v!r}")
     return x
 

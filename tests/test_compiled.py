@@ -222,3 +222,31 @@ def test_a_numba_failure_is_one_line():
         compiled("the controller's tick", K.tick, "not a kernel", np.zeros(1), np.zeros(1), np.zeros(3))
     msg = str(e.value)
     assert "\n" not in msg and "the controller's tick" in msg and "RTHT_NO_JIT=1" in msg
+
+
+def test_energy_aware_supervision_and_online_reidentification(numerical_cfg, numerical_p_gu, tmp_path):
+    """Beyond the paper: the leaky energy test and a re-identification of P_gu mid-run, compiled as the reference.
+
+    P_gu is given 120 deg wrong: the supervisor takes mu to ~0, the watcher probes, the fit (one
+    function for both) installs a new P_gu and Algorithm 1 restarts.
+    """
+    cfg = numerical_cfg("run.duration_s=6", "run.name=reid", "identification.error_phase_deg=120",
+                        "supervisor.energy_limit_j=-0.002", "supervisor.energy_leak_s=0.2",
+                        "reidentify.enabled=true", "reidentify.after_s=0.5", "reidentify.settle_s=0.4",
+                        "reidentify.record_s=0.4")
+    ref, imp = _pair(cfg, tmp_path, p_gu=numerical_p_gu)
+    diffs = _same_logs(ref.log_path, imp.log_path)
+    assert max(diffs.values()) <= REL, diffs
+    _same_metrics(imp.metrics, ref.metrics)
+    from runlog import read_json_channel
+    ev = [[(m["kind"], m["message"], m.get("data", {}).get("state")) for _, m in read_json_channel(r.log_path, "/events")
+           if m["kind"] == "reidentify"] for r in (ref, imp)]
+    assert ev[0] == ev[1]
+    assert [s for _, _, s in ev[1]] == ["probing", "installed"], ev[1]
+    ticks = read_ticks(imp.log_path)
+    ad = ticks["phase"] == 1
+    assert set(np.unique(ticks["reidentify"][ad])) == {0.0, 1.0, 2.0, 3.0}
+    assert np.min(ticks["energy_obs"][ad]) < -0.002           # the energy test had something to do
+    probing = ad & (ticks["reidentify"] == 1.0)
+    th = ticks["theta"][probing]
+    assert np.all(th == th[0])                               # theta frozen while probing

@@ -1,3 +1,5 @@
+import math
+
 import numpy as np
 import pytest
 import scipy.signal
@@ -226,3 +228,12 @@ def test_validation(kwargs, key):
     args.update(kwargs)
     with pytest.raises(ValueError, match=key):
         HarmonicIdentifier(**args)
+
+
+def test_scale_response_is_an_identification_error_of_known_size():
+    from controller.identification import scale_response
+    H = np.array([[[1.0 + 2.0j, 0.5j], [0.2, -1.0]], [[3.0, 1.0 - 1.0j], [0.0, 2.0j]]])
+    P = p_gu_from_response(H)
+    P2 = scale_response(P, 2, 2, 0.5, math.radians(90.0))
+    np.testing.assert_allclose(response_from_p_gu(P2, 2, 2), 0.5j * H, atol=1e-15)
+    np.testing.assert_allclose(scale_response(P, 2, 2, 1.0, 0.0), P, atol=0)

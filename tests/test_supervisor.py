@@ -236,3 +236,44 @@ def test_hold_arguments_are_checked(kw, match):
         PowerFlowSupervisor(SupervisorParams(**TABLE2), **kw)
     with pytest.raises(ValueError, match="n_ticks"):
         PowerFlowSupervisor(SupervisorParams(**TABLE2), hold_capacity_ticks=5).hold(-1)
+
+
+def test_energy_aware_test_catches_a_slow_outflow_at_the_closed_form_time():
+    """A steady outflow above P_lim never trips Algorithm 1; the leaky energy test trips it when
+    E_obs = -P tau (1 - rho^k) ... crosses energy_limit_j, at tick ceil(ln(1 - E_lim/(P tau')) / ln rho)."""
+    dt, tau, e_lim, p = 1e-3, 1.0, -0.2, -0.5          # P_lim = -1: the outflow is "allowed" by Algorithm 1
+    plain = PowerFlowSupervisor(SupervisorParams(**TABLE2), dt=dt)
+    aware = PowerFlowSupervisor(SupervisorParams(**TABLE2, energy_limit_j=e_lim, energy_leak_s=tau), dt=dt)
+    assert not plain.energy_aware and aware.energy_aware
+    rho = math.exp(-dt / tau)
+    first = None
+    for k in range(2000):
+        plain.step(p)
+        aware.step(p)
+        if aware.violated and first is None:
+            first = k
+    assert plain.violations == 0 and plain.mu == TABLE2["mu_init"] and plain.e_obs == 0.0
+    # E_obs[k] = p dt (1 - rho^(k+1)) / (1 - rho) < e_lim  <=>  rho^(k+1) < 1 - e_lim (1 - rho) / (p dt)
+    k_closed = math.ceil(math.log(1 - e_lim * (1 - rho) / (p * dt)) / math.log(rho)) - 1
+    assert first == k_closed
+    assert aware.violations == 2000 - k_closed and aware.mu < TABLE2["mu_init"]
+    assert aware.e_obs == pytest.approx(p * dt * (1 - rho ** 2000) / (1 - rho), rel=1e-9)
+
+
+def test_energy_aware_test_forgets_a_short_burst():
+    """A burst below P_lim is Algorithm 1's violations only; its energy leaks away and no energy violation follows."""
+    dt = 1e-3
+    sup = PowerFlowSupervisor(SupervisorParams(**TABLE2, energy_limit_j=-0.2, energy_leak_s=0.5), dt=dt)
+    for _ in range(50):                # 50 ms at -3 W: 0.15 J out, less than the limit
+        sup.step(-3.0)
+    assert sup.violations == 50 and sup.e_obs > -0.2
+    for _ in range(3000):
+        sup.step(0.0)
+    assert sup.violations == 50 and abs(sup.e_obs) < 0.15 * math.exp(-5)
+    sup.restart()
+    assert sup.a_mu == 1.0 and sup.a_gamma == 0.0 and sup.e_obs == 0.0 and sup.violations == 50
+
+
+def test_energy_aware_test_needs_the_control_period():
+    with pytest.raises(ValueError, match="dt"):
+        PowerFlowSupervisor(SupervisorParams(**TABLE2, energy_limit_j=-0.1))

@@ -1,0 +1,95 @@
+"""Online re-identification (controller.reidentify): the watcher's rule, the probe on top of a running
+feedforward, and the fit against the exact response of a coupled two-input plant."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import scipy.signal
+
+from controller.identification import response_from_p_gu
+from controller.reidentify import (DONE, FIT_DUE, PROBING, REFUSED, WATCHING, ReIdentifier, ReidentifyParams)
+from tests.test_identification import discrete_response, mimo_plant
+
+DT = 1e-4
+OMEGA = 2 * math.pi * 25.0
+PERIOD = 400                                    # ticks of 25 Hz at 10 kHz
+
+
+def _params(**kw):
+    p = dict(mu_thresh=0.5, gap_thresh_m=1e-3, after_s=0.05, amplitude_m=2e-3, settle_s=0.3, record_s=0.2,
+             u_limit_m=0.025, max_attempts=1)
+    p.update(kw)
+    return ReidentifyParams(**p)
+
+
+def _run(reid, n_ticks, mu=0.0, theta_amp=5e-3, dist=4e-3):
+    """A coupled 2-DOF plant under a running harmonic feedforward and a harmonic disturbance of the gap.
+
+    Returns the discrete plant (for its exact response) and the states seen.
+    """
+    A, B, C = mimo_plant()
+    Ad, Bd, Cd, _, _ = scipy.signal.cont2discrete((A, B, C, 0 * C @ B), DT, method="zoh")
+    x = np.zeros(A.shape[0])
+    states = []
+    for k in range(n_ticks):
+        t = k * DT
+        g = Cd @ x + dist * np.array([math.cos(OMEGA * t + 0.3), math.sin(OMEGA * t)])
+        u = theta_amp * np.array([math.cos(OMEGA * t), -math.sin(OMEGA * t + 1.0)])   # the frozen feedforward
+        reid.step(k, g, u, mu)
+        states.append(reid.state)
+        x = Ad @ x + Bd @ u
+    return (Ad, Bd, Cd), np.array(states)
+
+
+def test_watcher_probes_after_whole_periods_and_the_fit_matches_the_exact_response():
+    reid = ReIdentifier(_params(), [OMEGA], 2, DT, PERIOD)
+    assert reid.n_trigger == 2 * PERIOD                 # 0.05 s rounded up to whole periods
+    (Ad, Bd, Cd), states = _run(reid, reid.n_trigger + reid.n_ticks + 10)
+    assert np.all(states[:reid.n_trigger - 1] == WATCHING)
+    assert reid.k0 == reid.n_trigger                    # the probe starts at the tick after the trigger
+    assert np.all(states[reid.k0:reid.k0 + reid.n_ticks - 1] == PROBING)
+    assert states[reid.k0 + reid.n_ticks - 1] == FIT_DUE and reid.notify
+    P_now = np.eye(4)
+    P, info = reid.finish(P_now)
+    assert reid.state == DONE and reid.attempts == 1                # max_attempts = 1
+    H = response_from_p_gu(P, 1, 2)[0]
+    Hd = discrete_response(Ad, Bd, Cd, OMEGA, DT)
+    assert abs(Hd[0, 1]) > 0.1 * abs(Hd[0, 0])                      # the plant really is coupled
+    np.testing.assert_allclose(H, Hd, rtol=0, atol=2e-3 * np.abs(Hd).max())
+    assert len(info["H_new"]) == 4 and len(info["H_old"]) == 4
+
+
+def test_no_probe_while_mu_is_large_or_the_gap_is_small():
+    for kw in ({"mu": 1.0}, {"dist": 1e-4, "theta_amp": 0.0}):
+        reid = ReIdentifier(_params(), [OMEGA], 2, DT, PERIOD)
+        _, states = _run(reid, 20 * PERIOD, **kw)
+        assert np.all(states == WATCHING) and not reid.notify
+
+
+def test_no_probe_that_could_pass_the_demand_limit():
+    """A feedforward near the stroke is no state to probe a rig in: refused once, never probed."""
+    reid = ReIdentifier(_params(u_limit_m=6e-3), [OMEGA], 2, DT, PERIOD)   # |u_ff| 5e-3 + 2e-3 > 6e-3
+    _, states = _run(reid, 10 * PERIOD)
+    assert states[-1] == REFUSED and not np.any(states == PROBING) and reid.notify
+
+
+def test_a_record_with_lost_samples_is_fitted_or_refused():
+    reid = ReIdentifier(_params(), [OMEGA], 2, DT, PERIOD)
+    _run(reid, reid.n_trigger + reid.n_ticks)
+    reid.rec[1, ::20] = np.nan                          # 5 % lost: fitted
+    P, _ = reid.finish(np.eye(4))
+    assert P is not None
+    reid = ReIdentifier(_params(), [OMEGA], 2, DT, PERIOD)
+    _run(reid, reid.n_trigger + reid.n_ticks)
+    reid.rec[2, ::5] = np.nan                           # 20 % lost: not fitted
+    P, info = reid.finish(np.eye(4))
+    assert P is None and "segment 2" in info["reason"]
+
+
+def test_bad_settings_are_refused():
+    with pytest.raises(ValueError, match="record_s"):
+        ReIdentifier(_params(record_s=1e-4), [OMEGA], 2, DT, PERIOD)
+    with pytest.raises(ValueError, match="settle_s"):
+        ReIdentifier(_params(settle_s=0.0), [OMEGA], 2, DT, PERIOD)
