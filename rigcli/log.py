@@ -177,6 +177,13 @@ def _summarize(log) -> dict[str, Any]:
     s["attachments"] = sorted(log.attachments)
 
     s["metrics"], s["metrics_note"] = _run_metrics(log, run)
+    ends = [obj for _, obj in log.json.get("/summary", []) if isinstance(obj, dict)]
+    if ends:
+        from runner.metrics import outcome
+        s["stop_reason"] = str(ends[-1].get("stop_reason", "?"))
+        s["stop_message"] = str(ends[-1].get("message", ""))
+        if s["metrics"]:
+            s["outcome"] = outcome(s["stop_reason"], s["metrics"])
 
     ev: dict[str, int] = {}
     for _, obj in log.json.get("/events", []):
@@ -222,6 +229,9 @@ def _print_summary(s: dict[str, Any], out) -> None:
         w("run\n")
         for k, v in s["run"].items():
             w(f"  {k} = {v}\n")
+    if "stop_reason" in s:
+        w(f"stopped     {s['stop_reason']}" + (f": {s['stop_message']}" if s["stop_message"] else "")
+          + (f"; outcome: {s['outcome']}" if "outcome" in s else "") + "\n")
     if s["metrics"]:
         w("metrics (adaptation phase; runner.metrics)\n")
         for k, v in s["metrics"].items():

@@ -43,8 +43,8 @@ from controller.record import ADAPTATION, TickLayout
 from controller.reference import harmonic_response
 from tickjit import njit
 
-__all__ = ["RunMetrics", "metrics_of_ticks", "y_amp_vir", "demand_limit", "FINAL_PERIODS", "STABLE_TAIL_S",
-           "GROWTH_FACTOR"]
+__all__ = ["RunMetrics", "metrics_of_ticks", "y_amp_vir", "demand_limit", "outcome", "OUTCOMES", "FINAL_PERIODS",
+           "STABLE_TAIL_S", "GROWTH_FACTOR", "SYNC_GAP_REL"]
 
 #: excitation periods at the end of the phase over which the final gap is taken
 FINAL_PERIODS = 4
@@ -52,7 +52,28 @@ FINAL_PERIODS = 4
 STABLE_TAIL_S = 0.5
 #: a period whose gap amplitude exceeds this many y_amp is "growth"
 GROWTH_FACTOR = 2.0
+#: a completed run whose final gap is at most this many y_amp is synchronized
+SYNC_GAP_REL = 0.05
+#: how a run can end (:func:`outcome`)
+OUTCOMES = ("synchronized", "stable", "stopped safely", "unsafe")
 _SATURATED = 1 << 5         # rig.driver.Status.DEMAND_SATURATED (the controller does not import the rig)
+
+
+def outcome(stop_reason: str, metrics: dict, sync_gap_rel: float = SYNC_GAP_REL) -> str:
+    """How a run ended, one of :data:`OUTCOMES`.
+
+    ``unsafe``: the rig's own interlock tripped (the host did not stop the test before the rig's
+    limits), the demand reached the rig's limit (``saturated_s``), or an error left the safe state
+    unconfirmed; ``stopped safely``: the host stopped the test (divergence, its interlocks, Ctrl-C);
+    ``synchronized``: completed with the final gap at most ``sync_gap_rel`` y_amp; ``stable``:
+    completed, not synchronized.
+    """
+    if stop_reason in ("interlock", "error") or metrics.get("saturated_s") is not None:
+        return "unsafe"
+    if stop_reason in ("diverged", "safety", "interrupted"):
+        return "stopped safely"
+    g = metrics.get("final_gap_rel")
+    return "synchronized" if g is not None and g <= sync_gap_rel else "stable"
 
 
 def y_amp_vir(cfg) -> float:
