@@ -17,6 +17,8 @@ __all__ = ["SUBCOMMANDS", "build_parser", "main"]
 
 # name -> module exposing register(subparsers); one line each
 SUBCOMMANDS: dict[str, str] = {
+    "run": "rigcli.run",
+    "sweep": "rigcli.sweep",
     "log": "rigcli.log",
     "characterize": "rigcli.characterize",
     "serve": "rigcli.serve",
