@@ -158,11 +158,19 @@ _OUTCOME_COLOR = {"synchronized": "#2ca02c", "stable": "#bcbd22", "stopped safel
 _RANK = {"synchronized": 0, "stable": 1, "stopped safely": 2, "unsafe": 3}
 
 
+def _value(r: dict, key: str):
+    """A run's value of an axis key, or of a linked axis by its label (``a+b``: the values together)."""
+    if key in r["values"] or "+" not in key:
+        v = r["values"].get(key)
+    else:
+        v = [r["values"].get(k) for k in key.split("+")]
+    return json.dumps(v) if isinstance(v, list) else v
+
+
 def _axis_levels(results, key):
     vals = []
     for r in results:
-        v = r["values"].get(key)
-        v = json.dumps(v) if isinstance(v, list) else v
+        v = _value(r, key)
         if v not in vals:
             vals.append(v)
     try:
@@ -176,10 +184,8 @@ def _cells(results, kx, ky):
     xs, ys = _axis_levels(results, kx), _axis_levels(results, ky) if ky else [None]
     cells: dict = {}
     for r in results:
-        vx = r["values"].get(kx)
-        vy = r["values"].get(ky) if ky else None
-        vx = json.dumps(vx) if isinstance(vx, list) else vx
-        vy = json.dumps(vy) if isinstance(vy, list) else vy
+        vx = _value(r, kx)
+        vy = _value(r, ky) if ky else None
         cells.setdefault((xs.index(vx), ys.index(vy)), []).append(r)
     return xs, ys, cells
 

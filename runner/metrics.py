@@ -31,6 +31,8 @@ when one is given, e.g. :func:`y_amp_vir`):
   (``demand_limit_m``, :func:`demand_limit`) or whose rig status flags
   DEMAND_SATURATED.
 * ``max_abs_u_m``, ``max_abs_y_exp_m``: the largest |demand| and |y_exp|.
+* ``reidentifications``: probes of the online re-identification that started;
+  ``reidentify_refused``: it did not try (the probe could pass the demand limit).
 """
 from __future__ import annotations
 
@@ -92,18 +94,19 @@ def demand_limit(cfg) -> float:
 
 # the accumulator's float state (NaN: not seen yet) and int state
 _T0, _T1, _PEAK, _MIN_P, _MIN_E, _MIN_NU, _MU, _E_LAST, _TV0, _TV1, _SAT, _MAX_U, _MAX_Y = range(13)
-_N, _NVIOL, _IN_PERIOD, _N_PERIODS, _TAIL_POS, _TAIL_FILL = range(6)
+_N, _NVIOL, _IN_PERIOD, _N_PERIODS, _TAIL_POS, _TAIL_FILL, _REID_LAST, _REID_N, _REID_REFUSED = range(9)
 
 
 @njit
 def _accumulate(rows, off, f, st, tail, pmax, pmin, periods, period, demand_limit_m):
     """Fold a block of tick rows into the accumulator (the one implementation of the metrics' bookkeeping).
 
-    ``off`` = offsets [t, phase, status, power_in, energy_in, mu, nu, violation, gap, u, y_exp] and n_iface.
+    ``off`` = offsets [t, phase, status, power_in, energy_in, mu, nu, violation, gap, u, y_exp] and n_iface,
+    then the offset of the reidentify field.
     Returns the number of adaptation rows taken; ``periods`` must have room for every period the block ends.
     """
     o_t, o_ph, o_st, o_p, o_e, o_mu, o_nu, o_v = off[0], off[1], off[2], off[3], off[4], off[5], off[6], off[7]
-    o_g, o_u, o_y, ni = off[8], off[9], off[10], off[11]
+    o_g, o_u, o_y, ni, o_re = off[8], off[9], off[10], off[11], off[12]
     L = tail.shape[0]
     taken = 0
     for j in range(rows.shape[0]):
@@ -137,6 +140,13 @@ def _accumulate(rows, off, f, st, tail, pmax, pmin, periods, period, demand_limi
         f[_MIN_NU] = min(f[_MIN_NU], row[o_nu])
         f[_MU] = row[o_mu]
         f[_E_LAST] = e
+        re = int(row[o_re])
+        if re != st[_REID_LAST]:
+            if re == 1:                       # controller.reidentify.PROBING: a probe started
+                st[_REID_N] += 1
+            elif re == 4:                     # REFUSED
+                st[_REID_REFUSED] = 1
+            st[_REID_LAST] = re
         if row[o_v] > 0.5:
             if f[_TV0] != f[_TV0]:
                 f[_TV0] = t
@@ -190,12 +200,12 @@ class RunMetrics:
         o = layout.offset
         n = layout.n_iface
         self._off = np.array([o["t"], o["phase"], o["status"], o["power_in"], o["energy_in"], o["mu"], o["nu"],
-                              o["violation"], o["gap"], o["u"], o["y_exp"], n], dtype=np.int64)
+                              o["violation"], o["gap"], o["u"], o["y_exp"], n, o["reidentify"]], dtype=np.int64)
         self._f = np.full(13, np.nan)
         self._f[[_PEAK, _MIN_E, _MAX_U, _MAX_Y]] = 0.0
         self._f[_MIN_P] = np.inf
         self._f[_MIN_NU] = 1.0
-        self._st = np.zeros(6, dtype=np.int64)
+        self._st = np.zeros(9, dtype=np.int64)
         self._tail = np.zeros((FINAL_PERIODS * self.period, n))
         self._pmax = np.full(n, -np.inf)         # the current period's running max / min of the gap
         self._pmin = np.full(n, np.inf)
@@ -252,6 +262,8 @@ class RunMetrics:
             "saturated_s": None if f[_SAT] != f[_SAT] else float(f[_SAT]) - t0,
             "max_abs_u_m": float(f[_MAX_U]),
             "max_abs_y_exp_m": float(f[_MAX_Y]),
+            "reidentifications": int(st[_REID_N]),
+            "reidentify_refused": bool(st[_REID_REFUSED]),
         })
         if self.y_amp:
             out["y_amp_m"] = self.y_amp

@@ -222,8 +222,8 @@ def load_sweep(path: str | pathlib.Path, overrides: list[str] = ()) -> Sweep:
                   seed=int(s.get("seed", 0)), sync_gap_rel=float(s.get("sync_gap_rel", SYNC_GAP_REL)),
                   map=list(s.get("map", [a.keys[0] for a in axes if a.distribution is None][:2])), path=path)
     for k in sweep.map:
-        if k not in labels:
-            raise SweepError(f"sweep.map: '{k}' is not a key of an axis")
+        if k not in labels and k not in [a.label for a in axes]:
+            raise SweepError(f"sweep.map: '{k}' is not a key of an axis (or 'a+b', the keys of a linked axis)")
     return sweep
 
 

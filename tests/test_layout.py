@@ -34,7 +34,7 @@ ALLOWED = {
     "runlog": {"tickjit"},
     "runner": {"testconfig", "models_mjcf", "controller", "rig", "runlog", "tickjit"},
     "rigcli": {"testconfig", "models_mjcf", "controller", "rig", "runlog", "runner", "tickjit"},
-    "experiments": {"testconfig", "models_mjcf", "controller", "rig", "runlog", "runner", "tickjit"},
+    "experiments": {"testconfig", "models_mjcf", "controller", "rig", "runlog", "runner", "rigcli", "tickjit"},
 }
 #: modules no algorithm may touch: no MuJoCo, sockets, clocks, files or processes in controller/
 NO_IO = {"mujoco", "socket", "select", "time", "os", "pathlib", "subprocess", "io", "shutil", "tempfile",
