@@ -16,7 +16,10 @@ Goals (issue "the tick in compiled code"): numerical case <= 1.0x the Python
 bare-step loop (never more than 2x), <= 1.2x the C-level step; the rig
 <= 1.5x its bare physics steps per tick.
 
-    python benchmarks/loop.py [--rig] [--seconds 5] [--repeats 5] [--no-log]
+    python benchmarks/loop.py [--rig] [--seconds 5] [--repeats 5] [--no-log] [--live]
+
+``--live`` measures, in the same run, the loop streaming to a Foxglove live view
+(no client connected; the publisher thread serializes and sends what is due).
 """
 from __future__ import annotations
 
@@ -85,6 +88,8 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=5.0, help="simulated seconds per repeat")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--no-log", action="store_true", help="measure without the MCAP log")
+    ap.add_argument("--live", action="store_true",
+                    help="also measure the loop streaming to a Foxglove live view (runlog.live), same run")
     args = ap.parse_args()
     cfg, p_gu = the_rig(args.seconds) if args.rig else numerical_case(args.seconds)
     from rig.make import make_driver
@@ -92,7 +97,11 @@ def main() -> int:
     model, n_sub = rig.model, rig.n_sub
     n = int(round(args.seconds / cfg.run.dt))
     run_hybrid_test(cfg, None, p_gu=p_gu)                        # compile (or load the cache) first
-    loop, wall, py, c = [], [], [], []
+    loop, wall, py, c, live_loop = [], [], [], [], []
+    live = None
+    if args.live:
+        from runlog.live import LiveView
+        live = LiveView(port=0)
     with tempfile.TemporaryDirectory() as tmp:
         for _ in range(args.repeats):
             py.append(bare_python_us(model, n, n_sub))
@@ -102,6 +111,11 @@ def main() -> int:
             wall.append(1e6 * (time.perf_counter() - t0) / n)
             loop.append(res.stats["loop_us_per_tick"])
             assert res.stop_reason == "completed", res.message
+            if live is not None:
+                res = run_hybrid_test(cfg, None if args.no_log else tmp, p_gu=p_gu, live=live)
+                live_loop.append(res.stats["loop_us_per_tick"])
+    if live is not None:
+        live.close()
     med = statistics.median
     out = {
         "case": "rig of section 5 (linear_rig, cascaded drive, noisy sensors)" if args.rig else "numerical case",
@@ -115,6 +129,9 @@ def main() -> int:
         "c_level_mj_step_nstep_us_per_tick_median": med(c),
         "ratio_loop_over_python_bare": med(loop) / med(py),
         "ratio_loop_over_c_level": med(loop) / med(c),
+        **({"live_loop_us_per_tick_median": med(live_loop), "live_loop_us_per_tick_all": [round(x, 3) for x in live_loop],
+            "ratio_live_over_loop": med(live_loop) / med(loop), "live_published": live.published,
+            "live_dropped": live.dropped} if live is not None else {}),
         "goal": ("<= 1.5x its bare physics steps per tick" if args.rig else
                  "<= 1.0x the Python bare-step loop (never above 2x); moonshot <= 1.2x the C-level step"),
     }

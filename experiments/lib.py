@@ -51,7 +51,11 @@ def experiment_parser(description: str, default_out: str) -> argparse.ArgumentPa
     p.add_argument("--hil", metavar="udp://HOST:PORT", default=None,
                    help="run against a hardware target (or `rig serve`) instead of the embedded rig "
                         "(shorthand of --set rig.kind='udp' --set rig.url=...)")
-    p.add_argument("--jobs", type=int, default=None, help="parallel runs (default: CPU count; 1 with --hil/--realtime)")
+    p.add_argument("--jobs", type=int, default=None,
+                   help="parallel runs (default: CPU count; 1 with --hil/--realtime/--live)")
+    p.add_argument("--live", metavar="[HOST:]PORT", nargs="?", const="127.0.0.1:8765", default=None,
+                   help="stream every run to Foxglove while it runs (ws://127.0.0.1:8765 without a value; "
+                        "docs/foxglove/rtht-rig.json is the layout); runs one at a time")
     return p
 
 
@@ -105,11 +109,35 @@ def experiment_setup(args, base_config: pathlib.Path, quick: dict) -> tuple[dict
         fail(str(e), 1)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    start_live(args)
     return base, cfg, out
 
 
+#: the live view of this script's process (``--live``): :func:`run_all` runs every run in this
+#: process and streams it (one server for the whole script, opened by :func:`start_live`)
+_LIVE = None
+
+
+def start_live(args):
+    """Open the Foxglove live view ``--live`` asks for (once per process); exits with one line if it cannot."""
+    global _LIVE
+    if getattr(args, "live", None) is None or _LIVE is not None:
+        return _LIVE
+    from runlog.live import LiveView, parse_address
+    try:
+        host, port = parse_address(args.live)
+        _LIVE = LiveView(host, port)
+    except (ValueError, OSError, RuntimeError) as e:
+        fail(f"--live: {e}")
+    print(f"live view: {_LIVE.url} (Foxglove: open a WebSocket connection; layout docs/foxglove/rtht-rig.json)",
+          file=sys.stderr)
+    return _LIVE
+
+
 def n_jobs_for(args) -> int:
-    """Parallel runs: ``--jobs``, else the CPU count; one at a time with ``--hil`` or ``--realtime``."""
+    """Parallel runs: ``--jobs``, else the CPU count; one at a time with ``--hil``, ``--realtime`` or ``--live``."""
+    if getattr(args, "live", None) is not None:
+        return 1
     return args.jobs or (1 if (args.hil or args.realtime) else (os.cpu_count() or 1))
 
 
@@ -160,7 +188,7 @@ def _run_one(spec: RunSpec) -> tuple[str, RunResult, float]:
     t0 = time.perf_counter()
     try:
         res = run_hybrid_test(spec.cfg, spec.out, p_gu=spec.p_gu, realtime=spec.realtime,
-                              identify_only=spec.identify_only, meta=spec.meta, y_amp=spec.y_amp)
+                              identify_only=spec.identify_only, meta=spec.meta, y_amp=spec.y_amp, live=_LIVE)
     except ConfigError as e:
         raise RunFailed(str(e), 2) from None
     except KeyboardInterrupt:
@@ -205,7 +233,7 @@ def run_all(specs: list[RunSpec], n_jobs: int, progress: "Progress | None" = Non
             progress.finish(name, f"{res.stop_reason} in {el:.1f} s")
 
     try:
-        if n_jobs > 1 and len(specs) > 1:
+        if n_jobs > 1 and len(specs) > 1 and _LIVE is None:
             pool = cf.ProcessPoolExecutor(min(n_jobs, len(specs)), mp_context=mp.get_context("fork"))
             try:
                 for fut in cf.as_completed([pool.submit(_run_one, s) for s in specs]):

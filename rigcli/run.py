@@ -3,6 +3,7 @@
 Usage::
 
     rig run CONFIG.toml [--set KEY=VALUE ...] [--out DIR] [--realtime] [--hil udp://HOST:PORT]
+                        [--live [HOST:]PORT]
 
 The test is the file's: the identification phase (unless P_gu comes from a
 file or the configuration), a rest, the adaptation phase. Everything that can
@@ -42,6 +43,9 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--realtime", action="store_true", help="pace every tick against the wall clock")
     p.add_argument("--hil", metavar="udp://HOST:PORT", default=None,
                    help="run against a HIL target (shorthand of --set rig.kind='udp' --set rig.url=...)")
+    p.add_argument("--live", metavar="[HOST:]PORT", nargs="?", const="127.0.0.1:8765", default=None,
+                   help="stream the run to Foxglove while it runs (ws://127.0.0.1:8765 without a value; "
+                        "docs/foxglove/rtht-rig.json is the layout)")
     p.add_argument("--quiet", action="store_true", help="no progress line")
 
 
@@ -138,8 +142,22 @@ def run(args) -> int:
         print(f"{_PROG}: error: {e}", file=sys.stderr)
         return 3
     out = pathlib.Path(args.out) if args.out else pathlib.Path("out") / cfg.run.name
+    live = None
+    if args.live is not None:
+        from runlog.live import LiveView, parse_address
+        try:
+            live = LiveView(*parse_address(args.live))
+        except (ValueError, OSError, RuntimeError) as e:
+            print(f"{_PROG}: error: --live: {e}", file=sys.stderr)
+            return 2
+        print(f"live view: {live.url} (Foxglove: open a WebSocket connection; layout docs/foxglove/rtht-rig.json)",
+              file=sys.stderr)
     progress = None if args.quiet else _Progress(cfg.run.name)
-    res = run_hybrid_test(cfg, out, p_gu=p_gu, realtime=args.realtime, progress=progress)
+    try:
+        res = run_hybrid_test(cfg, out, p_gu=p_gu, realtime=args.realtime, progress=progress, live=live)
+    finally:
+        if live is not None:
+            live.close()
     if progress is not None:
         progress.done()
     print("\n".join(verdict_lines(res, cfg)))

@@ -92,10 +92,10 @@ class _Rows:
     so that the log stays in time order.
     """
 
-    def __init__(self, width: int, logger, metrics: RunMetrics):
+    def __init__(self, width: int, logger, metrics: RunMetrics, live=None):
         self.block = np.zeros((BLOCK_TICKS, width))
         self.n = 0
-        self.logger, self.metrics = logger, metrics
+        self.logger, self.metrics, self.live = logger, metrics, live
 
     def free(self) -> np.ndarray:
         """The rows still free in the block (a full block is handed over first)."""
@@ -107,6 +107,8 @@ class _Rows:
         if self.logger is not None:
             self.flush()
             self.logger.event(t, kind, message, **data)
+        if self.live is not None:
+            self.live.event(t, kind, message, data)
 
     def next(self) -> np.ndarray:
         """The next row to fill; it is kept only once :meth:`commit` is called."""
@@ -124,13 +126,15 @@ class _Rows:
             if self.logger is not None:
                 self.logger.record_rows(rows)
             self.metrics.add(rows)
+            if self.live is not None:
+                self.live.rows(rows)
             self.n = 0
 
 
 def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, *, p_gu=None,
                     realtime: bool = False, log: bool | None = None, progress=None, rig: RigDriver | None = None,
                     identify_only: bool = False, meta: dict | None = None, y_amp: float | None = None,
-                    compiled: bool | None = None) -> RunResult:
+                    compiled: bool | None = None, live=None) -> RunResult:
     """Run one hybrid test.
 
     Parameters
@@ -146,6 +150,7 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
     meta : extra entries of the log's ``run`` metadata.
     y_amp : normalization of the ``*_rel`` metrics [m] (default: :func:`runner.metrics.y_amp_vir`).
     compiled : run the compiled tick (default: unless ``RTHT_NO_JIT=1``) or the readable reference.
+    live : a :class:`runlog.live.LiveView` that streams the run to Foxglove while it runs (None: off).
 
     Returns
     -------
@@ -179,7 +184,9 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
                                               "realtime": str(realtime), "rig": json.dumps(rig.describe()),
                                               "y_amp_m": repr(y_amp),
                                               **{k: str(v) for k, v in (meta or {}).items()}}})
-    rows = _Rows(layout.width, logger, metrics)
+    rows = _Rows(layout.width, logger, metrics, live)
+    if live is not None:
+        live.start_run(tick_fields(layout), name, *_live_model(cfg, rig))
     pacer = None
     if realtime and cfg.rig.kind == "sim":     # a HIL target is the clock master: read() waits for it
         from rig.pacing import Pacer
@@ -197,8 +204,7 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
                 raise DriverError(f"the rig runs at dt = {rig.dt} s, the configuration asks run.dt = {dt} s")
             rig.activate()
             cmd = Command(position_demand=np.zeros(controller.n_iface))
-            if logger:
-                logger.event(0.0, "start", f"run '{name}' on {rig.describe().get('driver')}")
+            rows.event(0.0, "start", f"run '{name}' on {rig.describe().get('driver')}")
             phases = []
             ident = cfg.identification
             if p_gu is None:
@@ -218,15 +224,14 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
                     used = with_identification_error(cfg, p_gu)
                     controller.start_adaptation(used)
                     rows.flush()
-                    if logger and used is not p_gu:
+                    if used is not p_gu:
                         ie = cfg.identification
-                        logger.event(rig.read().t, "identification_error",
+                        rows.event(rig.read().t, "identification_error",
                                      f"the adaptation uses P_gu with |H_u| x {ie.error_gain:g} and its phase "
                                      f"{ie.error_phase_deg:+g} deg (identification.error_*)", p_gu=used.tolist())
-                    if logger:
-                        logger.event(rig.read().t, "phase", "adaptation")
-                elif logger:
-                    logger.event(rig.read().t, "phase", "identification")
+                    rows.event(rig.read().t, "phase", "adaptation")
+                else:
+                    rows.event(rig.read().t, "phase", "identification")
                 _run_phase(rig, cmd, controller, rows, logger, pacer, n_ticks, stats, cfg, progress, done, total)
                 done += n_ticks
             if identify_only and p_gu is None:
@@ -265,11 +270,26 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
             result.stats["pacing"] = pacer.stats()
         if logger:
             if result.stop_reason != "completed":
-                logger.event(result.t_end, result.stop_reason, result.message)
+                rows.event(result.t_end, result.stop_reason, result.message)
             logger.message("/summary", result.t_end, {"stop_reason": result.stop_reason, "message": result.message,
                                                       **_jsonable(result.metrics), **_jsonable(result.stats)})
             logger.close()
+        if live is not None:
+            live.event(result.t_end, "end", f"run '{name}' {result.stop_reason}"
+                       + (f": {result.message}" if result.message else ""), {"stop_reason": result.stop_reason})
     return result
+
+
+def _live_model(cfg: TestConfig, rig) -> tuple[str | None, str | None]:
+    """The MJCF the live view draws and the joint whose position is y_exp (None, None: none)."""
+    path = rig.describe().get("mjcf")
+    if path is None:
+        try:
+            from models_mjcf import model_path
+            path = str(model_path(cfg.rig.model))
+        except Exception:            # noqa: BLE001 - no 3D view is no reason to stop a test
+            return None, None
+    return path, getattr(cfg.rig.drive_params, "joint", None)
 
 
 def _identified(controller, logger, t: float) -> np.ndarray:

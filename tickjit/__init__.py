@@ -33,12 +33,15 @@ def enabled() -> bool:
 
 
 def njit(func=None, **options):
-    """``numba.njit(cache=True, _nrt=False)``, or with ``RTHT_NO_JIT=1`` the plain Python function.
+    """``numba.njit(cache=True, nogil=True, _nrt=False)``, or with ``RTHT_NO_JIT=1`` the plain Python function.
 
     Kernels allocate nothing (their scratch arrays come with their state), so
     numba's reference counting is switched off: with it on, every array taken
     out of a kernel's named tuple in a branch cost an atomic increment and
-    decrement, ten times the arithmetic of a tick.
+    decrement, ten times the arithmetic of a tick. They touch no Python
+    object, so they run without the GIL (``nogil``): the live view's
+    publisher thread serializes while a block of ticks runs, instead of
+    making the loop wait for the GIL between blocks.
     """
     def deco(f):
         if not enabled():
@@ -48,7 +51,7 @@ def njit(func=None, **options):
         except ImportError as e:
             raise JitError(f"numba is not installed ({e}); install the project with pip, or set {ENV}=1 "
                            "to run the readable reference") from None
-        return numba.njit(cache=True, _nrt=False, **options)(f)
+        return numba.njit(cache=True, nogil=True, _nrt=False, **options)(f)
     return deco(func) if func is not None else deco
 
 
