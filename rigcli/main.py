@@ -11,7 +11,11 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
+
+if "DISPLAY" not in os.environ:      # headless: MuJoCo picks its OpenGL backend when it is first imported
+    os.environ.setdefault("MUJOCO_GL", "egl")
 
 __all__ = ["SUBCOMMANDS", "build_parser", "main"]
 
@@ -22,6 +26,7 @@ SUBCOMMANDS: dict[str, str] = {
     "log": "rigcli.log",
     "characterize": "rigcli.characterize",
     "serve": "rigcli.serve",
+    "conformance": "rigcli.conformance",
     "render": "rigcli.render",
 }
 

@@ -1,9 +1,13 @@
 """Shared fixtures: the numerical study's configuration and its P_gu."""
 from __future__ import annotations
 
+import os
 import pathlib
 import sys
 import tomllib
+
+if "DISPLAY" not in os.environ:      # MuJoCo picks its OpenGL backend when it is first imported
+    os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np
 import pytest
