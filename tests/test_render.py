@@ -36,12 +36,12 @@ def test_a_film_of_a_run_moves_the_rod_as_the_log_says(run_log, tmp_path, capsys
     rc, so, se = _rig(["render", "--log", run_log, "-o", str(out), "--t0", str(t1 - 0.2), "--t1", str(t1),
                        "--speed", "0.1", "--fps", "20", "--width", "320", "--height", "180"], capsys)
     assert rc == 0, se
-    im = Image.open(out)
-    assert im.n_frames == 41 and im.size == (320, 180 + 110)
-    frames = []
-    for i in (0, 10, 20):
-        im.seek(i)
-        frames.append(np.asarray(im.convert("RGB"), dtype=int)[:180])
+    with Image.open(out) as im:
+        assert im.n_frames == 41 and im.size == (320, 180 + 110)
+        frames = []
+        for i in (0, 10, 20):
+            im.seek(i)
+            frames.append(np.asarray(im.convert("RGB"), dtype=int)[:180])
     # the rod oscillates at 10 Hz: half a period apart (frames 0 and 10) the scene differs; not blank
     assert np.abs(frames[0] - frames[1]).sum() > 0 and frames[0].std() > 10
     assert "41 frames" in so
