@@ -137,6 +137,9 @@ class Pacer:
     sleep : ``sleep(seconds)``; may return early (it is called again). Tests
         pass a fake clock and a sleep that advances it; the HIL emulator
         passes one that polls its socket while waiting.
+    poll : called at every turn of the spin before a deadline (None: nothing);
+        the HIL emulator reads its socket there, so that a datagram is read
+        when it arrives, not at the next deadline.
     block : per-tick records grow by blocks of this many ticks.
 
     See the module docstring for the overrun policy.
@@ -145,7 +148,8 @@ class Pacer:
     def __init__(self, rate_hz: float, *, spin_s: float = 200e-6, max_consecutive_overruns: int = 50,
                  tolerance_s: float | None = None,
                  clock: Callable[[], int] = time.perf_counter_ns,
-                 sleep: Callable[[float], None] = time.sleep, block: int = 1 << 16):
+                 sleep: Callable[[float], None] = time.sleep, poll: Callable[[], None] | None = None,
+                 block: int = 1 << 16):
         if not rate_hz > 0:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz!r}")
         if spin_s < 0:
@@ -165,6 +169,7 @@ class Pacer:
         self.max_consecutive_overruns = int(max_consecutive_overruns)
         self._clock = clock
         self._sleep = sleep
+        self._poll = poll
         # one spin iteration costs well over 10 ns; a clock that does not advance is a bug
         self._max_iter = 10_000_000 + self._spin_ns // 10
         self._block = block
@@ -200,7 +205,7 @@ class Pacer:
         return self._t0 + int(round(k * self._period_ns))
 
     def _sleep_until(self, deadline: int) -> int:
-        clock, spin, sleep = self._clock, self._spin_ns, self._sleep
+        clock, spin, sleep, poll = self._clock, self._spin_ns, self._sleep, self._poll
         for _ in range(self._max_iter):
             now = clock()
             rem = deadline - now
@@ -208,6 +213,8 @@ class Pacer:
                 return now
             if rem > spin:
                 sleep((rem - spin) * 1e-9)
+            elif poll is not None:
+                poll()
         raise RuntimeError("Pacer: the clock does not advance (spin loop bound reached)")
 
     def wait(self) -> TickTiming:

@@ -355,8 +355,12 @@ class SeqWindow:
         self.mask = 0                # bit i: seq hi - i seen
         self.max_jump = max_jump
 
-    def check(self, seq: int) -> str:
-        """``'new'``, ``'far'``, ``'dup'`` or ``'old'`` for sequence number ``seq`` (RFC 1982 arithmetic)."""
+    def check(self, seq: int, max_jump: int | None = None) -> str:
+        """``'new'``, ``'far'``, ``'dup'`` or ``'old'`` for sequence number ``seq`` (RFC 1982 arithmetic).
+
+        ``max_jump`` replaces :attr:`max_jump` for this packet (the host widens it by the periods
+        that passed since its last packet).
+        """
         w = self.WIDTH
         if self.hi is None:
             self.hi, self.mask = seq, 1
@@ -365,7 +369,7 @@ class SeqWindow:
         if d == 0:
             return "dup"
         if d < (1 << 31):
-            if d > self.max_jump:
+            if d > (self.max_jump if max_jump is None else max_jump):
                 return "far"
             self.mask = ((self.mask << d) | 1) & ((1 << w) - 1) if d < w else 1
             self.hi = seq
@@ -638,3 +642,116 @@ def unpack(data, session: int | None = None):
     cls = {MsgType.ENABLE: EnableMsg, MsgType.ESTOP: EstopMsg, MsgType.RESET: ResetMsg, MsgType.BYE: ByeMsg}[t]
     return cls(h.session, h.seq, h.t_send_ns)
 
+
+
+# -- the two per-sample packets without allocation (the 10 kHz path) ---------
+# MEASUREMENT and COMMAND go out and come in once per sample. Their layouts are the structs above
+# (_meas_struct, _cmd_struct): these helpers pack into one reused buffer and check a datagram in
+# place, with the checks of unpack() for that one type. A datagram they do not take (any other
+# type, size, session or a failed check) is for unpack(), which says why it is refused.
+#: field indices of the tuples returned by MeasurementReader.read
+M_SESSION, M_SEQ, M_T_SEND, M_SAMPLE, M_T_SAMPLE, M_ECHO_T, M_ECHO_DWELL, M_ECHO_SEQ, M_STATUS, M_STATE, \
+    M_COMMANDS_LATE = 4, 5, 6, 7, 8, 9, 10, 11, 12, 14, 16
+#: index of position[0] in a MeasurementReader tuple (force[0] follows n later, demand[0] 2n later)
+M_ARRAYS = 17
+_CRC_PACK_INTO = CRC.pack_into
+_CRC_UNPACK_FROM = CRC.unpack_from
+_crc32 = zlib.crc32
+
+
+class MeasurementPacker:
+    """MEASUREMENT packets of one session with ``n`` DOF, packed into one reused buffer.
+
+    :meth:`pack` gives byte for byte what :func:`pack_measurement` gives (a test holds them equal),
+    as new ``bytes`` (a copy of about 0.1 us, so that a caller may keep the packet).
+    """
+
+    __slots__ = ("session", "n", "size", "_buf", "_body", "_pack_into", "_crc_at")
+
+    def __init__(self, session: int, n: int):
+        _check_session(session)
+        s = _meas_struct(n)
+        self.session, self.n = session, n
+        self.size = s.size + CRC_SIZE
+        self._buf = bytearray(self.size)
+        self._body = memoryview(self._buf)[: s.size]
+        self._pack_into = s.pack_into
+        self._crc_at = s.size
+
+    def pack(self, seq: int, t_send_ns: int, sample: int, t_sample_ns: int, echo_t_ns: int, echo_dwell_ns: int,
+             echo_seq: int, status: int, state: int, commands_late: int, position, force, demand) -> bytes:
+        """The packet; ``position``, ``force``, ``demand``: ``n`` floats each [m, N, m]."""
+        b = self._buf
+        self._pack_into(b, 0, MAGIC, VERSION, 0x82, self.size, self.session, seq & U32, t_send_ns & U64,
+                        sample & U64, t_sample_ns & U64, echo_t_ns & U64, echo_dwell_ns & U64 if echo_dwell_ns > 0 else 0,
+                        echo_seq & U32, status & U32, self.n, state, 0, commands_late & U32, *position, *force, *demand)
+        _CRC_PACK_INTO(b, self._crc_at, _crc32(self._body))
+        return bytes(b)
+
+
+class CommandPacker:
+    """COMMAND packets of one session with ``n`` DOF, packed into one reused buffer (as :class:`MeasurementPacker`)."""
+
+    __slots__ = ("session", "n", "size", "_buf", "_body", "_pack_into", "_crc_at")
+
+    def __init__(self, session: int, n: int):
+        _check_session(session)
+        s = _cmd_struct(n)
+        self.session, self.n = session, n
+        self.size = s.size + CRC_SIZE
+        self._buf = bytearray(self.size)
+        self._body = memoryview(self._buf)[: s.size]
+        self._pack_into = s.pack_into
+        self._crc_at = s.size
+
+    def pack(self, seq: int, t_send_ns: int, sample: int, demand, enable: bool = True) -> bytes:
+        """The packet: answers ``sample``; ``demand``: ``n`` floats [m]."""
+        b = self._buf
+        self._pack_into(b, 0, MAGIC, VERSION, 0x06, self.size, self.session, seq & U32, t_send_ns & U64,
+                        sample & U64, COMMAND_FLAG_ENABLE if enable else 0, self.n, 0, *demand)
+        _CRC_PACK_INTO(b, self._crc_at, _crc32(self._body))
+        return bytes(b)
+
+
+class _Reader:
+    __slots__ = ("n", "size", "_unpack_from", "_crc_at", "_type")
+
+    def __init__(self, s: struct.Struct, n: int, msg_type: int):
+        self.n, self.size, self._unpack_from, self._crc_at, self._type = n, s.size + CRC_SIZE, s.unpack_from, s.size, msg_type
+
+    def read(self, data, nbytes: int | None = None):
+        """The packet's fields as one tuple (struct order, the CRC left out), or None: not for this reader.
+
+        ``data`` may be a longer buffer holding the datagram in its first ``nbytes`` bytes.
+        """
+        if (len(data) if nbytes is None else nbytes) != self.size:
+            return None
+        v = self._unpack_from(data, 0)
+        if (v[0] != MAGIC or v[1] != VERSION or v[2] != self._type or v[3] != self.size or not v[4]
+                or v[self._n_at] != self.n
+                or _CRC_UNPACK_FROM(data, self._crc_at)[0] != _crc32(memoryview(data)[: self._crc_at])):
+            return None
+        return v
+
+
+class MeasurementReader(_Reader):
+    """Checks a datagram in place as a MEASUREMENT with ``n`` DOF (magic, version, type, length, session
+    not 0, n, CRC: those of :func:`unpack`); :meth:`read` gives its fields (indices ``M_*``) or None."""
+
+    __slots__ = ()
+    _n_at = 13
+
+    def __init__(self, n: int):
+        super().__init__(_meas_struct(n), n, 0x82)
+
+
+class CommandReader(_Reader):
+    """Checks a datagram in place as a COMMAND with ``n`` DOF (as :class:`MeasurementReader`); :meth:`read`
+    gives ``(magic, version, type, length, session, seq, t_send_ns, sample, flags, n, reserved, demand...)``
+    or None."""
+
+    __slots__ = ()
+    _n_at = 9
+
+    def __init__(self, n: int):
+        super().__init__(_cmd_struct(n), n, 0x06)

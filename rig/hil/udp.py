@@ -36,6 +36,7 @@ Policy on the hot path (each case is counted in :meth:`stats` and reported in
 """
 from __future__ import annotations
 
+import math
 import secrets
 import select
 import socket
@@ -54,6 +55,10 @@ __all__ = ["UdpRigDriver", "parse_url"]
 
 _RECV_MAX = 2048
 _PUMP_MAX = 100_000      # datagrams handled by one pump call at most (bounds every wait)
+_ENABLED = int(Status.ENABLED)
+_STALE = int(Status.STALE)
+_TRIPS = int(P.TRIP_FLAGS)
+_MEASUREMENT = int(MsgType.MEASUREMENT)
 
 
 def parse_url(url: str) -> tuple[str, int, dict]:
@@ -81,17 +86,21 @@ class UdpRigDriver(RigDriver):
         sending the request again (``handshake_attempts`` times).
     late_tolerance_s : a measurement is late when it arrives this long after
         its expected arrival (default: half a period).
-    max_lost : consecutive lost ticks before :class:`SafetyStop`.
+    max_lost : consecutive lost ticks before :class:`SafetyStop` (default: the
+        ticks of ``max_outage_s`` at the target's period, at least 50).
     max_outage_s : time without any valid packet before :class:`SafetyStop`.
     watchdog_s : ask the target for a shorter watchdog (None: its default).
     ramp_s : ramp time of DISABLE (None: the target's default).
+    spin_s : :meth:`read` sleeps on the socket until this long before the next
+        measurement is due, then spins on it (default 200 us; 0: sleep only).
+        At 10 kHz a wake-up from sleep costs a good part of the period.
     """
 
     def __init__(self, url: str, *, dt: float | None = None, n_iface: int | None = None,
                  handshake_timeout_s: float | None = None, handshake_attempts: int = 20,
                  late_tolerance_s: float | None = None, max_lost: int | None = None,
                  max_outage_s: float | None = None, watchdog_s: float | None = None,
-                 ramp_s: float | None = None, max_events: int = 10_000):
+                 ramp_s: float | None = None, max_events: int = 10_000, spin_s: float = 200e-6):
         super().__init__()
         host, port, opts = parse_url(url)
 
@@ -117,11 +126,17 @@ class UdpRigDriver(RigDriver):
         self.handshake_timeout_s = opt(handshake_timeout_s, "handshake_ms", 1e-3, 0.1)
         self.handshake_attempts = int(handshake_attempts)
         self.late_tolerance_s = opt(late_tolerance_s, "late_ms", 1e-3, None)
+        self._max_lost_given = max_lost is not None or "max_lost" in opts
         self.max_lost = int(opt(max_lost, "max_lost", 1, 50))
         self.max_outage_s = opt(max_outage_s, "max_outage_ms", 1e-3, 0.05)
         self.watchdog_req_s = opt(watchdog_s, "watchdog_ms", 1e-3, None)
         self.ramp_s = opt(ramp_s, "ramp_ms", 1e-3, None)
         self.max_events = int(max_events)
+        if not spin_s >= 0:
+            raise ValueError(f"spin_s must be >= 0, got {spin_s!r}")
+        self._spin_ns = int(round(spin_s * 1e9))
+        self._rbuf = bytearray(_RECV_MAX)          # every datagram is read into this buffer
+        self._rview = memoryview(self._rbuf)
         if self.max_lost < 1 or not self.max_outage_s > 0 or not self.handshake_timeout_s > 0:
             raise ValueError("max_lost must be >= 1, max_outage_s and handshake_timeout_s > 0")
         self.clock = time.perf_counter_ns
@@ -143,6 +158,7 @@ class UdpRigDriver(RigDriver):
         self._seq_check = P.SeqWindow().check   # the target's sequence numbers
         self._rx: P.MeasurementMsg | None = None   # newest measurement received
         self._rx_t = 0                             # its arrival time [ns]
+        self._dt_ns = 0                            # the target's period [ns] (known after HELLO_ACK)
         self._rx_sample = -1
         self._new_since_tick = 0                   # measurements received since the last tick used one
         self._used_sample = -1                     # sample whose values are in self._meas
@@ -163,6 +179,9 @@ class UdpRigDriver(RigDriver):
         self._anchor_t = 0
         self._anchor_s = 0
         self._enabled_from = None                  # first sample that must show ENABLED
+        self._read_meas = None                     # MEASUREMENTs of the session's n, checked in place
+        self._cpack: P.CommandPacker | None = None
+        self._rxm: P.MeasurementMsg | None = None  # the newest measurement, filled in place
 
     # -- events ----------------------------------------------------------------
     def _event(self, kind: str, message: str) -> None:
@@ -205,28 +224,57 @@ class UdpRigDriver(RigDriver):
             if self._hello is None:
                 self._on_status(msg)
             return
-        v = self._seq_check(msg.seq)
-        if v != "new":
-            key = {"dup": "duplicate", "far": "seq_jump"}.get(v, "reordered")
-            c[key] += 1
-            self._event(f"hil.{key}", f"dropped {MsgType(msg.msg_type).name} seq {msg.seq}: {key}")
+        if not self._admit(t, msg.seq, t_rx):
             return
-        self._t_last_rx = t_rx
-        self._refused_recent = False
         if t == MsgType.MEASUREMENT:
-            self._on_measurement(msg, t_rx)
+            if self.target is not None and msg.position.size != self.target.n_iface:
+                c["malformed"] += 1
+                self._event("hil.malformed", f"measurement with {msg.position.size} DOF, "
+                                             f"expected {self.target.n_iface}")
+                return
+            self._measurement(msg.sample, msg.t_sample_ns, msg.echo_t_ns, msg.echo_dwell_ns, msg.echo_seq,
+                              msg.status, msg.state, msg.commands_late, msg.position, msg.force, msg.demand, t_rx)
         elif t == MsgType.STATUS:
             self._on_status(msg)
         elif t == MsgType.HELLO_ACK:
             self._hello = msg
 
-    def _on_measurement(self, msg: P.MeasurementMsg, t_rx: int) -> None:
+    def _fast_measurement(self, buf, nbytes: int, t_rx: int) -> bool:
+        """A MEASUREMENT of the session read in place (the codec's checks); False: not one, see _datagram."""
+        v = self._read_meas(buf, nbytes)
+        if v is None or v[P.M_SESSION] != self.sid:
+            return False
+        if self._admit(_MEASUREMENT, v[P.M_SEQ], t_rx):
+            n, a = self.n_iface, P.M_ARRAYS
+            self._measurement(v[P.M_SAMPLE], v[P.M_T_SAMPLE], v[P.M_ECHO_T], v[P.M_ECHO_DWELL], v[P.M_ECHO_SEQ],
+                              v[P.M_STATUS], v[P.M_STATE], v[P.M_COMMANDS_LATE], v[a:a + n], v[a + n:a + 2 * n],
+                              v[a + 2 * n:a + 3 * n], t_rx)
+        return True
+
+    def _admit(self, msg_type: int, seq: int, t_rx: int) -> bool:
+        """The sequence check of a packet of the session (docs/hil-protocol.md 5.1): new, or counted and dropped.
+
+        A jump ahead is accepted up to 2**16, plus 8 for every period since the last packet taken
+        (the target sends a MEASUREMENT and the odd STATUS per period: a host that read nothing for
+        a while must not take the target's own stream for a jump).
+        """
+        jump = P.MAX_SEQ_JUMP
+        if self._t_last_rx and self._dt_ns:
+            jump = min((1 << 31) - 1, jump + 8 * max(0, t_rx - self._t_last_rx) // self._dt_ns)
+        v = self._seq_check(seq, jump)
+        if v != "new":
+            key = {"dup": "duplicate", "far": "seq_jump"}.get(v, "reordered")
+            self.counters[key] += 1
+            self._event(f"hil.{key}", f"dropped {MsgType(msg_type).name} seq {seq}: {key}")
+            return False
+        self._t_last_rx = t_rx
+        self._refused_recent = False
+        return True
+
+    def _measurement(self, s: int, t_sample_ns: int, echo_t_ns: int, echo_dwell_ns: int, echo_seq: int,
+                     status: int, state: int, commands_late: int, position, force, demand, t_rx: int) -> None:
+        """A MEASUREMENT of the session taken by the sequence check, however it was decoded."""
         c = self.counters
-        if self.target is not None and msg.position.size != self.target.n_iface:
-            c["malformed"] += 1
-            self._event("hil.malformed", f"measurement with {msg.position.size} DOF, expected {self.target.n_iface}")
-            return
-        s = msg.sample
         if s <= self._rx_sample:
             c["reordered"] += 1
             self._event("hil.reordered", f"dropped measurement of sample {s}: sample {self._rx_sample} already in")
@@ -240,12 +288,25 @@ class UdpRigDriver(RigDriver):
                 c["late"] += 1
                 self._event("hil.late", f"measurement of sample {s} arrived {(t_rx - due) * 1e-3:.0f} us "
                                         f"after its deadline")
-        if msg.echo_t_ns and msg.echo_seq != self._last_echo:
-            self._last_echo = msg.echo_seq
-            rtt = t_rx - msg.echo_t_ns - msg.echo_dwell_ns
+        if echo_t_ns and echo_seq != self._last_echo:
+            self._last_echo = echo_seq
+            rtt = t_rx - echo_t_ns - echo_dwell_ns
             if 0 < rtt < 10**10:
                 self._rtt.append(rtt)
-        self._rx, self._rx_t, self._rx_sample = msg, t_rx, s
+        rx = self._rxm
+        if rx is None:                               # (before the handshake: any n)
+            rx = P.MeasurementMsg(self.sid, 0, 0, s, 0, 0, 0, 0, 0, 0, 0, np.array(position, dtype=float),
+                                  np.array(force, dtype=float), np.array(demand, dtype=float))
+        elif len(position) == 1:                     # (one DOF: an item costs a tenth of a slice)
+            rx.position[0], rx.force[0], rx.demand[0] = position[0], force[0], demand[0]
+        else:
+            rx.position[:] = position
+            rx.force[:] = force
+            rx.demand[:] = demand
+        rx.sample, rx.t_sample_ns, rx.echo_t_ns, rx.echo_dwell_ns, rx.echo_seq = (s, t_sample_ns, echo_t_ns,
+                                                                                   echo_dwell_ns, echo_seq)
+        rx.status, rx.state, rx.commands_late = status, state, commands_late
+        self._rx, self._rx_t, self._rx_sample = rx, t_rx, s
         self._new_since_tick += 1
 
     def _on_status(self, msg: P.StatusMsg) -> None:
@@ -266,25 +327,36 @@ class UdpRigDriver(RigDriver):
                 kind = "hil.trip" if msg.trip != Trip.NONE else "hil.target"
                 self._event(kind, f"target {TargetState(msg.state).name.lower()}: {msg.reason}")
 
-    def _pump(self, deadline_ns: int, done=None) -> bool:
-        """Handle datagrams until ``done()`` is true (after draining the socket) or the deadline."""
-        sock, clock, handle = self.sock, self.clock, self._datagram
+    def _pump(self, deadline_ns: int, done=None, due_ns: int | None = None) -> bool:
+        """Handle datagrams until ``done()`` is true (after draining the socket) or the deadline.
+
+        Waiting sleeps on the socket, except within ``spin_s`` of ``due_ns`` (when the next
+        measurement is due; None: never), where it spins on it. Every datagram is read into one
+        buffer; a MEASUREMENT of the session is taken from it in place, anything else is copied for
+        :meth:`_datagram`.
+        """
+        sock, clock, handle, fast = self.sock, self.clock, self._datagram, self._fast_measurement
+        recv_into, buf, view, sel = sock.recv_into, self._rbuf, self._rview, select.select
+        read_fast = self._read_meas is not None
+        if due_ns is None or not self._spin_ns:
+            spin_from = spin_to = deadline_ns
+        else:
+            spin_from, spin_to = due_ns - self._spin_ns, min(deadline_ns, due_ns + self._spin_ns)
         n_handled = 0
-        for _ in range(_PUMP_MAX):
+        while n_handled < _PUMP_MAX:
             try:
-                data = sock.recv(_RECV_MAX)
+                m = recv_into(buf)
             except BlockingIOError:
                 if done is not None and done():
                     return True
-                rem = deadline_ns - clock()
-                if rem <= 0:
+                now = clock()
+                if now >= deadline_ns:
                     return False
-                try:
-                    r, _, _ = select.select([sock], [], [], rem * 1e-9)
-                except InterruptedError:
-                    continue
-                if not r:
-                    return done is not None and done()
+                if now < spin_from or now >= spin_to:
+                    try:
+                        sel([sock], [], [], ((spin_from if now < spin_from else deadline_ns) - now) * 1e-9)
+                    except InterruptedError:
+                        pass
                 continue
             except ConnectionRefusedError:
                 self.counters["refused"] += 1
@@ -295,7 +367,9 @@ class UdpRigDriver(RigDriver):
             except OSError as e:
                 self._event("hil.socket", f"receive failed: {e}")
                 continue
-            handle(data, clock())
+            t_rx = clock()
+            if not (read_fast and fast(buf, m, t_rx)):
+                handle(bytes(view[:m]), t_rx)
             n_handled += 1
             if n_handled & 31 == 0 and clock() > deadline_ns:    # a flood must not hold the tick
                 return done is not None and done()
@@ -375,11 +449,16 @@ class UdpRigDriver(RigDriver):
         self.dt = h.dt_ns * 1e-9
         self.n_iface = int(h.n_iface)
         self._dt_ns = int(h.dt_ns)
+        if not self._max_lost_given:     # the outage limit in ticks: 50 ticks are only 5 ms at 10 kHz
+            self.max_lost = max(50, int(math.ceil(self.max_outage_s / self.dt - 1e-9)))
         tol = self.late_tolerance_s if self.late_tolerance_s is not None else 0.5 * self.dt
         self._tol_ns = int(round(tol * 1e9))
         n = self.n_iface
         self._meas = Measurement(position=np.zeros(n), force=np.zeros(n))
         self.applied_demand = np.zeros(n)
+        self._read_meas = P.MeasurementReader(n).read
+        self._cpack = P.CommandPacker(self.sid, n)
+        self._rxm = P.MeasurementMsg(self.sid, 0, 0, -1, 0, 0, 0, 0, 0, 0, 0, np.zeros(n), np.zeros(n), np.zeros(n))
         self._pump(self.clock() + max(timeout, 3 * self._dt_ns), lambda: self._rx is not None)
         if self._rx is not None:
             self._use(self._rx, stale=False)
@@ -422,7 +501,16 @@ class UdpRigDriver(RigDriver):
             m = self._rx
             return m is not None and m.sample >= first and not m.status & Status.ENABLED
 
-        if not self._pump(self.clock() + int((ramp + 1.0) * 1e9), safe):
+        end = self.clock() + int((ramp + 1.0) * 1e9)
+        if ramp_ns > self.target.ramp_ns:
+            # a ramp longer than the default lasts only while the host is heard (docs/hil-protocol.md
+            # R27): say DISABLE again (idempotent) every half watchdog until the drive is off
+            every = max(self._dt_ns, self.target.watchdog_ns // 2)
+            while not safe() and self.clock() < end:
+                self._pump(min(end, self.clock() + every), safe)
+                if not safe():
+                    self._send(P.pack_disable(self.sid, self._seq(), self.clock(), ramp_ns))
+        if not self._pump(end, safe):
             raise DriverError(f"HIL target {self.url}: DISABLE acknowledged but the drive still reports "
                               f"ENABLED {ramp + 1.0:g} s later")
         self._use(self._rx, stale=False)
@@ -479,11 +567,14 @@ class UdpRigDriver(RigDriver):
     # -- hot path ----------------------------------------------------------------------
     def _use(self, msg: P.MeasurementMsg, stale: bool) -> None:
         m = self._meas
-        m.position[:] = msg.position
-        m.force[:] = msg.force
-        m.status = msg.status | Status.STALE if stale else msg.status
+        if m.position.size == 1 == msg.position.size:
+            m.position[0], m.force[0], self.applied_demand[0] = msg.position[0], msg.force[0], msg.demand[0]
+        else:
+            m.position[:] = msg.position
+            m.force[:] = msg.force
+            self.applied_demand[:] = msg.demand
+        m.status = msg.status | _STALE if stale else msg.status
         m.t = msg.t_sample_ns * 1e-9
-        self.applied_demand[:] = msg.demand
         self._used_sample = msg.sample
 
     def read(self) -> Measurement:
@@ -509,9 +600,9 @@ class UdpRigDriver(RigDriver):
 
     def _next_tick(self) -> None:
         # the tick's deadline: one period after the last sample used (plus one per lost tick) + tolerance
-        deadline = self._anchor_t + (1 + self._lost_consec) * self._dt_ns + self._tol_ns
+        due = self._anchor_t + (1 + self._lost_consec) * self._dt_ns
         used = self._used_sample
-        self._pump(deadline, lambda: self._rx_sample > used)
+        self._pump(due + self._tol_ns, lambda: self._rx_sample > used, due)
         c = self.counters
         if self._rx_sample > used:
             if self._new_since_tick > 1:
@@ -522,12 +613,12 @@ class UdpRigDriver(RigDriver):
             self._anchor_t, self._anchor_s = self._rx_t, msg.sample
             self._lost_consec = 0
             st = msg.status
-            if st & P.TRIP_FLAGS:
+            if st & _TRIPS:
                 if not self._trip_reason:            # the target repeats its trip STATUS: wait a little
                     wait = min(0.1, 25 * self.dt)
                     self._pump(self.clock() + int(wait * 1e9), lambda: bool(self._trip_reason))
                 raise SafetyStop(self._trip_message(st), st)
-            if not st & Status.ENABLED and self._enabled_from is not None and msg.sample >= self._enabled_from:
+            if not st & _ENABLED and self._enabled_from is not None and msg.sample >= self._enabled_from:
                 raise SafetyStop(f"HIL target {self.url} disabled the drive on its own at sample {msg.sample} "
                                  f"(state {TargetState(msg.state).name.lower()}, status {Status(st)!r})", st)
             return
@@ -535,7 +626,7 @@ class UdpRigDriver(RigDriver):
         c["lost"] += 1
         self._lost_consec += 1
         m = self._meas
-        m.status |= Status.STALE
+        m.status |= _STALE
         m.t += self.dt
         self._event("hil.lost", f"no new measurement by the deadline: repeated sample {used} (STALE), "
                                 f"{self._lost_consec} in a row")
@@ -563,7 +654,7 @@ class UdpRigDriver(RigDriver):
         d = command.position_demand
         if len(d) != self.n_iface:
             raise ValueError(f"position_demand has {len(d)} entries, the target has n_iface = {self.n_iface}")
-        self._send(P.pack_command(self.sid, self._seq(), self.clock(), self._used_sample, d, command.enable))
+        self._send(self._cpack.pack(self._seq(), self.clock(), self._used_sample, d, command.enable))
         self.counters["tx_commands"] += 1
         self._fresh = True
 

@@ -2,7 +2,8 @@
 
 * :class:`UdpLink` - a non-blocking UDP socket: :meth:`~UdpLink.send`,
   :meth:`~UdpLink.wait` for a datagram, :meth:`~UdpLink.drain` what is
-  queued with a bounded number of reads.
+  queued with a bounded number of reads, into one reused buffer (the
+  handler gets a memoryview of it, valid until it returns).
 * :class:`FaultyLink` - the same interface wrapped around a :class:`UdpLink`,
   injecting :class:`testconfig.schema.TargetFaults` (``[target.faults]``):
   outgoing drops, duplicates, reordering, delay, garbage and packets of
@@ -32,7 +33,8 @@ from rig.hil.protocol import MsgType, Result, TargetState
 
 __all__ = ["UdpLink", "FaultyLink", "RECV_MAX", "DRAIN_MAX"]
 
-#: largest datagram read [bytes] (every packet of the protocol is at most 460)
+#: largest datagram read [bytes]: more than any UDP payload of one Ethernet frame (1472), so that an
+#: oversized datagram is read whole and refused by its size, never cut to a valid-looking packet
 RECV_MAX = 2048
 #: datagrams read per drain (bounded: a flood cannot stall a sample)
 DRAIN_MAX = 256
@@ -58,6 +60,8 @@ class UdpLink:
         self.clock = clock
         if hasattr(sock, "setblocking"):
             sock.setblocking(False)
+        self._buf = bytearray(RECV_MAX)
+        self._view = memoryview(self._buf)
 
     @classmethod
     def bind(cls, host: str, port: int, clock: Callable[[], int] = time.perf_counter_ns) -> "UdpLink":
@@ -93,16 +97,33 @@ class UdpLink:
         return bool(r)
 
     def drain(self, handle: Callable[[bytes, tuple, int], None]) -> None:
-        """``handle(data, addr, now_ns)`` for each queued datagram, at most :data:`DRAIN_MAX` of them."""
-        recv, clock = self.sock.recvfrom, self.clock
+        """``handle(data, addr, now_ns)`` for each queued datagram, at most :data:`DRAIN_MAX` of them.
+
+        ``data`` is a memoryview of the link's buffer (a socket without ``recvfrom_into``: bytes),
+        stamped ``now_ns`` when read; a handler that keeps it must copy it.
+        """
+        clock = self.clock
+        recv_into = getattr(self.sock, "recvfrom_into", None)
+        if recv_into is None:
+            recv = self.sock.recvfrom
+            for _ in range(DRAIN_MAX):
+                try:
+                    data, addr = recv(RECV_MAX)
+                except (BlockingIOError, InterruptedError):
+                    return
+                except OSError:      # e.g. ICMP port unreachable of an earlier send
+                    continue
+                handle(data, addr, clock())
+            return
+        buf, view = self._buf, self._view
         for _ in range(DRAIN_MAX):
             try:
-                data, addr = recv(RECV_MAX)
+                m, addr = recv_into(buf)
             except (BlockingIOError, InterruptedError):
                 return
             except OSError:          # e.g. ICMP port unreachable of an earlier send
                 continue
-            handle(data, addr, clock())
+            handle(view[:m], addr, clock())
 
     def flush(self, now_ns: int) -> None:
         """Nothing is ever held back here."""

@@ -18,11 +18,16 @@ responsibility:
   (:func:`target_limits`).
 
 Each sample: drain the link, read the rig, the session's step (watchdog,
-limits, MEASUREMENT out, the demand), send, write the rig. The command line
-is :mod:`rigcli.serve`.
+limits, MEASUREMENT out, the demand), send, write the rig. Between samples
+the pacer sleeps on the socket, then spins to the deadline reading it, so
+every datagram is handled (and its arrival stamped) as it comes; during a
+session the garbage collector is frozen and off (a collection costs tens of
+microseconds, a period at 10 kHz is 100). The command line is
+:mod:`rigcli.serve`.
 """
 from __future__ import annotations
 
+import gc
 import json
 import sys
 import time
@@ -231,12 +236,19 @@ class Emulator:
         s = self.session
         pacer.wait()
         self._drain()
-        now = self.clock()
-        self.link.flush(now)
+        clock, link = self.clock, self.link
+        now = clock()
+        link.flush(now)
         rig = self.rig
         m = rig.read()
         enable = s.sample(m.position.tolist(), m.force.tolist(), int(m.status), int(round(m.t * 1e9)), now)
-        self._send_out()                     # the MEASUREMENT goes out before the rig steps
+        out = s.outbox                       # the MEASUREMENT goes out before the rig steps
+        for data, addr, reply in out:
+            if reply:
+                link.reply(data, addr)
+            else:
+                link.send(data, addr)
+        out.clear()
         if not s.rig_stopped:
             cmd = self.cmd
             cmd.t = m.t
@@ -245,8 +257,8 @@ class Emulator:
             try:
                 rig.write(cmd)
             except Exception as e:   # noqa: BLE001 - any rig failure is a trip, reported to the host
-                s.rig_failed(e, self.clock())
-        now = self.clock()
+                s.rig_failed(e, clock())
+        now = clock()
         s.end_sample(now)
         if s.k_sent & 63 == 0:
             for t, kind, msg in rig.events():
@@ -261,10 +273,13 @@ class Emulator:
         s = self.session
         st = self.settings
         pacer = Pacer(1.0 / self.dt, spin_s=st.spin_s, max_consecutive_overruns=st.max_consecutive_overruns,
-                      clock=self.clock, sleep=self._poll_sleep)
-        pacer.start()
+                      clock=self.clock, sleep=self._poll_sleep, poll=self._drain)
         check_every = max(1, int(0.01 / self.dt))
         end = "?"
+        gc.collect()
+        gc.freeze()                          # what exists now is never scanned again
+        gc.disable()
+        pacer.start()
         try:
             for i in range(1 << 62):
                 try:
@@ -286,6 +301,8 @@ class Emulator:
                         end = reason
                         break
         finally:
+            gc.enable()
+            gc.unfreeze()
             s.pacing(pacer.overruns, pacer.skipped_total)
             summary = s.close(end, self.clock())
             self._send_out()

@@ -56,6 +56,7 @@ _DEMAND_HELD = int(Status.DEMAND_HELD)
 _TRIP_FLAGS = P.TRIP_FLAGS
 _ENABLED = int(Status.ENABLED)
 _SATURATED = int(Status.DEMAND_SATURATED)
+_FLAG_ENABLE = P.COMMAND_FLAG_ENABLE
 
 
 @dataclass(frozen=True)
@@ -180,6 +181,8 @@ class Session:
         self.prev_force: list | None = None    # the last sample's force [N] (RESET check)
         self._bumpless = False                 # ENABLE: demand := the next sample's position
         self.counters = dict.fromkeys(P.COUNTER_NAMES, 0)
+        self._read_command = P.CommandReader(n).read     # COMMANDs of this n, checked in place
+        self._mpack: P.MeasurementPacker | None = None  # MEASUREMENTs of the session (set by HELLO)
 
     # -- state -----------------------------------------------------------------
     @property
@@ -250,10 +253,19 @@ class Session:
                                     demand_rate_max=[L.demand_rate_max] * n))
 
     # -- packets in ----------------------------------------------------------------
-    def datagram(self, data: bytes, addr, now_ns: int) -> None:
-        """A datagram from ``addr`` read at ``now_ns`` [ns]: decode it, then :meth:`receive` or :meth:`reject`."""
+    def datagram(self, data, addr, now_ns: int) -> None:
+        """A datagram from ``addr`` read at ``now_ns`` [ns]: decode it, then :meth:`receive` or :meth:`reject`.
+
+        ``data``: bytes, or a memoryview of the link's receive buffer (nothing keeps it). A COMMAND of
+        the session's n takes the short way: checked in place (:class:`rig.hil.protocol.CommandReader`,
+        the codec's checks) and handed to :meth:`command`, as :meth:`receive` does with a decoded one.
+        """
+        v = self._read_command(data)
+        if v is not None:
+            self.command(v[4], v[5], v[6], v[7], (v[8] & _FLAG_ENABLE) != 0, v[11:], addr, now_ns)
+            return
         try:
-            msg = P.unpack(data)
+            msg = P.unpack(data if type(data) is bytes else bytes(data))
         except ProtocolError as e:
             self.reject(e, addr, now_ns)
             return
@@ -279,28 +291,21 @@ class Session:
         if t not in P.HOST_TYPES:
             self._count("malformed")
             return
+        if t == MsgType.COMMAND:
+            self.command(msg.session, msg.seq, msg.t_send_ns, msg.sample, msg.enable, msg.demand.tolist(), addr,
+                         now_ns)
+            return
         if self.state == TargetState.IDLE:
             if t == MsgType.HELLO:
                 self._open(msg, addr, now_ns)
             else:
                 self._count("foreign")
             return
-        if addr != self.peer or msg.session != self.sid:
-            if t == MsgType.HELLO:        # one session at a time (R16); the reply names no one
-                self._reply(P.pack_reply(msg.session, msg.seq, now_ns, result=Result.BUSY,
-                                         reason="busy: another session is open"), addr)
-            self.counters["foreign"] += 1
-            return
-        if t == MsgType.COMMAND and (msg.demand.size != self.n or msg.sample > self.k_sent):
-            self.counters["malformed"] += 1  # another n, or a sample not sent yet (R5, R8): invalid
-            return
-        if self.seq_check(msg.seq) != "new":  # duplicate, old, or too far ahead (R12, R13)
-            self.counters["duplicate_or_old"] += 1
-            return
-        self.last_rx_ns = now_ns
-        self.last_rx_k = self.k_sent + 1
-        if t == MsgType.COMMAND:
-            self._on_command(msg, now_ns)
+        if t == MsgType.HELLO and (addr != self.peer or msg.session != self.sid):
+            # one session at a time (R16); the reply names no one
+            self._reply(P.pack_reply(msg.session, msg.seq, now_ns, result=Result.BUSY,
+                                     reason="busy: another session is open"), addr)
+        if not self._admit(msg.session, msg.seq, addr, now_ns):
             return
         self.announce_k = -1                 # the host has reacted: stop repeating the trip STATUS
         if t == MsgType.HELLO:               # our HELLO_ACK was lost: answer again
@@ -339,6 +344,7 @@ class Session:
             return
         self.wd_samples = self._watchdog_samples(msg.watchdog_ns)
         self.sid, self.peer = msg.session, addr
+        self._mpack = P.MeasurementPacker(self.sid, self.n)
         self.state = TargetState.DISABLED
         self.seq_check(msg.seq)
         self.last_rx_ns = now
@@ -400,16 +406,47 @@ class Session:
             self.trip_code, self.trip_flags, self.reason = Trip.NONE, 0, ""
         self._ack(msg, now)
 
-    def _on_command(self, msg: P.CommandMsg, now: int) -> None:
-        """A valid COMMAND (right n, a sample already sent, a new seq): counted, echoed, offered if ENABLED."""
+    def _admit(self, session: int, seq: int, addr, now: int, invalid: bool = False) -> bool:
+        """The checks a packet of the host passes, in order, after the codec's (section 3.2), in a session.
+
+        Its address and session id are the session's (R16, R17; else foreign), it is not an invalid
+        COMMAND (``invalid``: another n, or a sample not sent yet: R5, R8; else malformed), its seq is
+        new (R12, R13; else duplicate_or_old). An admitted packet is the host's latest sign of life.
+        """
+        if addr != self.peer or session != self.sid:
+            self.counters["foreign"] += 1
+            return False
+        if invalid:
+            self.counters["malformed"] += 1
+            return False
+        if self.seq_check(seq) != "new":
+            self.counters["duplicate_or_old"] += 1
+            return False
+        self.last_rx_ns = now
+        self.last_rx_k = self.k_sent + 1
+        return True
+
+    def command(self, session: int, seq: int, t_send_ns: int, sample: int, enable: bool, demand, addr,
+                now_ns: int) -> None:
+        """One COMMAND from ``addr`` read at ``now_ns`` [ns], however it was decoded (``demand``: n floats [m]).
+
+        Admitted (:meth:`_admit`), it is counted (late when it answers a sample older than the last one
+        sent), echoed in the next MEASUREMENT, and offered to the shaper if ENABLED, where it feeds the
+        watchdog, ENABLE flag or not (R3, R25, R29).
+        """
+        if self.state == TargetState.IDLE:
+            self._count("foreign")
+            return
+        if not self._admit(session, seq, addr, now_ns, len(demand) != self.n or sample > self.k_sent):
+            return
         c = self.counters
         c["commands_received"] += 1
-        if msg.sample < self.k_sent:
+        if sample < self.k_sent:
             c["commands_late"] += 1
-        self.echo_seq, self.echo_t, self.echo_rx_ns = msg.seq, msg.t_send_ns, now
+        self.echo_seq, self.echo_t, self.echo_rx_ns = seq, t_send_ns, now_ns
         if self.state == TargetState.ENABLED:
-            self.shaper.offer(msg.sample, msg.demand.tolist(), msg.enable)
-            self.last_cmd_k = self.k_sent + 1    # a valid command feeds the watchdog, ENABLE flag or not
+            self.shaper.offer(sample, demand, enable)
+            self.last_cmd_k = self.k_sent + 1
 
     # -- safety ----------------------------------------------------------------------
     def _start_ramp(self, end_state: TargetState, ramp_ns: int = 0, why: str = "trip") -> None:
@@ -539,11 +576,17 @@ class Session:
         if not self.shaper.pending and self.state == TargetState.ENABLED and k > self.enable_k:
             self.counters["samples_without_command"] += 1
             status |= _DEMAND_HELD           # the demand is projected or held from this sample on
-        self._send(P.pack_measurement(
-            self.sid, self._next_seq(), now_ns, sample=k, t_sample_ns=t_sample_ns, echo_t_ns=self.echo_t,
-            echo_dwell_ns=now_ns - self.echo_rx_ns if self.echo_t else 0, echo_seq=self.echo_seq, status=status,
-            state=self.state, commands_late=self.counters["commands_late"], position=position, force=force,
-            demand=self.demand))
+        mp = self._mpack
+        dwell = now_ns - self.echo_rx_ns if self.echo_t else 0
+        if mp is not None:
+            data = mp.pack(self._next_seq(), now_ns, k, t_sample_ns, self.echo_t, dwell, self.echo_seq, status,
+                           self.state, self.counters["commands_late"], position, force, self.demand)
+        else:                                # (no session: only tests sample an idle session)
+            data = P.pack_measurement(self.sid, self._next_seq(), now_ns, sample=k, t_sample_ns=t_sample_ns,
+                                      echo_t_ns=self.echo_t, echo_dwell_ns=dwell, echo_seq=self.echo_seq,
+                                      status=status, state=self.state, commands_late=self.counters["commands_late"],
+                                      position=position, force=force, demand=self.demand)
+        self._send(data)
         self.k_sent = k
         self.prev_pos, self.prev_force = position, force
         return self._shape(now_ns)
