@@ -1,22 +1,43 @@
-"""Benchmark: host (UdpRigDriver) <-> `rig serve` (SimRig) over loopback. Prints one JSON object.
+#!/usr/bin/env python3
+"""The HIL link on loopback against this machine's floor, measured in the same run. Prints one JSON object.
 
-    python benchmarks/hil.py [--seconds 10] [--rates 1000,2000]
+    python benchmarks/hil.py [--seconds 60] [--rates 5000,10000] [--watchdog-ms 20] [--no-floor]
 
-For each rate an emulator process is started (127.0.0.1, --once), the host
-runs a sine demand for the given time, then disables and says BYE. Reported:
-the round trip (host send of a command -> host receipt of the measurement
-echoing it, minus the time the command waited at the target), the host's
-lost / late / superseded counts, the target's counters and its own pacing.
+For each rate, two pairs of processes run one after the other for the same time:
+
+1. **The floor**: the least a pair of Python processes can do over UDP on
+   this machine. A target that spins to each absolute deadline, drains its
+   socket, then sends a 16-byte datagram carrying the sample number and its
+   send time; a host that blocks on its socket and answers each datagram at
+   once with the same bytes. Nothing else happens on either side.
+2. **The link**: ``rig serve`` (the compiled simulated rig behind the
+   protocol, ``--once``) and a host running :class:`rig.hil.udp.UdpRigDriver`
+   as the loop does (``read``, a sine demand, ``write``).
+
+Both count the **late command** the same way, the target's ``commands_late``
+(docs/hil-protocol.md section 1): the answer to sample k is late when the
+target reads it after it has sent sample k + 1. The share is late answers per
+sample sent. Also reported, for both: samples at which no new answer had come
+since the sample before (the target's ``samples_without_command``), answers
+that never came, the round trip (floor: the target's send of k to its read
+of the answer; link: the host's, ``t_rx - echo_t - echo_dwell``) p50/p99,
+the target's own lateness, and the CPU each process burnt per second of wall
+time: spinning to the deadline costs a core on each side at 10 kHz. Ratios of
+the link's figures to the floor's are the ones that mean something on a
+shared VM.
 """
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import math
 import os
 import pathlib
 import platform
 import select
+import socket
+import struct
 import subprocess
 import sys
 import tempfile
@@ -27,78 +48,258 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
-from rig.driver import Command, SafetyStop  # noqa: E402
-from rig.hil.udp import UdpRigDriver  # noqa: E402
+_FLOOR = struct.Struct("<qq")        # sample, the target's send time [ns]
+_END = -1                            # sample number of the last datagram: the host exits
+_SPIN_NS = 200_000                   # spin before each deadline (as rig serve's target.spin_s)
 
 
-def one_rate(rate: float, seconds: float, watchdog_ms: float) -> dict:
+def _pcts(values_ns, scale=1e-3) -> dict:
+    v = np.asarray(values_ns, dtype=np.float64) * scale
+    if v.size == 0:
+        return {"n": 0, "p50_us": None, "p99_us": None, "p99_9_us": None, "max_us": None}
+    p50, p99, p999 = np.percentile(v, [50, 99, 99.9])
+    return {"n": int(v.size), "p50_us": round(float(p50), 1), "p99_us": round(float(p99), 1),
+            "p99_9_us": round(float(p999), 1), "max_us": round(float(v.max()), 1)}
+
+
+def _cpu_s(pid: int) -> float:
+    """CPU time (user + system) a process has used so far [s], from /proc."""
+    with open(f"/proc/{pid}/stat") as f:
+        fields = f.read().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+# --------------------------------------------------------------------------- the floor pair
+def floor_target(rate: float, seconds: float) -> int:
+    """The floor's target: spin to each deadline, drain, send; print its figures as JSON."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    print(sock.getsockname()[1], flush=True)
+    _, peer = sock.recvfrom(64)                      # the host says hello
+    sock.setblocking(False)
+    n = int(round(seconds * rate))
+    period = 1e9 / rate
+    sent_t = np.zeros(n, np.int64)
+    got = np.zeros(n, np.bool_)
+    rtt = np.zeros(n, np.int64)
+    late_at = np.zeros(n, np.bool_)
+    lateness = np.zeros(n, np.int64)
+    buf = bytearray(64)
+    view = memoryview(buf)
+    clock, recv_into, sendto, unpack, pack = (time.perf_counter_ns, sock.recv_into, sock.sendto,
+                                              _FLOOR.unpack_from, _FLOOR.pack)
+    sel = select.select
+    state = {"k_sent": -1, "new": False}
+
+    def drain():
+        while True:
+            try:
+                m = recv_into(buf)
+            except BlockingIOError:
+                return
+            if m != _FLOOR.size:
+                continue
+            j = unpack(view)[0]
+            if 0 <= j < n and not got[j]:
+                got[j] = True
+                rtt[j] = clock() - sent_t[j]
+                late_at[j] = j < state["k_sent"]       # read after sample j + 1 was sent: late
+                state["new"] = True
+
+    without = 0
+    gc.disable()
+    cpu0, wall0 = time.process_time(), time.perf_counter()
+    t0 = clock() + 10_000_000
+    for k in range(n):
+        due = t0 + int(k * period)
+        while True:
+            rem = due - clock()
+            if rem <= 0:
+                break
+            if rem > _SPIN_NS:
+                if sel([sock], [], [], (rem - _SPIN_NS) * 1e-9)[0]:
+                    drain()
+            else:
+                drain()
+        drain()
+        now = clock()
+        lateness[k] = now - due
+        if k > 0 and not state["new"]:
+            without += 1
+        state["new"] = False
+        sent_t[k] = now
+        sendto(pack(k, now), peer)
+        state["k_sent"] = k
+    end = clock() + 20_000_000                            # the last answers
+    while clock() < end:
+        drain()
+    cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
+    for _ in range(3):
+        sendto(pack(_END, 0), peer)
+    gc.enable()
+    print(json.dumps({
+        "samples": n, "late": int(late_at.sum()), "without_answer": without, "never_answered": int(n - got.sum()),
+        "rtt_us": _pcts(rtt[got]), "lateness_us": _pcts(lateness),
+        "cpu_per_wall_s": round(cpu / wall, 3)}), flush=True)
+    return 0
+
+
+def floor_host(port: int) -> int:
+    """The floor's host: answer each datagram at once; print its CPU per wall second."""
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.connect(("127.0.0.1", port))
+    sock.send(b"hello")
+    buf = bytearray(64)
+    recv_into, send = sock.recv_into, sock.send
+    gc.disable()
+    cpu0, wall0 = time.process_time(), time.perf_counter()
+    while True:
+        m = recv_into(buf)
+        if m == _FLOOR.size and _FLOOR.unpack_from(buf)[0] == _END:
+            break
+        send(buf[:m])
+    print(json.dumps({"cpu_per_wall_s": round((time.process_time() - cpu0) / (time.perf_counter() - wall0), 3)}),
+          flush=True)
+    return 0
+
+
+def run_floor(rate: float, seconds: float) -> dict:
+    me = [sys.executable, str(pathlib.Path(__file__).resolve())]
+    t = subprocess.Popen([*me, "--floor-target", f"{rate}:{seconds}"], stdout=subprocess.PIPE, text=True)
+    try:
+        port = int(t.stdout.readline())
+        h = subprocess.Popen([*me, "--floor-host", str(port)], stdout=subprocess.PIPE, text=True)
+        try:
+            out_t = json.loads(t.stdout.readline())
+            out_h = json.loads(h.communicate(timeout=30)[0])
+        finally:
+            if h.poll() is None:
+                h.kill()
+    finally:
+        t.wait(30)
+    n = out_t["samples"]
+    return {"samples": n, "late": out_t["late"], "late_share": round(out_t["late"] / n, 5),
+            "without_answer_share": round(out_t["without_answer"] / n, 5), "never_answered": out_t["never_answered"],
+            "rtt_us": out_t["rtt_us"], "target_lateness_us": out_t["lateness_us"],
+            "cpu_per_wall_s": {"target": out_t["cpu_per_wall_s"], "host": out_h["cpu_per_wall_s"]}}
+
+
+# --------------------------------------------------------------------------- the real link
+def run_link(rate: float, seconds: float, watchdog_ms: float) -> dict:
+    from rig.driver import Command, SafetyStop, Status
+    from rig.hil.udp import UdpRigDriver
+
+    STALE = int(Status.STALE)
+
     dt = 1.0 / rate
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     with tempfile.TemporaryDirectory() as tmp:
         log = pathlib.Path(tmp) / "serve.log"
         with open(log, "w") as err:
             p = subprocess.Popen([sys.executable, "-m", "rigcli.serve", "--set", f"run.dt={dt!r}", "--once",
-                                  "--max-seconds", str(seconds + 30),
+                                  "--max-seconds", str(seconds + 60),
                                   "--set", f"target.watchdog_s={watchdog_ms / 1000!r}"],
                                  stdout=subprocess.PIPE, stderr=err, text=True, cwd=ROOT, env=env)
-        result: dict = {"rate_hz": rate}
+        out: dict = {}
         try:
-            r, _, _ = select.select([p.stdout], [], [], 30)
+            r, _, _ = select.select([p.stdout], [], [], 60)
             line = p.stdout.readline().strip() if r else ""
             if not line.startswith("listening "):
                 raise RuntimeError(f"rig serve did not start: {line!r} {log.read_text()}")
             d = UdpRigDriver(line.split()[-1], max_outage_s=0.2, max_lost=10**9)
             n = int(round(seconds * rate))
             cmd = Command(position_demand=np.zeros(1))
-            t0 = time.perf_counter()
             ticks = 0
+            d.configure()
+            d.activate()
+            cpu_t0, cpu0, wall0 = _cpu_s(p.pid), time.process_time(), time.perf_counter()
+            w = 2 * math.pi * 5.0                    # a 5 Hz sine in the rig's time, as the loop keeps it,
+            t0 = None                                # from 0 at the first tick (the demand starts at rest)
             try:
-                d.configure()
-                d.activate()
                 for i in range(n):
-                    d.read()
-                    cmd.position_demand[0] = 1e-3 * math.sin(2 * math.pi * 5.0 * i * dt)
+                    m = d.read()
+                    if not m.status & STALE:             # a repeated (lost) sample: hold the demand
+                        t0 = m.t if t0 is None else t0
+                        cmd.position_demand[0] = 1e-3 * math.sin(w * (m.t - t0))
                     d.write(cmd)
                     ticks += 1
                     if i & 1023 == 0:
-                        d.events()                 # as the loop does: keep the event list drained
-                d.deactivate()
+                        d.events()                   # as the loop does: keep the event list drained
             except SafetyStop as e:
-                result["stopped"] = str(e)
-            finally:
-                wall = time.perf_counter() - t0
-                d.close()
-            s = d.stats()
-            result.update({"ticks": ticks, "seconds": round(wall, 3), "rtt_us": s["rtt"],
-                           "host": {k: s[k] for k in ("rx_measurements", "lost", "late", "superseded", "gaps",
-                                                      "duplicate", "reordered", "malformed", "foreign")},
-                           "target": s.get("target", {})})
+                out["stopped"] = str(e)
+            wall = time.perf_counter() - wall0
+            cpu_host, cpu_target = time.process_time() - cpu0, _cpu_s(p.pid) - cpu_t0
+            try:
+                d.deactivate()
+            except Exception as e:                   # noqa: BLE001 - reported, the figures stand
+                out["deactivate"] = str(e)
+            d.close()
             p.wait(30)
-            for text in log.read_text().splitlines():
-                if "session over: " in text:
-                    summary = json.loads(text.split("session over: ", 1)[1])
-                    pace = summary["pacing"]
-                    result["target_pacing"] = {"ticks": pace["ticks"], "overruns": pace["overruns"],
-                                               "skipped_deadlines": pace["skipped_total"],
-                                               "lateness_us": pace["lateness"], "compute_us": pace["compute"]}
+            s = d.stats()
+            summary = next(json.loads(t.split("session over: ", 1)[1]) for t in log.read_text().splitlines()
+                           if "session over: " in t)
         finally:
             if p.poll() is None:
                 p.terminate()
                 p.wait(10)
             p.stdout.close()
-    return result
+    c, pace = summary["counters"], summary["pacing"]
+    samples = summary["samples"]
+    out.update({
+        "ticks": ticks, "seconds": round(wall, 3), "target_samples": samples,
+        "late": c["commands_late"], "late_share": round(c["commands_late"] / max(1, samples), 5),
+        "without_answer_share": round(c["samples_without_command"] / max(1, samples), 5),
+        "rtt_us": s["rtt"], "target_lateness_us": pace["lateness"], "target_compute_us": pace["compute"],
+        "target_overruns": pace["overruns"], "target_skipped_deadlines": pace["skipped_total"],
+        "host": {k: s[k] for k in ("rx_measurements", "lost", "late", "superseded", "gaps", "duplicate",
+                                   "reordered", "malformed", "foreign")},
+        "target_counters": c,
+        "cpu_per_wall_s": {"target": round(cpu_target / wall, 3), "host": round(cpu_host / wall, 3)}})
+    return out
+
+
+def one_rate(rate: float, seconds: float, watchdog_ms: float, with_floor: bool) -> dict:
+    res: dict = {"rate_hz": rate}
+    if with_floor:
+        res["floor"] = run_floor(rate, seconds)
+    res["link"] = link = run_link(rate, seconds, watchdog_ms)
+    if with_floor:
+        f = res["floor"]
+
+        def ratio(a, b):
+            return round(a / b, 2) if a is not None and b else None
+        res["link_vs_floor"] = {
+            "late_share": ratio(link["late_share"], f["late_share"]),
+            "without_answer_share": ratio(link["without_answer_share"], f["without_answer_share"]),
+            "rtt_p50": ratio(link["rtt_us"]["p50_us"], f["rtt_us"]["p50_us"]),
+            "rtt_p99": ratio(link["rtt_us"]["p99_us"], f["rtt_us"]["p99_us"]),
+            "goal_late_share_max": 1.5}
+    return res
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--seconds", type=float, default=10.0, help="per rate (default 10)")
-    ap.add_argument("--rates", default="1000,2000", help="comma-separated rates [Hz] (default 1000,2000)")
+    ap.add_argument("--seconds", type=float, default=60.0, help="per rate and pair (default 60)")
+    ap.add_argument("--rates", default="5000,10000", help="comma-separated rates [Hz] (default 5000,10000)")
     ap.add_argument("--watchdog-ms", type=float, default=20.0, help="the target's watchdog (default 20)")
+    ap.add_argument("--no-floor", action="store_true", help="measure the link only")
+    ap.add_argument("--floor-target", metavar="RATE:SECONDS", help=argparse.SUPPRESS)
+    ap.add_argument("--floor-host", metavar="PORT", type=int, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
-    runs = [one_rate(float(r), args.seconds, args.watchdog_ms) for r in args.rates.split(",") if r.strip()]
-    print(json.dumps({"benchmark": "hil", "transport": "udp loopback", "rig": "SimRig (rig serve)",
-                      "runs": runs, "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
-                                                "loadavg_1min": round(os.getloadavg()[0], 2)}}, indent=1))
+    if args.floor_target:
+        rate, seconds = (float(x) for x in args.floor_target.split(":"))
+        return floor_target(rate, seconds)
+    if args.floor_host:
+        return floor_host(args.floor_host)
+    load0 = os.getloadavg()[0]
+    runs = [one_rate(float(r), args.seconds, args.watchdog_ms, not args.no_floor)
+            for r in args.rates.split(",") if r.strip()]
+    print(json.dumps({"benchmark": "hil", "transport": "udp loopback", "rig": "SimRig (rig serve, compiled)",
+                      "late": "the target read the answer to sample k after it had sent sample k + 1",
+                      "seconds": args.seconds, "runs": runs,
+                      "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
+                                  "loadavg_1min_before": round(load0, 2),
+                                  "loadavg_1min_after": round(os.getloadavg()[0], 2)}}, indent=1))
     return 0
 
 
