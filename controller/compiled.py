@@ -49,6 +49,9 @@ def kernel_of(c: HybridController) -> K.CtrlKernel:
         rp = reid.params
         f[K.F_RE_MU], f[K.F_RE_GAP], f[K.F_RE_AMP], f[K.F_RE_ULIM] = (rp.mu_thresh, rp.gap_thresh_m, rp.amplitude_m,
                                                                      rp.u_limit_m)
+    comp, pc = c.comp, c.pc
+    if pc is not None:
+        f[K.F_PC_AMAX] = pc.alpha_max
     i = np.zeros(K.I_SIZE, dtype=np.int64)
     i[K.I_NI], i[K.I_ND], i[K.I_NTH], i[K.I_NOM] = ni, nd, nth, len(c.omegas)
     i[K.I_HAS_LP], i[K.I_ENABLED], i[K.I_HOLD_CAP] = lp is not None, sup.enabled, sup.hold_capacity_ticks
@@ -66,19 +69,24 @@ def kernel_of(c: HybridController) -> K.CtrlKernel:
     i[K.I_LMS] = K.LMS_TINY if nth == 2 else (K.LMS_SMALL if nth <= _LMS_SMALL_LIMIT else K.LMS_LARGE)
     b = c.basis
     i[K.I_BASIS] = K.BASIS_SINGLE if b._single else (K.BASIS_SCALAR if b._scalar else K.BASIS_VECTOR)
+    i[K.I_KIND] = K.KIND_CODES[comp.kind] if comp is not None else K.KIND_HARMONIC
+    i[K.I_PC] = pc is not None
+    i[K.I_EXC] = K.EXC_RANDOM if c.f_ext_seq is not None else K.EXC_HARMONIC
     o = c.layout.offset
     for name, key in (("O_FEXT", "f_ext"), ("O_YVIR", "y_vir"), ("O_YEXP", "y_exp"), ("O_GAP", "gap"),
                       ("O_GR", "gap_rate"), ("O_FORCE", "force"), ("O_U", "u"), ("O_UFF", "u_ff"),
                       ("O_PIN", "power_in"), ("O_EIN", "energy_in"), ("O_MU", "mu"), ("O_MUBAR", "mu_bar"),
                       ("O_GAMMA", "gamma"), ("O_NU", "nu"), ("O_AMU", "a_mu"), ("O_AGAM", "a_gamma"),
                       ("O_VIOL", "violation"), ("O_THETA", "theta"), ("O_EOBS", "energy_obs"),
-                      ("O_REID", "reidentify")):
+                      ("O_REID", "reidentify"), ("O_COMP", "comp"), ("O_PCA", "pc_alpha"), ("O_PCE", "pc_energy")):
         i[getattr(K, "I_" + name)] = o[key]
     s = np.zeros(K.S_SIZE)
     s[K.S_P_IN], s[K.S_E_IN], s[K.S_MU], s[K.S_GAMMA] = c.monitor.p_in, c.monitor.e_in, c.mu, c.gamma
     s[K.S_MU_BAR], s[K.S_NU], s[K.S_A_MU], s[K.S_A_GAMMA] = c.mu_bar, c.nu, sup.a_mu, sup.a_gamma
     s[K.S_HOLD_BUDGET], s[K.S_SUP_MU], s[K.S_SUP_GAMMA] = sup._hold_budget, sup.mu, sup.gamma
     s[K.S_E_OBS] = sup.e_obs
+    if pc is not None:
+        s[K.S_PC_E], s[K.S_PC_ALPHA] = pc.energy, pc.alpha
     n = np.zeros(K.N_SIZE, dtype=np.int64)
     n[K.N_K], n[K.N_PRIMED], n[K.N_VIOLATED], n[K.N_HELD] = c.k, rate._primed, sup.violated, sup.held
     n[K.N_VIOLATIONS], n[K.N_HELD_TICKS] = sup.violations, sup.held_ticks
@@ -100,6 +108,10 @@ def kernel_of(c: HybridController) -> K.CtrlKernel:
         else:
             s1[q], s2[q] = (st._s1l, st._s2l) if st._loop else (st._s1v, st._s2v)
     sections = np.array(peak.sections, dtype=float).reshape(ns, 5) if peak is not None else np.zeros((0, 5))
+    # the compensator kind's arrays (its state shared: packed at the start of a phase, from rest)
+    cf, ci, cs, cb = comp.arrays() if comp is not None else (np.zeros(1), np.zeros(1, dtype=np.int64),
+                                                             np.zeros(1), np.zeros((1, 1)))
+    coef = comp.coefficients if comp is not None else np.zeros(3 * ni)
     return K.CtrlKernel(
         f=f, i=i, omegas=np.array(c.omegas, dtype=float), f_ext_amp=c.f_ext_amp.copy(), G=c.virtual.G.copy(),
         phi=np.ascontiguousarray(c.virtual._phi), P=(lms.p_gu.copy() if lms is not None else np.zeros((nth, nth))),
@@ -112,7 +124,11 @@ def kernel_of(c: HybridController) -> K.CtrlKernel:
         rec=ident._rec if ident is not None else np.zeros((1, 1, 1)),
         seen=ident._seen if ident is not None else np.zeros((1, 1), dtype=np.bool_),
         re_rec=reid.rec if reid is not None else np.zeros((1, 1, 1)),
-        re_pmax=reid._pmax if reid is not None else np.zeros(ni), re_pmin=reid._pmin if reid is not None else np.zeros(ni))
+        re_pmax=reid._pmax if reid is not None else np.zeros(ni), re_pmin=reid._pmin if reid is not None else np.zeros(ni),
+        cf=np.ascontiguousarray(cf, dtype=float), ci=np.ascontiguousarray(ci, dtype=np.int64), cs=cs, cb=cb,
+        coef=coef, ydot=np.array(c.ydot, dtype=float).reshape(ni),
+        fseq=c.f_ext_seq if c.f_ext_seq is not None else np.zeros((1, nd)),
+        rec_y=ident._rec_y if ident is not None else np.zeros((1, 1, 1)))
 
 
 def _reid_to_kernel(reid, s: np.ndarray, n: np.ndarray) -> None:
@@ -174,8 +190,8 @@ class CompiledController:
         self._pack()
         return ident
 
-    def start_adaptation(self, p_gu: np.ndarray) -> None:
-        self.ref.start_adaptation(p_gu)
+    def start_adaptation(self, p_gu: np.ndarray, delay_s=None) -> None:
+        self.ref.start_adaptation(p_gu, delay_s)
         self._pack()
 
     @property

@@ -18,6 +18,12 @@ Tick ``k`` (time ``t = k dt``), adaptation phase:
 Identification phase: the external excitation is off, the demand is the
 identifier's probe (through the same peak filter), and the gap is recorded
 for the fit of ``P_gu`` (Eq. 8); see :mod:`controller.identification`.
+
+The compensator seam (``compensator``, :mod:`controller.compensators`): steps 4-6 are the
+harmonic filter's, the default kind. Another kind computes ``u`` from ``y_vir`` instead (no peak
+filter, no LMS; Algorithm 1 only counts the ticks with ``P_in < P_lim``, for the time to
+stability), and the passivity controller (``passivity_alpha_max``) may add its damper
+``-alpha y_vir'`` to the virtual component's interface force in step 7, whatever the kind.
 """
 from __future__ import annotations
 
@@ -26,6 +32,7 @@ import math
 import numpy as np
 
 from controller.basis import HarmonicBasis
+from controller.compensators import PassivityController
 from controller.filters import Differentiator, PeakFilter
 from controller.identification import HarmonicIdentifier
 from controller.lms import LMSFilter
@@ -77,13 +84,24 @@ class HybridController:
         Online re-identification of P_gu (:mod:`controller.reidentify`); None: off (the paper).
         While it probes, theta is frozen and the probe adds to ``u_ff``; when it wants the
         caller's attention (:attr:`needs_service`) the caller calls :meth:`service` after the tick.
+    compensator : object or None
+        The compensator kind of :mod:`controller.compensators` that computes the demand in the
+        adaptation phase; None: the harmonic filter (the paper). Another kind has no supervisor.
+    passivity_alpha_max : float or None
+        The passivity observer and controller at the virtual interface with this largest damping
+        [N s/m] (:class:`~controller.compensators.PassivityController`); None: off.
+    f_ext_seq : numpy.ndarray or None
+        ``(n, n_dof)`` external force sequence [N] of a non-harmonic excitation
+        (:func:`controller.excitation.band_limited_noise`), read as ``f_ext[k] = ramp seq[k mod n]``;
+        None: the harmonic ``f_ext_amp cos(Omega_0 t)``.
     """
 
     def __init__(self, virtual: VirtualSubstructure, omega0: float, f_ext_amp, dt: float,
                  supervisor: SupervisorParams, supervised: bool = True, n_harmonics: int = 1,
                  peak_q: float | None = 2.0, gap_rate_cutoff_hz: float = 0.0, ramp_s: float = 0.0,
                  hold_after_glitch_s: float = 0.0, hold_share_max: float = 0.5,
-                 reidentify: ReidentifyParams | None = None):
+                 reidentify: ReidentifyParams | None = None, compensator=None,
+                 passivity_alpha_max: float | None = None, f_ext_seq: np.ndarray | None = None):
         self.virtual = virtual
         self.dt = float(dt)
         self.n_iface = virtual.n_iface
@@ -95,8 +113,19 @@ class HybridController:
         if not (math.isfinite(hold_after_glitch_s) and hold_after_glitch_s >= 0.0):
             raise ValueError(f"hold_after_glitch_s must be >= 0 s, got {hold_after_glitch_s!r}")
         self.hold_ticks = int(math.ceil(hold_after_glitch_s / self.dt - 1e-9))
-        self.supervisor = PowerFlowSupervisor(supervisor, enabled=supervised, hold_share_max=hold_share_max,
+        self.comp = compensator
+        if compensator is not None and reidentify is not None:
+            raise ValueError("reidentify: re-identifies the harmonic filter's P_gu, not a compensator's")
+        self.supervisor = PowerFlowSupervisor(supervisor, enabled=supervised and compensator is None,
+                                              hold_share_max=hold_share_max,
                                               hold_capacity_ticks=10 * self.hold_ticks, dt=self.dt)
+        self.pc = (PassivityController(passivity_alpha_max, self.dt, self.n_iface)
+                   if passivity_alpha_max is not None else None)
+        if f_ext_seq is not None:
+            f_ext_seq = np.ascontiguousarray(f_ext_seq, dtype=float).reshape(-1, virtual.n_dof)
+            if not (len(f_ext_seq) and np.all(np.isfinite(f_ext_seq))):
+                raise ValueError("f_ext_seq: must be a non-empty finite (n, n_dof) sequence")
+        self.f_ext_seq = f_ext_seq
         period = max(1, int(round(2 * math.pi / (self.omega0 * self.dt))))
         self.reid = (ReIdentifier(reidentify, self.omegas, self.n_iface, self.dt, period)
                      if reidentify is not None else None)
@@ -125,6 +154,9 @@ class HybridController:
         self.k = 0
         self._y_exp = np.zeros(n)
         self._force = np.zeros(n)
+        self._f_b = np.zeros(n)
+        self._no_coef = np.zeros(3 * n)
+        self.ydot = np.zeros(n)
         #: where the controller's signals go in a tick's row (controller.record)
         self.layout = TickLayout(virtual.n_dof, n, len(self.omegas))
         self._fill = self._row_writer()
@@ -144,8 +176,13 @@ class HybridController:
         self._restart(IDENTIFICATION)
         return self.identifier
 
-    def start_adaptation(self, p_gu: np.ndarray) -> None:
-        """Begin the adaptation phase with an identified (or given) P_gu, from rest."""
+    def start_adaptation(self, p_gu: np.ndarray, delay_s=None) -> None:
+        """Begin the adaptation phase with an identified (or given) P_gu, from rest.
+
+        ``delay_s``: the identification phase's delay estimate per interface DOF [s]
+        (:meth:`~controller.identification.HarmonicIdentifier.delay_estimate`), for a compensator
+        that predicts over it; None when no identification ran.
+        """
         p_gu = np.asarray(p_gu, dtype=float)
         n_theta = self.basis.n_theta
         if p_gu.shape != (n_theta, n_theta):
@@ -157,6 +194,8 @@ class HybridController:
         self.supervisor.reset()
         if self.reid is not None:
             self.reid.reset()
+        if self.comp is not None:
+            self.comp.start(delay_s)
         self._restart(ADAPTATION)
 
     def _restart(self, phase: int) -> None:
@@ -166,6 +205,8 @@ class HybridController:
         self.rate.reset()
         if self.peak is not None:
             self.peak.reset()
+        if self.pc is not None:
+            self.pc.reset()
         self.k = 0
         self.phase = phase
 
@@ -189,10 +230,13 @@ class HybridController:
         vectors = [(self.layout.slice(k), k) for k in ("f_ext", "y_vir", "y_exp", "gap", "gap_rate", "force",
                                                        "u", "u_ff")]
         s_theta = self.layout.slice("theta")
+        s_comp, o_pca, o_pce = self.layout.slice("comp"), ofs["pc_alpha"], ofs["pc_energy"]
         attr = {"power_in": "p_in", "energy_in": "e_in", "y_exp": "_y_exp", "force": "_force"}
         names = [(o, attr.get(k, k)) for o, k in scalars]
         vnames = [(s, attr.get(k, k)) for s, k in vectors]
         sup = self.supervisor
+        comp, pc = self.comp, self.pc
+        coef = comp.coefficients if comp is not None else self._no_coef
 
         def fill(row: np.ndarray) -> None:
             for o, a in names:
@@ -205,6 +249,9 @@ class HybridController:
             for s, a in vnames:
                 row[s] = getattr(self, a)
             row[s_theta] = self.theta
+            row[s_comp] = coef
+            row[o_pca] = pc.alpha if pc is not None else 0.0
+            row[o_pce] = pc.energy if pc is not None else 0.0
 
         return fill
 
@@ -237,9 +284,10 @@ class HybridController:
             k = self.k
             t = k * self.dt
             if self.phase == ADAPTATION:
-                ramp = 1.0 if t >= self.ramp_s else t / self.ramp_s
-                np.multiply(self.f_ext_amp * ramp, math.cos(self.omega0 * t), out=f_ext)
-                if peak is not None:
+                self._excite(k, t, f_ext)
+                if self.comp is not None:
+                    self.comp.skip(self.virtual.y)
+                elif peak is not None:
                     peak.step(self.basis.output(t, self.lms.theta, out=self._u_ff))
             elif peak is not None:
                 peak.step(self.identifier.demand(k))
@@ -282,7 +330,13 @@ class HybridController:
         self.y_vir = y_vir
         self.gap_rate = gr = self.rate.step(gap)
         self.p_in, self.e_in = self.monitor.step(force, gr)
-        if self.phase == ADAPTATION:
+        comp = self.comp
+        if self.phase == ADAPTATION and comp is not None:       # another kind of compensator
+            self.supervisor.step(self.p_in)                     # disabled: it counts violations only
+            self.ydot = ydot = vir.ydot
+            u_ff = comp.step(y_vir, ydot, y_exp, self._u_ff)
+            self._excite(k, t, self.f_ext)
+        elif self.phase == ADAPTATION:
             mu, gamma = self.supervisor.step(self.p_in)
             W = self.basis.matrix(t)
             reid = self.reid
@@ -292,20 +346,39 @@ class HybridController:
             u_ff = self.basis.output(t, self.lms.theta, out=self._u_ff)
             if reid is not None:
                 reid.step(k, gap, u_ff, mu)
-            ramp = 1.0 if t >= self.ramp_s else t / self.ramp_s
-            np.multiply(self.f_ext_amp * ramp, math.cos(self.omega0 * t), out=self.f_ext)
+            self._excite(k, t, self.f_ext)
         else:  # identification: probe the plant, excitation off
-            self.identifier.record(k, gap)
+            self.identifier.record(k, gap, y_exp)
             u_ff = self.identifier.demand(k)
             self.f_ext[:] = 0.0
         self.u_ff = u_ff
-        self.u = self.peak.step(u_ff) if self.peak is not None else u_ff
-        vir.step(-force, self.f_ext)
+        filtered = self.peak is not None and (comp is None or self.phase != ADAPTATION)
+        self.u = self.peak.step(u_ff) if filtered else u_ff
+        pc = self.pc
+        if pc is not None and self.phase == ADAPTATION:         # the passivity controller's damper
+            if comp is None:
+                self.ydot = vir.ydot
+            a = pc.step(self.p_in, self.ydot)
+            f_b = self._f_b
+            for r in range(self.n_iface):
+                f_b[r] = -float(force[r]) - a * float(self.ydot[r])
+            vir.step(f_b, self.f_ext)
+        else:
+            vir.step(-force, self.f_ext)
         self._y_exp, self._force = y_exp, force
         self.k = k + 1
         if row is not None:
             self._fill(row)
         return self.u
+
+    def _excite(self, k: int, t: float, out: np.ndarray) -> None:
+        """The external force of tick ``k`` (time ``t``) into ``out``: Eq. (6), or the sequence, with the ramp."""
+        ramp = 1.0 if t >= self.ramp_s else t / self.ramp_s
+        if self.f_ext_seq is None:
+            np.multiply(self.f_ext_amp * ramp, math.cos(self.omega0 * t), out=out)
+        else:
+            seq = self.f_ext_seq
+            np.multiply(seq[k % len(seq)], ramp, out=out)
 
     # -- online re-identification ------------------------------------------------
     @property

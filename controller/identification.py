@@ -272,6 +272,7 @@ class HarmonicIdentifier:
         self._w = [float(w) for w in om]
         self._u = np.zeros(n)
         self._rec = np.zeros((n, self.n_record, n))
+        self._rec_y = np.zeros((n, self.n_record, n))      # y_exp, for the demand -> y_exp response
         self._seen = np.zeros((n, self.n_record), dtype=bool)
         self._result = None
 
@@ -320,8 +321,8 @@ class HarmonicIdentifier:
     #: the largest fraction of record samples that may be missing (lost on a real-time link)
     MAX_MISSING = 0.1
 
-    def record(self, k, gap):
-        """Store the gap sample of tick ``k`` if it falls in a record window.
+    def record(self, k, gap, y_exp=None):
+        """Store the gap (and the measured displacement) of tick ``k`` if it falls in a record window.
 
         Parameters
         ----------
@@ -329,6 +330,8 @@ class HarmonicIdentifier:
             Tick index.
         gap : array_like or float
             Interface gap ``y_vir - y_exp`` in m, ``(n_iface,)``.
+        y_exp : array_like or float, optional
+            Measured interface displacement in m, ``(n_iface,)``, for :meth:`actuator_response`.
         """
         if k < 0:
             return
@@ -339,6 +342,8 @@ class HarmonicIdentifier:
         if m < 0:
             return
         self._rec[j, m] = gap
+        if y_exp is not None:
+            self._rec_y[j, m] = y_exp
         self._seen[j, m] = True
         self._result = None
 
@@ -416,8 +421,41 @@ class HarmonicIdentifier:
             "offset": off.copy(),
         }
 
+    def actuator_response(self):
+        """The response of the measured displacement to the demand, ``A(Omega_i)`` [m/m].
+
+        Returns
+        -------
+        numpy.ndarray
+            Complex, ``(n_omega, n_iface, n_iface)``, ``A[i, :, j]`` the fitted harmonic ``i`` of
+            ``y_exp`` (all components) over the probe amplitude, for input ``j``: the actuation
+            system with the experimental component and the coupled virtual one, as the loop sees it.
+        """
+        n = self.n_iface
+        A = np.empty((self.n_omega, n, n), dtype=complex)
+        for j in range(n):
+            k0 = j * self.n_segment + self.n_settle
+            seen = self._seen[j]
+            t = (k0 + np.arange(self.n_record))[seen] * self.dt
+            c, _, _, _ = _lstsq_fit(t, self._rec_y[j][seen], self.omegas)
+            A[:, :, j] = c / self.amplitude
+        return A
+
+    def delay_estimate(self):
+        """The equivalent delay of the actuation system per interface DOF [s], from :meth:`actuator_response`.
+
+        ``tau_r = phi_r / Omega_1`` with ``phi_r`` the phase lag of ``A(Omega_1)[r, r]`` (the
+        fundamental), taken in ``(-pi/2, 3 pi/2]``: a lag, or a small lead (negative). What the
+        delay compensators (:mod:`controller.compensators`) predict over.
+        """
+        A = self.actuator_response()[0]
+        lag = -np.angle(np.diag(A))
+        lag = np.where(lag <= -0.5 * math.pi, lag + 2 * math.pi, lag)
+        return lag / float(self.omegas[0])
+
     def reset(self):
         """Forget all recorded samples."""
         self._rec[:] = 0.0
+        self._rec_y[:] = 0.0
         self._seen[:] = False
         self._result = None

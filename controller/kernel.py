@@ -12,6 +12,14 @@ The state and the constants of one controller live in a :class:`CtrlKernel`
 (a named tuple of arrays, see :func:`controller.compiled.kernel_of`); scalar
 entries sit at the indices named below. ``RTHT_NO_JIT=1`` runs this module
 as plain Python (slow; for debugging), see :mod:`controller.jit`.
+
+The compensator seam (:mod:`controller.compensators`, docs/compensators.md): ``I_KIND`` selects
+what computes the demand in the adaptation phase: the harmonic filter (the default, the code
+path of before) or another kind, dispatched by :func:`_compensate` on the kind's number
+(:data:`KIND_CODES`), each with its state in the generic arrays ``cf`` (float constants), ``ci``
+(int constants and state), ``cs`` (float state) and ``cb`` (a 2-D float buffer). The compiled
+code of every kind lives in this file: numba's cache of a function does not see a change in
+another file it calls (a user's kind edited elsewhere would run stale).
 """
 from __future__ import annotations
 
@@ -50,7 +58,8 @@ F_RE_MU = 20
 F_RE_GAP = 21
 F_RE_AMP = 22
 F_RE_ULIM = 23
-F_SIZE = 24
+F_PC_AMAX = 24
+F_SIZE = 25
 
 # Indices of the int constants ``k.i`` (numba reads module-level ints as constants)
 I_NI = 0
@@ -99,7 +108,13 @@ I_RE_NTICKS = 42
 I_RE_NSEGS = 43
 I_O_EOBS = 44
 I_O_REID = 45
-I_SIZE = 46
+I_KIND = 46
+I_PC = 47
+I_EXC = 48
+I_O_COMP = 49
+I_O_PCA = 50
+I_O_PCE = 51
+I_SIZE = 52
 
 # Indices of the float state ``k.s``: the logged signals, then Algorithm 1's own variables (numba reads module-level ints as constants)
 S_P_IN = 0
@@ -116,7 +131,9 @@ S_SUP_GAMMA = 10
 S_E_OBS = 11
 S_RE_UMAX = 12
 S_RE_AMP = 13
-S_SIZE = 14
+S_PC_E = 14
+S_PC_ALPHA = 15
+S_SIZE = 16
 
 # Indices of the int state ``k.n`` (numba reads module-level ints as constants)
 N_K = 0
@@ -143,6 +160,11 @@ BASIS_SINGLE, BASIS_SCALAR, BASIS_VECTOR = 0, 1, 2
 IDENTIFICATION, ADAPTATION = 0, 1
 #: states of the re-identification (controller.reidentify)
 RE_WATCHING, RE_PROBING, RE_FIT_DUE, RE_DONE, RE_REFUSED = 0, 1, 2, 3, 4
+#: values of I_KIND: the compensator kinds (testconfig.schema.COMPENSATOR_PARAMS), and I_EXC
+KIND_HARMONIC, KIND_NONE, KIND_GAIN, KIND_POLYNOMIAL, KIND_ATS = 0, 1, 2, 3, 4
+KIND_CODES = {"harmonic": KIND_HARMONIC, "none": KIND_NONE, "gain": KIND_GAIN, "polynomial": KIND_POLYNOMIAL,
+              "ats": KIND_ATS}
+EXC_HARMONIC, EXC_RANDOM = 0, 1
 
 
 class CtrlKernel(NamedTuple):
@@ -181,6 +203,14 @@ class CtrlKernel(NamedTuple):
     re_rec: np.ndarray     # (1 + n_iface, n_record, n_iface) re-identification record (NaN: not delivered)
     re_pmax: np.ndarray    # (n_iface,) the watcher's running max / min of the gap over the period
     re_pmin: np.ndarray
+    cf: np.ndarray         # the compensator kind's float constants, int constants and state, float state,
+    ci: np.ndarray         # and 2-D buffer (controller.compensators: each kind's arrays())
+    cs: np.ndarray
+    cb: np.ndarray
+    coef: np.ndarray       # (3 n_iface,) the compensator's coefficients (the record's comp field)
+    ydot: np.ndarray       # (n_iface,) virtual interface velocity G q' of the tick
+    fseq: np.ndarray       # (n, n_dof) the excitation sequence of a non-harmonic excitation
+    rec_y: np.ndarray      # (n_iface, n_record, n_iface) identification record of y_exp
 
 
 @njit(inline="always")
@@ -346,8 +376,8 @@ def _probe(k: CtrlKernel, kk: int) -> None:
 
 
 @njit(inline="always")
-def _record(k: CtrlKernel, kk: int) -> None:
-    """Store the gap of tick ``kk`` if it falls in a record window (HarmonicIdentifier.record)."""
+def _record(k: CtrlKernel, kk: int, y_exp: np.ndarray) -> None:
+    """Store the gap and y_exp of tick ``kk`` if it falls in a record window (HarmonicIdentifier.record)."""
     i = k.i
     if kk < 0:
         return
@@ -361,6 +391,7 @@ def _record(k: CtrlKernel, kk: int) -> None:
         return
     for r in range(i[I_NI]):
         k.rec[j, m, r] = k.gap[r]
+        k.rec_y[j, m, r] = y_exp[r]
     k.seen[j, m] = True
 
 
@@ -460,8 +491,11 @@ def _peak(k: CtrlKernel, x: np.ndarray, out: np.ndarray) -> None:
 
 
 @njit(inline="always")
-def _virtual(k: CtrlKernel, force: np.ndarray) -> None:
-    """Advance the virtual substructure by dt with f_b = -force and f_ext held (VirtualSubstructure.step)."""
+def _virtual(k: CtrlKernel, force: np.ndarray, pc: bool) -> None:
+    """Advance the virtual substructure by dt with f_b = -force and f_ext held (VirtualSubstructure.step).
+
+    ``pc``: the passivity controller's damper is on, f_b = -force - alpha y_vir'.
+    """
     nd = k.i[I_ND]
     ni = k.i[I_NI]
     x, phi = k.x, k.phi
@@ -469,6 +503,8 @@ def _virtual(k: CtrlKernel, force: np.ndarray) -> None:
         q = x[0]
         v = x[1]
         fb = -force[0]
+        if pc:
+            fb = fb - k.s[S_PC_ALPHA] * k.ydot[0]
         fe = k.f_ext[0]
         x[0] = phi[0, 0] * q + phi[0, 1] * v + phi[0, 2] * fb + phi[0, 3] * fe
         x[1] = phi[1, 0] * q + phi[1, 1] * v + phi[1, 2] * fb + phi[1, 3] * fe
@@ -479,6 +515,8 @@ def _virtual(k: CtrlKernel, force: np.ndarray) -> None:
         z[c] = x[c]
     for r in range(ni):
         z[m2 + r] = -force[r]
+        if pc:
+            z[m2 + r] = z[m2 + r] - k.s[S_PC_ALPHA] * k.ydot[r]
     for c in range(nd):
         z[m2 + ni + c] = k.f_ext[c]
     for r in range(m2):
@@ -486,6 +524,224 @@ def _virtual(k: CtrlKernel, force: np.ndarray) -> None:
         for c in range(z.shape[0]):
             acc += phi[r, c] * z[c]
         x[r] = acc
+
+
+@njit(inline="always")
+def _excite(k: CtrlKernel, kk: int, t: float) -> None:
+    """The external force of tick ``kk`` into k.f_ext: Eq. (6), or the sequence (HybridController._excite)."""
+    f = k.f
+    nd = k.i[I_ND]
+    ramp = 1.0 if t >= f[F_RAMP_S] else t / f[F_RAMP_S]
+    if k.i[I_EXC] == EXC_RANDOM:
+        j = kk % k.fseq.shape[0]
+        for q in range(nd):
+            k.f_ext[q] = k.fseq[j, q] * ramp
+        return
+    c = math.cos(f[F_OMEGA0] * t)
+    for q in range(nd):
+        k.f_ext[q] = (k.f_ext_amp[q] * ramp) * c
+
+
+@njit(inline="always")
+def _yvir(k: CtrlKernel, out: np.ndarray) -> None:
+    """y_vir = G q of the present state into ``out`` (VirtualSubstructure.y)."""
+    nd = k.i[I_ND]
+    for r in range(k.i[I_NI]):
+        if nd == 1 and k.i[I_NI] == 1:
+            out[0] = k.G[0, 0] * k.x[0]
+        else:
+            acc = 0.0
+            for c in range(nd):
+                acc += k.G[r, c] * k.x[c]
+            out[r] = acc
+
+
+@njit(inline="always")
+def _ydot(k: CtrlKernel) -> None:
+    """y_vir' = G q' of the present state into k.ydot (VirtualSubstructure.ydot)."""
+    nd = k.i[I_ND]
+    for r in range(k.i[I_NI]):
+        if nd == 1 and k.i[I_NI] == 1:
+            k.ydot[0] = k.G[0, 0] * k.x[1]
+        else:
+            acc = 0.0
+            for c in range(nd):
+                acc += k.G[r, c] * k.x[nd + c]
+            k.ydot[r] = acc
+
+
+# --------------------------------------------------------------------------- the compensator kinds
+@njit(inline="always")
+def _polynomial(k: CtrlKernel) -> None:
+    """Horiuchi's forward prediction into k.u_ff (controller.compensators.PolynomialPredictor.step)."""
+    cf, ci, cb = k.cf, k.ci, k.cb
+    p, m, L = ci[0], ci[1], ci[2]
+    pos = (ci[3] + 1) % L
+    ci[3] = pos
+    ni = k.i[I_NI]
+    for r in range(ni):
+        cb[pos, r] = k.y_vir[r]
+    for r in range(ni):
+        acc = 0.0
+        for j in range(p + 1):
+            acc += cf[r * (p + 1) + j] * cb[(pos - j * m + L) % L, r]
+        k.u_ff[r] = acc
+
+
+@njit(inline="always")
+def _biquad(x: float, c: np.ndarray, cs: np.ndarray, o1: int, o2: int) -> float:
+    """One sample of the low pass ``c = [.., .., .., .., b0, b1, b2, a1, a2]`` (from index 4), state cs[o1], cs[o2]."""
+    y = c[4] * x + cs[o1]
+    cs[o1] = c[5] * x - c[7] * y + cs[o2]
+    cs[o2] = c[6] * x - c[8] * y
+    return y
+
+
+@njit
+def _ats_fit(k: CtrlKernel, r: int) -> None:
+    """The least-squares update of DOF ``r``'s coefficients (AdaptiveTimeSeries._fit)."""
+    cf, ci, cs, cb = k.cf, k.ci, k.cs, k.cb
+    L, nw = ci[1], ci[2]
+    base = 2 * L
+    n00 = n01 = n02 = n11 = n12 = n22 = b0 = b1 = b2 = 0.0
+    for j in range(nw):
+        x = cb[base + j, 4 * r]
+        xd = cb[base + j, 4 * r + 1]
+        xdd = cb[base + j, 4 * r + 2]
+        u = cb[base + j, 4 * r + 3]
+        n00 += x * x
+        n01 += x * xd
+        n02 += x * xdd
+        n11 += xd * xd
+        n12 += xd * xdd
+        n22 += xdd * xdd
+        b0 += x * u
+        b1 += xd * u
+        b2 += xdd * u
+    if not math.sqrt(n00 / nw) > cf[3]:
+        return
+    c11 = n11 * n22 - n12 * n12
+    c12 = n01 * n22 - n12 * n02
+    c13 = n01 * n12 - n11 * n02
+    det = n00 * c11 - n01 * c12 + n02 * c13
+    if not abs(det) > 1e-12 * (n00 * n11 * n22):
+        return
+    for q in range(3):
+        if q == 0:
+            a = (b0 * c11 - n01 * (b1 * n22 - n12 * b2) + n02 * (b1 * n12 - n11 * b2)) / det
+        elif q == 1:
+            a = (n00 * (b1 * n22 - n12 * b2) - b0 * c12 + n02 * (n01 * b2 - b1 * n02)) / det
+        else:
+            a = (n00 * (n11 * b2 - b1 * n12) - n01 * (n01 * b2 - b1 * n02) + b0 * c13) / det
+        lo = cf[9 + q]
+        hi = cf[12 + q]
+        smax = cf[15 + q]
+        a = lo if a < lo else (hi if a > hi else a)
+        old = cs[8 * r + q]
+        d = a - old
+        if d > smax:
+            a = old + smax
+        elif d < -smax:
+            a = old - smax
+        cs[8 * r + q] = a
+        k.coef[3 * r + q] = a
+
+
+@njit(inline="always")
+def _ats(k: CtrlKernel, y_exp: np.ndarray) -> None:
+    """Chae et al.'s adaptive time series into k.u_ff (controller.compensators.AdaptiveTimeSeries.step)."""
+    cf, ci, cs, cb = k.cf, k.ci, k.cs, k.cb
+    S, L, nw, filt, n = ci[0], ci[1], ci[2], ci[3] != 0, ci[4]
+    row = n % L
+    for r in range(k.i[I_NI]):
+        c = 8 * r
+        x = y_exp[r]
+        if filt:
+            x = _biquad(x, cf, cs, c + 4, c + 5)
+        cb[row, r] = x
+        if n >= 2 * S and n % S == 0:
+            x0 = cb[(n - 2 * S) % L, r]
+            x1 = cb[(n - S) % L, r]
+            x2 = cb[row, r]
+            wr = 2 * L + ci[6 + 2 * r]
+            cb[wr, 4 * r] = x1
+            cb[wr, 4 * r + 1] = (x2 - x0) * cf[1]
+            cb[wr, 4 * r + 2] = (x2 - 2.0 * x1 + x0) * cf[2]
+            cb[wr, 4 * r + 3] = cb[L + (n - S) % L, r]
+            ci[6 + 2 * r] = (ci[6 + 2 * r] + 1) % nw
+            if ci[5 + 2 * r] < nw:
+                ci[5 + 2 * r] += 1
+            if ci[5 + 2 * r] == nw:
+                _ats_fit(k, r)
+        y = k.y_vir[r]
+        v = k.ydot[r]
+        acc = (v - cs[c + 3]) * cf[0]
+        cs[c + 3] = v
+        u = cs[c] * y + cs[c + 1] * v + cs[c + 2] * acc
+        k.u_ff[r] = u
+        if filt:
+            u = _biquad(u, cf, cs, c + 6, c + 7)
+        cb[L + row, r] = u
+    ci[4] = n + 1
+
+
+@njit(inline="always")
+def _compensate(k: CtrlKernel, y_exp: np.ndarray) -> None:
+    """The demand of a compensator kind other than the harmonic filter into k.u_ff (one line per kind)."""
+    kind = k.i[I_KIND]
+    if kind == KIND_NONE:
+        for r in range(k.i[I_NI]):
+            k.u_ff[r] = k.y_vir[r]
+    elif kind == KIND_GAIN:
+        g = k.cf[0]
+        for r in range(k.i[I_NI]):
+            k.u_ff[r] = g * k.y_vir[r]
+    elif kind == KIND_POLYNOMIAL:
+        _polynomial(k)
+    elif kind == KIND_ATS:
+        _ats(k, y_exp)
+
+
+@njit(inline="always")
+def _compensator_skip(k: CtrlKernel) -> None:
+    """A tick without a measurement for a compensator kind (the reference's ``skip``)."""
+    kind = k.i[I_KIND]
+    if kind == KIND_POLYNOMIAL:
+        ci, cb = k.ci, k.cb
+        pos = (ci[3] + 1) % ci[2]
+        ci[3] = pos
+        _yvir(k, k.tmp_in)
+        for r in range(k.i[I_NI]):
+            cb[pos, r] = k.tmp_in[r]
+    elif kind == KIND_ATS:
+        for r in range(k.i[I_NI]):
+            for o in range(4, 8):
+                k.cs[8 * r + o] = 0.0
+            k.ci[5 + 2 * r] = 0
+            k.ci[6 + 2 * r] = 0
+        k.ci[4] = 0
+
+
+@njit(inline="always")
+def _passivity(k: CtrlKernel, p_in: float) -> None:
+    """The passivity observer and controller: alpha into k.s (controller.compensators.PassivityController.step)."""
+    f, s = k.f, k.s
+    dt = f[F_DT]
+    e = s[S_PC_E] + p_in * dt
+    v2 = 0.0
+    for r in range(k.i[I_NI]):
+        v = k.ydot[r]
+        v2 += v * v
+    a = 0.0
+    if e < 0.0 and v2 > 0.0:
+        a = -e / (dt * v2)
+        if a >= f[F_PC_AMAX]:
+            a = f[F_PC_AMAX]
+            e = e + a * v2 * dt
+        else:
+            e = 0.0
+    s[S_PC_ALPHA] = a
+    s[S_PC_E] = e
 
 
 @njit
@@ -531,7 +787,15 @@ def tick(k: CtrlKernel, y_exp: np.ndarray, force: np.ndarray, row: np.ndarray) -
             p_in += force[r] * gr[r]
     s[S_P_IN] = p_in
     s[S_E_IN] += p_in * dt
-    if i[I_PHASE] == ADAPTATION:
+    adapting = i[I_PHASE] == ADAPTATION
+    harmonic = i[I_KIND] == KIND_HARMONIC
+    if adapting and not harmonic:
+        # another compensator kind: u_ff from y_vir; Algorithm 1 (disabled) counts the violations only
+        _supervisor(k, p_in)
+        _ydot(k)
+        _compensate(k, y_exp)
+        _excite(k, kk, t)
+    elif adapting:
         # 4. Algorithm 1; 5. LMS (Eqs. 10-11); 6. u_ff = W theta
         mu, gamma = _supervisor(k, p_in)
         _basis(k, t)
@@ -553,18 +817,25 @@ def tick(k: CtrlKernel, y_exp: np.ndarray, force: np.ndarray, row: np.ndarray) -
                 k.u_ff[r] = acc
         if re_on:
             _reidentify(k, kk, mu)
-        ramp = 1.0 if t >= f[F_RAMP_S] else t / f[F_RAMP_S]
-        c = math.cos(f[F_OMEGA0] * t)
-        for q in range(nd):
-            k.f_ext[q] = (k.f_ext_amp[q] * ramp) * c
+        _excite(k, kk, t)
     else:  # identification: probe the plant, excitation off
-        _record(k, kk)
+        _record(k, kk, y_exp)
         _probe(k, kk)
         for q in range(nd):
             k.f_ext[q] = 0.0
-    # 7. the peak filter at the actuator input; 8. the virtual substructure with f_b = -lambda (ZOH)
-    _peak(k, k.u_ff, k.u)
-    _virtual(k, force)
+    # 7. the peak filter at the actuator input (the harmonic filter's and the probe's)
+    if harmonic or not adapting:
+        _peak(k, k.u_ff, k.u)
+    else:
+        for r in range(ni):
+            k.u[r] = k.u_ff[r]
+    # 8. the virtual substructure with f_b = -lambda (ZOH), and the passivity controller's damper
+    pc = adapting and i[I_PC] != 0
+    if pc:
+        if harmonic:
+            _ydot(k)
+        _passivity(k, p_in)
+    _virtual(k, force, pc)
     n[N_K] = kk + 1
     _fill(k, y_exp, force, row)
 
@@ -597,6 +868,10 @@ def _fill(k: CtrlKernel, y_exp: np.ndarray, force: np.ndarray, row: np.ndarray) 
     row[i[I_O_REID]] = float(n[N_RE_STATE])
     for q in range(k.theta.shape[0]):
         row[i[I_O_THETA] + q] = k.theta[q]
+    for q in range(3 * ni):
+        row[i[I_O_COMP] + q] = k.coef[q]
+    row[i[I_O_PCA]] = s[S_PC_ALPHA]
+    row[i[I_O_PCE]] = s[S_PC_E]
 
 
 @njit
@@ -615,11 +890,10 @@ def skip(k: CtrlKernel, count: int, force: np.ndarray, hold_ticks: int) -> None:
         kk = n[N_K]
         t = kk * f[F_DT]
         if i[I_PHASE] == ADAPTATION:
-            ramp = 1.0 if t >= f[F_RAMP_S] else t / f[F_RAMP_S]
-            c = math.cos(f[F_OMEGA0] * t)
-            for q in range(nd):
-                k.f_ext[q] = (k.f_ext_amp[q] * ramp) * c
-            if i[I_PEAK] != PEAK_NONE:      # the feedforward of the missed tick, theta held
+            _excite(k, kk, t)
+            if i[I_KIND] != KIND_HARMONIC:
+                _compensator_skip(k)
+            elif i[I_PEAK] != PEAK_NONE:    # the feedforward of the missed tick, theta held
                 _basis(k, t)
                 th = k.theta
                 for r in range(i[I_NI]):
@@ -641,7 +915,7 @@ def skip(k: CtrlKernel, count: int, force: np.ndarray, hold_ticks: int) -> None:
                 _peak(k, k.u_ff, k.tmp_out)
                 for r in range(i[I_NI]):
                     k.u_ff[r] = k.tmp_in[r]
-        _virtual(k, force)
+        _virtual(k, force, False)
         n[N_K] = kk + 1
     n[N_PRIMED] = 0
     if i[I_HAS_LP]:

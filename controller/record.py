@@ -7,7 +7,7 @@ and the runner's (time, phase, rig status, timing) all derive from it, and
 so do the values of a tick outside any phase (:meth:`TickLayout.rest_row`).
 
 Sizes: ``"1"`` a scalar, ``"vir"`` one per virtual DOF, ``"iface"`` one per
-interface DOF, ``"theta"`` ``2 n_omega n_iface``. docs/logging.md shows the
+interface DOF, ``"theta"`` ``2 n_omega n_iface``, ``"coef"`` ``3 n_iface``. docs/logging.md shows the
 same table (a test keeps them in sync).
 """
 from __future__ import annotations
@@ -57,6 +57,11 @@ TICK_FIELDS: tuple[TickField, ...] = (
     TickField("reidentify", "1", "-", "online re-identification: 0 watching or off, 1 probing, 2 fit due, "
                                       "3 done, 4 refused"),
     TickField("theta", "theta", "m", "filter coefficients [cos_1, sin_1, ...], each block n_iface long"),
+    TickField("comp", "coef", "-", "compensator coefficients, 3 per interface DOF: ats [a0, a1 s, a2 s^2], "
+                                   "polynomial [delay s, delay / step, 0], gain [g, 0, 0]; 0 for harmonic, none"),
+    TickField("pc_alpha", "1", "N s/m", "damping of the passivity controller at the virtual interface (0 while off)"),
+    TickField("pc_energy", "1", "J", "energy of the passivity observer, E_in plus the controller's dissipation "
+                                     "(0 while off)"),
     TickField("status", "1", "-", "rig status flags (rig.driver.Status)"),
     TickField("lateness", "1", "s", "tick start minus its deadline (real time only)"),
     TickField("compute_time", "1", "s", "time from tick start to command written"),
@@ -82,7 +87,8 @@ class TickLayout:
 
     def __init__(self, n_vir: int = 1, n_iface: int = 1, n_omega: int = 1):
         self.n_vir, self.n_iface, self.n_omega = int(n_vir), int(n_iface), int(n_omega)
-        sizes = {"1": 1, "vir": self.n_vir, "iface": self.n_iface, "theta": 2 * self.n_omega * self.n_iface}
+        sizes = {"1": 1, "vir": self.n_vir, "iface": self.n_iface, "theta": 2 * self.n_omega * self.n_iface,
+                 "coef": 3 * self.n_iface}
         self.offset: dict[str, int] = {}
         self.size: dict[str, int] = {}
         o = 0

@@ -123,8 +123,8 @@ def _json_schema_of(obj: Any) -> dict:
         return {"type": "number"}
     if isinstance(obj, str):
         return {"type": "string"}
-    if obj is None:
-        return {}
+    if obj is None:              # undefined in the sample (a metric not reached): numbers when defined
+        return {"type": "number", "description": "null when undefined"}
     if isinstance(obj, list):
         return {"type": "array", "items": _json_schema_of(obj[0]) if obj else {}}
     if isinstance(obj, dict):

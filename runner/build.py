@@ -16,7 +16,9 @@ import pathlib
 import numpy as np
 
 import tickjit
+from controller.compensators import make_compensator
 from controller.compiled import CompiledController
+from controller.excitation import sequence_of
 from controller.hybrid import HybridController
 from controller.reidentify import ReidentifyParams
 from controller.virtual import VirtualSubstructure
@@ -25,7 +27,7 @@ from rig.make import make_driver
 from testconfig import ConfigError, TestConfig
 
 __all__ = ["build_controller", "make_rig", "p_gu_of", "load_p_gu", "save_p_gu", "preflight", "tick_fields", "warm_up",
-           "reidentify_params", "with_identification_error"]
+           "reidentify_params", "with_identification_error", "excitation_sequence"]
 
 
 def build_controller(cfg: TestConfig, compiled: bool | None = None):
@@ -42,13 +44,23 @@ def build_controller(cfg: TestConfig, compiled: bool | None = None):
     if compiled is None:
         compiled = tickjit.enabled()
     cls = CompiledController if compiled else HybridController
+    comp = cfg.compensator
+    pas = comp.passivity
     return cls(
         virtual, omega0=cfg.omega0, f_ext_amp=cfg.excitation.amplitude_n, dt=dt,
         supervisor=cfg.supervisor.params(cfg.adaptation.mu_init), supervised=cfg.supervisor.enabled,
         n_harmonics=cfg.adaptation.n_harmonics, peak_q=pf.q if pf.enabled else None,
         gap_rate_cutoff_hz=cfg.gap_rate.cutoff_hz, ramp_s=cfg.excitation.ramp_s,
         hold_after_glitch_s=cfg.adaptation.hold_after_glitch_s, hold_share_max=cfg.adaptation.hold_share_max,
-        reidentify=reidentify_params(cfg))
+        reidentify=reidentify_params(cfg),
+        compensator=make_compensator(comp.kind, comp.params, cfg.virtual.n_iface, dt),
+        passivity_alpha_max=pas.alpha_max if pas.enabled else None, f_ext_seq=excitation_sequence(cfg))
+
+
+def excitation_sequence(cfg: TestConfig) -> np.ndarray | None:
+    """The external force sequence of a non-harmonic excitation, ``(n, n_dof)`` [N], one value per tick of
+    the adaptation phase (None: harmonic, computed in the tick)."""
+    return sequence_of(cfg.excitation, cfg.run.dt, cfg.run.duration_s)
 
 
 def reidentify_params(cfg: TestConfig) -> ReidentifyParams | None:

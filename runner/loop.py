@@ -66,6 +66,7 @@ class RunResult:
     ticks: int
     t_end: float
     p_gu: list | None = None
+    delay_s: list | None = None             # the identification's delay estimate per interface DOF [s]
     metrics: dict = field(default_factory=dict)
     stats: dict = field(default_factory=dict)
 
@@ -219,10 +220,11 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
                     if p_gu is None:      # identified just now
                         rows.flush()
                         p_gu = _identified(controller, logger, rig.read().t)
+                        result.delay_s = controller.identifier.delay_estimate().tolist()
                         _rest(rig, cmd, controller, rows, 1.0, pacer)
                     result.p_gu = p_gu.tolist()
                     used = with_identification_error(cfg, p_gu)
-                    controller.start_adaptation(used)
+                    controller.start_adaptation(used, delay_s=result.delay_s)
                     rows.flush()
                     if used is not p_gu:
                         ie = cfg.identification
@@ -238,6 +240,7 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
                 rows.flush()
                 p_gu = _identified(controller, logger, rig.read().t)
                 result.p_gu = p_gu.tolist()
+                result.delay_s = controller.identifier.delay_estimate().tolist()
         except _Stop as s:
             result.stop_reason, result.message = s.reason, s.message
         except SafetyStop as e:
@@ -296,9 +299,12 @@ def _identified(controller, logger, t: float) -> np.ndarray:
     """P_gu fitted from the identification phase; logged on /identification with H_u and the fit quality."""
     p_gu, H = controller.identifier.result()
     if logger:
+        A = controller.identifier.actuator_response()
         logger.message("/identification", t, {
             "p_gu": p_gu.tolist(), "H_re": H.real.tolist(), "H_im": H.imag.tolist(),
-            "omegas_rad_s": controller.omegas.tolist(), "quality": controller.identifier.quality()})
+            "omegas_rad_s": controller.omegas.tolist(), "quality": controller.identifier.quality(),
+            "actuator_re": A.real.tolist(), "actuator_im": A.imag.tolist(),
+            "delay_s": controller.identifier.delay_estimate().tolist()})
     return p_gu
 
 

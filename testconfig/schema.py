@@ -27,6 +27,8 @@ from testconfig.spec import ConfigError, Matrix, Section, param, section
 __all__ = ["TestConfig", "Run", "RigConfig", "RigLimits", "Sensors", "SensorParams", "ScenarioEvent",
            "DirectDriveParams", "CascadedDriveParams", "DRIVE_PARAMS", "Virtual", "Excitation",
            "Identification", "Adaptation", "Algorithm1", "Reidentify", "SupervisorParams", "Supervisor", "PeakFilter",
+           "Compensator", "COMPENSATOR_PARAMS", "HarmonicParams", "NoneParams", "GainParams", "PolynomialParams",
+           "AtsParams", "Passivity",
            "GapRate", "Safety", "Realtime", "Log", "Target", "TargetFaults", "HIL_URL"]
 
 INF = math.inf
@@ -194,9 +196,28 @@ class Virtual(Section):
 
 @dataclass(frozen=True, kw_only=True)
 class Excitation(Section):
-    amplitude_n: tuple[float, ...] = param((10.0,), "harmonic force amplitude per virtual DOF", unit="N")
-    frequency_hz: float = param(50.0, "excitation frequency Omega_0 / 2 pi", unit="Hz", gt=0)
+    """The external force on the virtual DOF.
+
+    ``kind = "harmonic"``: ``f_ext(t) = amplitude_n cos(Omega_0 t)`` (Eq. 6). ``kind = "random"``:
+    band-limited Gaussian noise, seeded (:func:`controller.excitation.band_limited_noise`): white
+    noise with every Fourier component outside ``band_hz`` removed, scaled to the RMS
+    ``amplitude_n`` per DOF; ``frequency_hz`` is then only the nominal frequency of the
+    identification probe, of the harmonic basis and of the metrics' period.
+    """
+
+    kind: Literal["harmonic", "random"] = param("harmonic", "harmonic: amplitude_n cos(2 pi frequency_hz t); "
+                                                "random: band-limited noise of RMS amplitude_n")
+    amplitude_n: tuple[float, ...] = param((10.0,), "force amplitude per virtual DOF (random: its RMS)", unit="N")
+    frequency_hz: float = param(50.0, "excitation frequency Omega_0 / 2 pi (random: the nominal one)", unit="Hz",
+                                gt=0)
     ramp_s: float = param(0.0, "linear ramp-up of the excitation", unit="s", ge=0)
+    band_hz: tuple[float, ...] = param((1.0, 20.0), "random: the pass band [low, high] of the noise", unit="Hz")
+    seed: int = param(0, "random: seed of the noise", ge=0)
+
+    def check(self) -> None:
+        lo_hi = self.band_hz
+        if len(lo_hi) != 2 or not 0.0 <= lo_hi[0] < lo_hi[1]:
+            raise ConfigError("band_hz", f"must be [low, high] with 0 <= low < high, got {list(lo_hi)!r}")
 
 
 # --------------------------------------------------------------------------- the algorithm
@@ -306,6 +327,106 @@ class Reidentify(Section):
     max_attempts: int = param(1, "re-identifications per run at most", ge=1)
 
 
+# --------------------------------------------------------------------------- [compensator]
+@dataclass(frozen=True, kw_only=True)
+class HarmonicParams(Section):
+    """The paper's adaptive harmonic feedforward filter (Eqs. 7-11) and its power-flow supervisor
+    (Algorithm 1): its settings are the tables [adaptation], [supervisor], [peak_filter] and [reidentify]."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class NoneParams(Section):
+    """No compensation: the demand is the virtual interface displacement as it is, ``u = y_vir``."""
+
+
+@dataclass(frozen=True, kw_only=True)
+class GainParams(Section):
+    """A constant amplitude factor, ``u = gain y_vir`` (the worked example of docs/compensators.md)."""
+
+    gain: float = param(1.0, "u = gain y_vir", gt=0)
+
+
+_DELAY_SOURCE = ("the delay estimate: 'identify' from the identification phase's demand -> y_exp "
+                 "response at the excitation frequency, 'given' = delay_s")
+
+
+@dataclass(frozen=True, kw_only=True)
+class PolynomialParams(Section):
+    """Polynomial forward prediction of the demand over a constant delay (Horiuchi et al. 1999)."""
+
+    order: int = param(3, "order of the extrapolating polynomial (Horiuchi et al.: 3)", ge=1, le=3)
+    delay_source: Literal["identify", "given"] = param("identify", _DELAY_SOURCE)
+    delay_s: float = param(0.0, "the delay estimate when delay_source = 'given'", unit="s", ge=0)
+    delay_scale: float = param(1.0, "the delay predicted over is the estimate times this", gt=0)
+    step_s: float = param(0.0, "spacing of the past samples the polynomial passes through (0: one control "
+                               "period; rounded to whole periods)", unit="s", ge=0)
+
+
+@dataclass(frozen=True, kw_only=True)
+class AtsParams(Section):
+    """The adaptive time series compensator (Chae, Kazemibidokhti and Ricles 2013).
+
+    ``u = a0 y_vir + a1 y_vir' + a2 y_vir''``; ``a0, a1, a2`` by least squares over a moving window
+    from the measured displacement and the command, bounded and rate-limited; they start at
+    ``1, tau, tau^2 / 2`` with ``tau`` the delay estimate.
+    """
+
+    delay_source: Literal["identify", "given"] = param("identify", _DELAY_SOURCE + " (the initial a1)")
+    delay_s: float = param(0.0, "the delay estimate when delay_source = 'given'", unit="s", ge=0)
+    window_s: float = param(1.0, "moving window of the least-squares fit", unit="s", gt=0)
+    skip: int = param(16, "the window holds every skip-th sample; derivatives by central differences over "
+                          "skip samples", ge=1)
+    threshold_m: float = param(1e-4, "the coefficients update only while the RMS measured displacement "
+                                     "over the window exceeds this", unit="m", ge=0)
+    filter_hz: float = param(0.0, "second-order Butterworth low pass on the measured displacement and the "
+                                  "command before the fit (0: none)", unit="Hz", ge=0)
+    a0_range: tuple[float, ...] = param((0.5, 2.0), "[lowest, highest] a0 (amplitude factor)")
+    a1_range: tuple[float, ...] = param((0.0, 0.05), "[lowest, highest] a1", unit="s")
+    a2_range: tuple[float, ...] = param((0.0, 1.25e-3), "[lowest, highest] a2", unit="s^2")
+    max_rate: tuple[float, ...] = param((2.0, 0.05, 0.001), "largest rate of change of a0, a1, a2",
+                                        unit="1/s, s/s, s^2/s")
+
+    def check(self) -> None:
+        for name in ("a0_range", "a1_range", "a2_range"):
+            r = getattr(self, name)
+            if len(r) != 2 or not r[0] <= r[1]:
+                raise ConfigError(name, f"must be [lowest, highest] with lowest <= highest, got {list(r)!r}")
+        if len(self.max_rate) != 3 or min(self.max_rate) < 0:
+            raise ConfigError("max_rate", f"must be three rates >= 0 (a0, a1, a2), got {list(self.max_rate)!r}")
+
+
+#: the parameter table of each compensator kind (``compensator.kind``); docs/compensators.md adds one
+COMPENSATOR_PARAMS = {"harmonic": HarmonicParams, "none": NoneParams, "gain": GainParams,
+                      "polynomial": PolynomialParams, "ats": AtsParams}
+
+
+@dataclass(frozen=True, kw_only=True)
+class Passivity(Section):
+    """The time-domain passivity observer and controller (Ryu and Hannaford) at the virtual interface.
+
+    ``E_obs`` integrates ``P_in = lambda . g'`` and the controller's own dissipation; while it is
+    negative the virtual component gets a damper ``-alpha y_vir'`` with the ``alpha`` that brings it
+    back to zero (at most ``alpha_max``). Any compensator kind may have it.
+    """
+
+    enabled: bool = param(False, "the passivity observer and controller")
+    alpha_max: float = param(100.0, "largest damping the controller adds at the virtual interface",
+                             unit="N s/m", gt=0, inf_ok=True)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Compensator(Section):
+    """What computes the actuator demand u from the virtual interface displacement (docs/compensators.md)."""
+
+    kind: Literal[tuple(COMPENSATOR_PARAMS)] = param(
+        "harmonic", "harmonic: the paper's filter (its tables [adaptation], [supervisor], ...); none: u = y_vir; "
+                    "gain; polynomial: Horiuchi's prediction; ats: Chae et al.'s adaptive time series")
+    params: HarmonicParams | NoneParams | GainParams | PolynomialParams | AtsParams = param(
+        doc="parameters of the compensator (the table of compensator.kind's kind)", variants=COMPENSATOR_PARAMS,
+        by="kind")
+    passivity: Passivity = section(Passivity, "the passivity observer and controller, on top of any kind")
+
+
 # --------------------------------------------------------------------------- safety, time, log
 @dataclass(frozen=True, kw_only=True)
 class Safety(Section):
@@ -399,6 +520,7 @@ class TestConfig(Section):
     adaptation: Adaptation = section(Adaptation)
     supervisor: Supervisor = section(Supervisor)
     reidentify: Reidentify = section(Reidentify, "online re-identification of P_gu (beyond the paper)")
+    compensator: Compensator = section(Compensator, "what computes the demand from y_vir (docs/compensators.md)")
     peak_filter: PeakFilter = section(PeakFilter)
     gap_rate: GapRate = section(GapRate)
     safety: Safety = section(Safety)
@@ -423,6 +545,12 @@ class TestConfig(Section):
         if f_max >= 0.5 / dt:
             raise ConfigError("excitation.frequency_hz", f"highest harmonic {f_max} Hz is above the "
                                                           f"Nyquist frequency {0.5 / dt} Hz of run.dt = {dt}")
+        if self.excitation.kind == "random" and self.excitation.band_hz[1] >= 0.5 / dt:
+            raise ConfigError("excitation.band_hz", f"the band's top {self.excitation.band_hz[1]} Hz is above the "
+                                                     f"Nyquist frequency {0.5 / dt} Hz of run.dt = {dt}")
+        if self.compensator.kind != "harmonic" and self.reidentify.enabled:
+            raise ConfigError("reidentify.enabled", "re-identifies the harmonic filter's P_gu: only for "
+                                                    f"compensator.kind = 'harmonic', got {self.compensator.kind!r}")
 
     @property
     def n_theta(self) -> int:

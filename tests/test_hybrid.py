@@ -148,7 +148,7 @@ def test_log_holds_every_field_of_every_tick(numerical_cfg, numerical_p_gu, tmp_
 
 def test_fields_match_the_record():
     f = tick_fields(TickLayout(n_vir=1, n_iface=1, n_omega=1))
-    assert sum(x.size for x in f) == 26          # 23 scalars, 1 per virtual DOF, 2 for theta
+    assert sum(x.size for x in f) == 31          # 25 scalars, 1 per virtual DOF, 2 for theta, 3 for comp
     assert [x.name for x in f][:2] == ["t", "phase"]
 
 

@@ -624,7 +624,7 @@ def test_fields_table_in_docs_matches_the_code():
             if line.startswith("| `")]
     from controller.record import TICK_FIELDS, TickLayout
     from runner.build import tick_fields
-    sizes = {"1": "1", "vir": "n_vir", "iface": "n_iface", "theta": "2 n_Omega n_iface"}
+    sizes = {"1": "1", "vir": "n_vir", "iface": "n_iface", "theta": "2 n_Omega n_iface", "coef": "3 n_iface"}
     assert [(r[0].strip("`"), r[1], r[2]) for r in rows] == [(f.name, sizes[f.size], f.unit) for f in TICK_FIELDS]
     f = tick_fields(TickLayout(n_iface=2, n_vir=3, n_omega=4))
     by = {x.name: x.size for x in f}
