@@ -205,6 +205,8 @@ def _summarize(log) -> dict[str, Any]:
 def _fmt(x: Any) -> str:
     if isinstance(x, float):
         return f"{x:.6g}"
+    if isinstance(x, (list, tuple)):
+        return "[" + ", ".join("–" if v is None else _fmt(v) for v in x) + "]"
     return str(x)
 
 

@@ -39,7 +39,7 @@ from controller.record import ADAPTATION, IDENTIFICATION, STOPPED
 from rig.driver import Command, DriverError, RigDriver, SafetyStop, Status
 from rig.limits import FORCE, POSITION, VELOCITY, limit_flags
 from runner.build import build_controller, make_rig, p_gu_of, tick_fields, with_identification_error
-from runner.metrics import RunMetrics, demand_limit, y_amp_vir
+from runner.metrics import metrics_for, y_amp_vir
 from testconfig import TestConfig, dump_toml
 
 __all__ = ["RunResult", "run_hybrid_test", "BLOCK_TICKS"]
@@ -170,7 +170,7 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
             raise ValueError(f"identification: P_gu must be {n_theta}x{n_theta}, got shape {p_gu.shape}")
     rig = rig if rig is not None else make_rig(cfg, compiled=compiled)
     y_amp = y_amp_vir(cfg) if y_amp is None else float(y_amp)
-    metrics = RunMetrics(layout, dt, cfg.excitation.frequency_hz, y_amp=y_amp, demand_limit_m=demand_limit(cfg))
+    metrics = metrics_for(cfg, layout, y_amp)
     want_log = cfg.log.enabled if log is None else log
     logger = None
     log_path = None

@@ -33,6 +33,27 @@ when one is given, e.g. :func:`y_amp_vir`):
 * ``max_abs_u_m``, ``max_abs_y_exp_m``: the largest |demand| and |y_exp|.
 * ``reidentifications``: probes of the online re-identification that started;
   ``reidentify_refused``: it did not try (the probe could pass the demand limit).
+
+Tracking metrics, for every compensator kind alike (the field's, e.g. the RTHS benchmark of
+Silva et al., MSSP 135, 2020); the *tracking window* is the last :data:`TRACK_WINDOW_S` of the
+phase (at least :data:`FINAL_PERIODS` excitation periods, at most the phase):
+
+* ``gap_rms_over_vir``: RMS of the gap over RMS of ``y_vir``, the whole phase (all interface DOF
+  together); ``gap_rms_over_vir_final``: the same over the tracking window;
+  ``gap_peak_over_vir``: the largest |gap| over the largest |y_vir|, the whole phase.
+* ``tracking_delay_s``: the delay of ``y_exp`` behind ``y_vir`` over the tracking window, the lag of
+  the largest unbiased cross-correlation of the two (means removed) within +-half an excitation
+  period, refined by a parabola through its neighbours (:func:`tracking_delay`); positive: ``y_exp``
+  lags; None without a peak inside that range. With several interface DOF, the largest in magnitude.
+* ``harmonic_amp_error``, ``harmonic_phase_error_deg``: per basis harmonic ``k Omega_0`` (harmonic
+  excitation only), ``|Y_exp / Y_vir| - 1`` and ``angle(Y_exp / Y_vir)`` [deg] (negative: ``y_exp``
+  lags) of the harmonics fitted over the tracking window (:func:`controller.identification.fit_harmonics`);
+  the worst interface DOF; None where ``y_vir`` has no such harmonic.
+* ``pc_dissipated_j``: what the passivity controller took out of the virtual component, the last
+  ``pc_energy`` minus the last ``E_in`` (with ``[compensator.passivity]`` on).
+* Energy put out by the transfer system (``energy_outflow_j``), time to stability and (with the
+  run's stop reason) :func:`outcome` are the definitions above, for every kind: the violation
+  flag is ``P_in < P_lim`` whatever computes the demand.
 """
 from __future__ import annotations
 
@@ -41,12 +62,14 @@ from typing import Any
 
 import numpy as np
 
+from controller.identification import fit_harmonics
 from controller.record import ADAPTATION, TickLayout
 from controller.reference import harmonic_response
 from tickjit import njit
 
-__all__ = ["RunMetrics", "metrics_of_ticks", "y_amp_vir", "demand_limit", "outcome", "OUTCOMES", "FINAL_PERIODS",
-           "STABLE_TAIL_S", "GROWTH_FACTOR", "SYNC_GAP_REL"]
+__all__ = ["RunMetrics", "metrics_of_ticks", "metrics_for", "y_amp_vir", "demand_limit", "outcome", "OUTCOMES",
+           "FINAL_PERIODS", "STABLE_TAIL_S", "GROWTH_FACTOR", "SYNC_GAP_REL", "TRACK_WINDOW_S", "tracking_delay",
+           "harmonic_errors"]
 
 #: excitation periods at the end of the phase over which the final gap is taken
 FINAL_PERIODS = 4
@@ -58,6 +81,8 @@ GROWTH_FACTOR = 2.0
 SYNC_GAP_REL = 0.05
 #: how a run can end (:func:`outcome`)
 OUTCOMES = ("synchronized", "stable", "stopped safely", "unsafe")
+#: the tracking window: the last this many seconds of the phase [s] (at least FINAL_PERIODS periods)
+TRACK_WINDOW_S = 2.0
 _SATURATED = 1 << 5         # rig.driver.Status.DEMAND_SATURATED (the controller does not import the rig)
 
 
@@ -79,8 +104,16 @@ def outcome(stop_reason: str, metrics: dict, sync_gap_rel: float = SYNC_GAP_REL)
 
 
 def y_amp_vir(cfg) -> float:
-    """Amplitude of the virtual interface alone under the excitation [m], max_i |(G (K - W^2 M + j W D)^-1 F)_i|."""
+    """Amplitude of the virtual interface alone under the excitation [m], max_i |(G (K - W^2 M + j W D)^-1 F)_i|.
+
+    For a random excitation: sqrt(2) times its RMS response (the amplitude of a sinusoid of that
+    RMS), :func:`controller.excitation.response_rms` of the run's own sequence.
+    """
     M, D, K, G = cfg.virtual.arrays()
+    if cfg.excitation.kind != "harmonic":
+        from controller.excitation import response_rms, sequence_of
+        seq = sequence_of(cfg.excitation, cfg.run.dt, cfg.run.duration_s)
+        return float(math.sqrt(2.0) * np.max(response_rms(M, D, K, G, seq, cfg.run.dt)))
     X = harmonic_response(M, D, K, np.asarray(cfg.excitation.amplitude_n, dtype=float), cfg.omega0)
     return float(np.max(np.abs(G @ X)))
 
@@ -93,21 +126,25 @@ def demand_limit(cfg) -> float:
 
 
 # the accumulator's float state (NaN: not seen yet) and int state
-_T0, _T1, _PEAK, _MIN_P, _MIN_E, _MIN_NU, _MU, _E_LAST, _TV0, _TV1, _SAT, _MAX_U, _MAX_Y = range(13)
-_N, _NVIOL, _IN_PERIOD, _N_PERIODS, _TAIL_POS, _TAIL_FILL, _REID_LAST, _REID_N, _REID_REFUSED = range(9)
+(_T0, _T1, _PEAK, _MIN_P, _MIN_E, _MIN_NU, _MU, _E_LAST, _TV0, _TV1, _SAT, _MAX_U, _MAX_Y, _SG2, _SV2, _VPEAK,
+ _PCE_LAST) = range(17)
+(_N, _NVIOL, _IN_PERIOD, _N_PERIODS, _TAIL_POS, _TAIL_FILL, _REID_LAST, _REID_N, _REID_REFUSED, _TRK_POS,
+ _TRK_FILL) = range(11)
 
 
 @njit
-def _accumulate(rows, off, f, st, tail, pmax, pmin, periods, period, demand_limit_m):
+def _accumulate(rows, off, f, st, tail, pmax, pmin, periods, period, demand_limit_m, track):
     """Fold a block of tick rows into the accumulator (the one implementation of the metrics' bookkeeping).
 
     ``off`` = offsets [t, phase, status, power_in, energy_in, mu, nu, violation, gap, u, y_exp] and n_iface,
-    then the offset of the reidentify field.
+    then the offsets of the reidentify, y_vir and pc_energy fields. ``track`` is the tracking window's ring,
+    rows ``[t, y_vir..., y_exp...]``.
     Returns the number of adaptation rows taken; ``periods`` must have room for every period the block ends.
     """
     o_t, o_ph, o_st, o_p, o_e, o_mu, o_nu, o_v = off[0], off[1], off[2], off[3], off[4], off[5], off[6], off[7]
-    o_g, o_u, o_y, ni, o_re = off[8], off[9], off[10], off[11], off[12]
+    o_g, o_u, o_y, ni, o_re, o_yv, o_pce = off[8], off[9], off[10], off[11], off[12], off[13], off[14]
     L = tail.shape[0]
+    LT = track.shape[0]
     taken = 0
     for j in range(rows.shape[0]):
         row = rows[j]
@@ -120,6 +157,8 @@ def _accumulate(rows, off, f, st, tail, pmax, pmin, periods, period, demand_limi
         ag = 0.0
         au = 0.0
         ay = 0.0
+        tp = st[_TRK_POS]
+        track[tp, 0] = t
         for r in range(ni):
             g = row[o_g + r]
             a = abs(g)
@@ -127,6 +166,12 @@ def _accumulate(rows, off, f, st, tail, pmax, pmin, periods, period, demand_limi
                 ag = a
             au = max(au, abs(row[o_u + r]))
             ay = max(ay, abs(row[o_y + r]))
+            yv = row[o_yv + r]
+            f[_SG2] += g * g
+            f[_SV2] += yv * yv
+            f[_VPEAK] = max(f[_VPEAK], abs(yv))
+            track[tp, 1 + r] = yv
+            track[tp, 1 + ni + r] = row[o_y + r]
             tail[st[_TAIL_POS], r] = g
             if g > pmax[r]:
                 pmax[r] = g
@@ -140,6 +185,9 @@ def _accumulate(rows, off, f, st, tail, pmax, pmin, periods, period, demand_limi
         f[_MIN_NU] = min(f[_MIN_NU], row[o_nu])
         f[_MU] = row[o_mu]
         f[_E_LAST] = e
+        f[_PCE_LAST] = row[o_pce]
+        st[_TRK_POS] = (tp + 1) % LT
+        st[_TRK_FILL] = min(st[_TRK_FILL] + 1, LT)
         re = int(row[o_re])
         if re != st[_REID_LAST]:
             if re == 1:                       # controller.reidentify.PROBING: a probe started
@@ -188,24 +236,32 @@ class RunMetrics:
         Normalization of the ``*_rel`` metrics [m].
     demand_limit_m : float, optional
         Demand at which the rig saturates [m] (inf: only the status flag counts).
+    harmonic : bool, optional
+        The excitation is harmonic (the harmonic errors are defined). Default True.
+    passivity : bool, optional
+        The passivity controller is on (``pc_dissipated_j`` is defined). Default False.
     """
 
     def __init__(self, layout: TickLayout, dt: float, frequency_hz: float, y_amp: float | None = None,
-                 demand_limit_m: float = math.inf):
+                 demand_limit_m: float = math.inf, harmonic: bool = True, passivity: bool = False):
         self.layout = layout
         self.dt = float(dt)
+        self.frequency_hz = float(frequency_hz)
         self.period = max(1, int(round(1.0 / (frequency_hz * dt))))
         self.y_amp = y_amp
         self.demand_limit_m = float(demand_limit_m)
+        self.harmonic, self.passivity = bool(harmonic), bool(passivity)
         o = layout.offset
         n = layout.n_iface
         self._off = np.array([o["t"], o["phase"], o["status"], o["power_in"], o["energy_in"], o["mu"], o["nu"],
-                              o["violation"], o["gap"], o["u"], o["y_exp"], n, o["reidentify"]], dtype=np.int64)
-        self._f = np.full(13, np.nan)
-        self._f[[_PEAK, _MIN_E, _MAX_U, _MAX_Y]] = 0.0
+                              o["violation"], o["gap"], o["u"], o["y_exp"], n, o["reidentify"], o["y_vir"],
+                              o["pc_energy"]], dtype=np.int64)
+        self._f = np.full(17, np.nan)
+        self._f[[_PEAK, _MIN_E, _MAX_U, _MAX_Y, _SG2, _SV2, _VPEAK]] = 0.0
         self._f[_MIN_P] = np.inf
         self._f[_MIN_NU] = 1.0
-        self._st = np.zeros(9, dtype=np.int64)
+        self._st = np.zeros(11, dtype=np.int64)
+        self._track = np.zeros((max(FINAL_PERIODS * self.period, int(round(TRACK_WINDOW_S / self.dt))), 1 + 2 * n))
         self._tail = np.zeros((FINAL_PERIODS * self.period, n))
         self._pmax = np.full(n, -np.inf)         # the current period's running max / min of the gap
         self._pmin = np.full(n, np.inf)
@@ -217,7 +273,7 @@ class RunMetrics:
         if need > len(self._periods):
             self._periods = np.concatenate([self._periods, np.zeros(max(need, 2 * len(self._periods)))])
         _accumulate(np.ascontiguousarray(rows), self._off, self._f, self._st, self._tail, self._pmax, self._pmin,
-                    self._periods, self.period, self.demand_limit_m)
+                    self._periods, self.period, self.demand_limit_m, self._track)
 
     def result(self) -> dict[str, Any]:
         """The metrics (JSON-ready: None where undefined)."""
@@ -265,6 +321,7 @@ class RunMetrics:
             "reidentifications": int(st[_REID_N]),
             "reidentify_refused": bool(st[_REID_REFUSED]),
         })
+        out.update(self._tracking())
         if self.y_amp:
             out["y_amp_m"] = self.y_amp
             for k in ("peak_gap", "final_gap", "final_gap_offset", "peak_period_gap", "min_period_gap"):
@@ -273,10 +330,113 @@ class RunMetrics:
         return {k: (None if isinstance(v, float) and not math.isfinite(v) and k != "peak_gap_m" else v)
                 for k, v in out.items()}
 
+    def _tracking(self) -> dict[str, Any]:
+        """The tracking metrics (module docstring) from the sums and the tracking window."""
+        f, st = self._f, self._st
+        ni = self.layout.n_iface
+        out: dict[str, Any] = {
+            "gap_rms_over_vir": math.sqrt(f[_SG2] / f[_SV2]) if f[_SV2] > 0 else None,
+            "gap_peak_over_vir": float(f[_PEAK] / f[_VPEAK]) if f[_VPEAK] > 0 else None,
+            "gap_rms_over_vir_final": None, "tracking_delay_s": None,
+            "harmonic_amp_error": None, "harmonic_phase_error_deg": None,
+            "pc_dissipated_j": float(f[_PCE_LAST] - f[_E_LAST]) if self.passivity else None}
+        fill, pos = int(st[_TRK_FILL]), int(st[_TRK_POS])
+        w = np.roll(self._track, -pos, axis=0)[len(self._track) - fill:]      # oldest first
+        t, yv, ye = w[:, 0], w[:, 1:1 + ni], w[:, 1 + ni:]
+        if not (len(w) > 8 and np.all(np.isfinite(w))):
+            return out
+        v2 = float(np.sum(yv ** 2))
+        if v2 > 0:
+            out["gap_rms_over_vir_final"] = math.sqrt(float(np.sum((yv - ye) ** 2)) / v2)
+        lags = [tracking_delay(yv[:, r], ye[:, r], self.dt, max(1, int(round(0.5 / (self.frequency_hz * self.dt)))))
+                for r in range(ni)]
+        lags = [x for x in lags if x is not None]
+        if lags:
+            out["tracking_delay_s"] = max(lags, key=abs)
+        if self.harmonic:
+            n_om = self.layout.n_omega
+            if len(w) >= 1 + 2 * n_om:
+                amp, ph = harmonic_errors(t - t[0], yv, ye, 2 * math.pi * self.frequency_hz * np.arange(1, n_om + 1))
+                out["harmonic_amp_error"], out["harmonic_phase_error_deg"] = amp, ph
+        return out
+
     @property
     def period_gap_m(self) -> np.ndarray:
         """Half the peak-to-peak gap of each whole excitation period so far [m] (the learning curve)."""
         return self._periods[:int(self._st[_N_PERIODS])].copy()
+
+
+def tracking_delay(y_vir: np.ndarray, y_exp: np.ndarray, dt: float, max_lag: int) -> float | None:
+    """The delay of ``y_exp`` behind ``y_vir`` [s] by cross-correlation (None if either is constant).
+
+    With ``a``, ``b`` the two signals less their means, the normalized cross-correlation over the
+    samples the two overlap at lag ``l`` ::
+
+        rho(l) = sum_n a[n] b[n + l] / sqrt(sum_n a[n]^2 sum_n b[n + l]^2)
+
+    (1 exactly at the shift of a shifted copy, where a plain correlation's peak moves with the
+    edges of the window), for ``|l| <= min(max_lag, N / 4)`` samples; the lag of its largest
+    value, refined by the vertex of the parabola through it and its neighbours, times ``dt``; None
+    when the largest value is at an end of the range (no peak within it).
+    """
+    a = np.asarray(y_vir, dtype=float) - np.mean(y_vir)
+    b = np.asarray(y_exp, dtype=float) - np.mean(y_exp)
+    n = len(a)
+    if n < 8 or not np.any(a) or not np.any(b):
+        return None
+    L = int(max(1, min(max_lag, n // 4)))
+    nfft = 1 << int(math.ceil(math.log2(2 * n)))
+    c = np.fft.irfft(np.fft.rfft(b, nfft) * np.conj(np.fft.rfft(a, nfft)), nfft)
+    lags = np.arange(-L, L + 1)
+    ca = np.concatenate([[0.0], np.cumsum(a * a)])      # ca[m] = sum_{n < m} a[n]^2
+    cb = np.concatenate([[0.0], np.cumsum(b * b)])
+    pos = lags >= 0
+    # overlap at lag l >= 0: a[0 : n - l], b[l : n]; at l < 0: a[-l : n], b[0 : n + l]
+    ea = np.where(pos, ca[n - np.abs(lags)], ca[n] - ca[np.abs(lags)])
+    eb = np.where(pos, cb[n] - cb[np.abs(lags)], cb[n - np.abs(lags)])
+    den = np.sqrt(ea * eb)
+    vals = np.divide(c[lags % nfft], den, out=np.zeros(len(lags)), where=den > 0)
+    j = int(np.argmax(vals))
+    if j == 0 or j == len(vals) - 1:
+        return None                                   # no peak inside the range: no delay to tell
+    shift = 0.0
+    curv = vals[j - 1] - 2.0 * vals[j] + vals[j + 1]
+    if curv < 0:
+        shift = 0.5 * (vals[j - 1] - vals[j + 1]) / curv
+    return float((lags[j] + shift) * dt)
+
+
+def harmonic_errors(t: np.ndarray, y_vir: np.ndarray, y_exp: np.ndarray, omegas: np.ndarray):
+    """Amplitude and phase error of ``y_exp`` against ``y_vir`` at each of ``omegas`` [rad/s].
+
+    ``y_vir``, ``y_exp``: ``(N, n_iface)``. Both are fitted with an offset and the harmonics
+    (:func:`controller.identification.fit_harmonics`); ``E = Y_exp / Y_vir``, the amplitude error
+    ``|E| - 1`` and the phase error ``angle(E)`` [deg], for each harmonic the interface DOF with
+    the largest magnitude of each. A harmonic ``y_vir`` lacks (below 1e-9 of its largest) is None.
+    Returns two lists, one entry per harmonic.
+    """
+    cv = np.atleast_2d(fit_harmonics(t, y_vir, omegas).reshape(len(omegas), -1))
+    ce = np.atleast_2d(fit_harmonics(t, y_exp, omegas).reshape(len(omegas), -1))
+    big = np.max(np.abs(cv))
+    amp, ph = [], []
+    for h in range(len(omegas)):
+        ok = np.abs(cv[h]) > 1e-9 * big
+        if big == 0 or not np.any(ok):
+            amp.append(None)
+            ph.append(None)
+            continue
+        e = ce[h][ok] / cv[h][ok]
+        a = np.abs(e) - 1.0
+        p = np.degrees(np.angle(e))
+        amp.append(float(a[np.argmax(np.abs(a))]))
+        ph.append(float(p[np.argmax(np.abs(p))]))
+    return amp, ph
+
+
+def metrics_for(cfg, layout: TickLayout, y_amp: float | None = None) -> RunMetrics:
+    """The :class:`RunMetrics` of a configuration's run: the loop's and the log's (:func:`metrics_of_ticks`)."""
+    return RunMetrics(layout, cfg.run.dt, cfg.excitation.frequency_hz, y_amp=y_amp, demand_limit_m=demand_limit(cfg),
+                      harmonic=cfg.excitation.kind == "harmonic", passivity=cfg.compensator.passivity.enabled)
 
 
 def metrics_of_ticks(ticks: dict[str, np.ndarray], cfg, y_amp: float | None = None) -> dict[str, Any]:
@@ -287,6 +447,6 @@ def metrics_of_ticks(ticks: dict[str, np.ndarray], cfg, y_amp: float | None = No
     for name in layout.offset:
         if name in ticks:
             rows[:, layout.slice(name)] = np.asarray(ticks[name], dtype=float).reshape(n, -1)
-    m = RunMetrics(layout, cfg.run.dt, cfg.excitation.frequency_hz, y_amp=y_amp, demand_limit_m=demand_limit(cfg))
+    m = metrics_for(cfg, layout, y_amp)
     m.add(rows)
     return m.result()
