@@ -79,7 +79,7 @@ def kernel_of(c: HybridController) -> K.CtrlKernel:
                       ("O_GAMMA", "gamma"), ("O_NU", "nu"), ("O_AMU", "a_mu"), ("O_AGAM", "a_gamma"),
                       ("O_VIOL", "violation"), ("O_THETA", "theta"), ("O_EOBS", "energy_obs"),
                       ("O_REID", "reidentify"), ("O_COMP", "comp"), ("O_PCA", "pc_alpha"), ("O_PCE", "pc_energy")):
-        i[getattr(K, "I_" + name)] = o[key]
+        i[getattr(K, "I_" + name)] = o.get(key, -1)       # -1: the field is not in this run's record
     s = np.zeros(K.S_SIZE)
     s[K.S_P_IN], s[K.S_E_IN], s[K.S_MU], s[K.S_GAMMA] = c.monitor.p_in, c.monitor.e_in, c.mu, c.gamma
     s[K.S_MU_BAR], s[K.S_NU], s[K.S_A_MU], s[K.S_A_GAMMA] = c.mu_bar, c.nu, sup.a_mu, sup.a_gamma

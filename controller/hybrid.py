@@ -158,7 +158,8 @@ class HybridController:
         self._no_coef = np.zeros(3 * n)
         self.ydot = np.zeros(n)
         #: where the controller's signals go in a tick's row (controller.record)
-        self.layout = TickLayout(virtual.n_dof, n, len(self.omegas))
+        self.layout = TickLayout(virtual.n_dof, n, len(self.omegas), compensator=self.comp is not None,
+                                 passivity=self.pc is not None)
         self._fill = self._row_writer()
 
     # -- phases --------------------------------------------------------------
@@ -230,7 +231,8 @@ class HybridController:
         vectors = [(self.layout.slice(k), k) for k in ("f_ext", "y_vir", "y_exp", "gap", "gap_rate", "force",
                                                        "u", "u_ff")]
         s_theta = self.layout.slice("theta")
-        s_comp, o_pca, o_pce = self.layout.slice("comp"), ofs["pc_alpha"], ofs["pc_energy"]
+        s_comp = self.layout.slice("comp") if "comp" in ofs else None          # only in runs that have them
+        o_pca, o_pce = ofs.get("pc_alpha"), ofs.get("pc_energy")
         attr = {"power_in": "p_in", "energy_in": "e_in", "y_exp": "_y_exp", "force": "_force"}
         names = [(o, attr.get(k, k)) for o, k in scalars]
         vnames = [(s, attr.get(k, k)) for s, k in vectors]
@@ -249,9 +251,11 @@ class HybridController:
             for s, a in vnames:
                 row[s] = getattr(self, a)
             row[s_theta] = self.theta
-            row[s_comp] = coef
-            row[o_pca] = pc.alpha if pc is not None else 0.0
-            row[o_pce] = pc.energy if pc is not None else 0.0
+            if s_comp is not None:
+                row[s_comp] = coef
+            if o_pca is not None:
+                row[o_pca] = pc.alpha
+                row[o_pce] = pc.energy
 
         return fill
 

@@ -868,10 +868,12 @@ def _fill(k: CtrlKernel, y_exp: np.ndarray, force: np.ndarray, row: np.ndarray) 
     row[i[I_O_REID]] = float(n[N_RE_STATE])
     for q in range(k.theta.shape[0]):
         row[i[I_O_THETA] + q] = k.theta[q]
-    for q in range(3 * ni):
-        row[i[I_O_COMP] + q] = k.coef[q]
-    row[i[I_O_PCA]] = s[S_PC_ALPHA]
-    row[i[I_O_PCE]] = s[S_PC_E]
+    if i[I_O_COMP] >= 0:                      # only in the record of a run that has them
+        for q in range(3 * ni):
+            row[i[I_O_COMP] + q] = k.coef[q]
+    if i[I_O_PCA] >= 0:
+        row[i[I_O_PCA]] = s[S_PC_ALPHA]
+        row[i[I_O_PCE]] = s[S_PC_E]
 
 
 @njit

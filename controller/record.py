@@ -7,7 +7,11 @@ and the runner's (time, phase, rig status, timing) all derive from it, and
 so do the values of a tick outside any phase (:meth:`TickLayout.rest_row`).
 
 Sizes: ``"1"`` a scalar, ``"vir"`` one per virtual DOF, ``"iface"`` one per
-interface DOF, ``"theta"`` ``2 n_omega n_iface``, ``"coef"`` ``3 n_iface``. docs/logging.md shows the
+interface DOF, ``"theta"`` ``2 n_omega n_iface``, ``"coef"`` ``3 n_iface``.
+A field with a ``when`` is in a row only when its run has that part:
+``"compensator"`` a compensator kind other than the harmonic filter,
+``"passivity"`` the passivity controller; so the default run's record (and
+its log's schema, and what each tick writes) is what it was before they came. docs/logging.md shows the
 same table (a test keeps them in sync).
 """
 from __future__ import annotations
@@ -24,13 +28,14 @@ IDENTIFICATION, ADAPTATION, STOPPED = 0, 1, 2
 
 @dataclass(frozen=True)
 class TickField:
-    """One field of the tick record: name, size kind, SI unit, meaning, value outside a phase."""
+    """One field of the tick record: name, size kind, SI unit, meaning, value outside a phase, and when present."""
 
     name: str
     size: str
     unit: str
     description: str
     rest: float = 0.0
+    when: str = ""           # "": always; "compensator" / "passivity": only in runs that have one
 
 
 TICK_FIELDS: tuple[TickField, ...] = (
@@ -58,10 +63,12 @@ TICK_FIELDS: tuple[TickField, ...] = (
                                       "3 done, 4 refused"),
     TickField("theta", "theta", "m", "filter coefficients [cos_1, sin_1, ...], each block n_iface long"),
     TickField("comp", "coef", "-", "compensator coefficients, 3 per interface DOF: ats [a0, a1 s, a2 s^2], "
-                                   "polynomial [delay s, delay / step, 0], gain [g, 0, 0]; 0 for harmonic, none"),
-    TickField("pc_alpha", "1", "N s/m", "damping of the passivity controller at the virtual interface (0 while off)"),
-    TickField("pc_energy", "1", "J", "energy of the passivity observer, E_in plus the controller's dissipation "
-                                     "(0 while off)"),
+                                   "polynomial [delay s, delay / step, 0], gain [g, 0, 0]; 0 for none",
+              when="compensator"),
+    TickField("pc_alpha", "1", "N s/m", "damping of the passivity controller at the virtual interface",
+              when="passivity"),
+    TickField("pc_energy", "1", "J", "energy of the passivity observer, E_in plus the controller's dissipation",
+              when="passivity"),
     TickField("status", "1", "-", "rig status flags (rig.driver.Status)"),
     TickField("lateness", "1", "s", "tick start minus its deadline (real time only)"),
     TickField("compute_time", "1", "s", "time from tick start to command written"),
@@ -74,6 +81,10 @@ class TickLayout:
     Parameters
     ----------
     n_vir, n_iface, n_omega : virtual DOF, interface DOF, harmonics in the basis.
+    compensator : bool
+        The run has a compensator kind other than the harmonic filter (the ``comp`` field).
+    passivity : bool
+        The run has the passivity controller (``pc_alpha``, ``pc_energy``).
 
     Attributes
     ----------
@@ -85,25 +96,30 @@ class TickLayout:
         Field name -> number of values.
     """
 
-    def __init__(self, n_vir: int = 1, n_iface: int = 1, n_omega: int = 1):
+    def __init__(self, n_vir: int = 1, n_iface: int = 1, n_omega: int = 1, compensator: bool = False,
+                 passivity: bool = False):
         self.n_vir, self.n_iface, self.n_omega = int(n_vir), int(n_iface), int(n_omega)
+        self.compensator, self.passivity = bool(compensator), bool(passivity)
         sizes = {"1": 1, "vir": self.n_vir, "iface": self.n_iface, "theta": 2 * self.n_omega * self.n_iface,
                  "coef": 3 * self.n_iface}
+        present = {"": True, "compensator": self.compensator, "passivity": self.passivity}
+        self._fields = tuple(f for f in TICK_FIELDS if present[f.when])
         self.offset: dict[str, int] = {}
         self.size: dict[str, int] = {}
         o = 0
-        for f in TICK_FIELDS:
+        for f in self._fields:
             self.offset[f.name] = o
             self.size[f.name] = sizes[f.size]
             o += sizes[f.size]
         self.width = o
         self._rest = np.zeros(o)
-        for f in TICK_FIELDS:
+        for f in self._fields:
             a = self.offset[f.name]
             self._rest[a:a + self.size[f.name]] = f.rest
 
     def __repr__(self) -> str:
-        return f"TickLayout(n_vir={self.n_vir}, n_iface={self.n_iface}, n_omega={self.n_omega}; width {self.width})"
+        return (f"TickLayout(n_vir={self.n_vir}, n_iface={self.n_iface}, n_omega={self.n_omega}, "
+                f"compensator={self.compensator}, passivity={self.passivity}; width {self.width})")
 
     def slice(self, name: str) -> slice:
         """The row slice of field ``name``."""
@@ -112,7 +128,7 @@ class TickLayout:
 
     def fields(self) -> list[tuple[str, int, str, str]]:
         """``(name, size, unit, description)`` of every field, in row order (the log's schema)."""
-        return [(f.name, self.size[f.name], f.unit, f.description) for f in TICK_FIELDS]
+        return [(f.name, self.size[f.name], f.unit, f.description) for f in self._fields]
 
     def new_row(self) -> np.ndarray:
         """A row holding the values of a tick outside any phase."""
@@ -126,7 +142,7 @@ class TickLayout:
     def columns(self, rows: np.ndarray) -> dict[str, np.ndarray]:
         """Views of an ``(n, width)`` block by field: ``(n,)`` for size 1, ``(n, size)`` otherwise."""
         out = {}
-        for f in TICK_FIELDS:
+        for f in self._fields:
             s = self.slice(f.name)
             out[f.name] = rows[:, s.start] if self.size[f.name] == 1 else rows[:, s]
         return out

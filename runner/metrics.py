@@ -185,7 +185,8 @@ def _accumulate(rows, off, f, st, tail, pmax, pmin, periods, period, demand_limi
         f[_MIN_NU] = min(f[_MIN_NU], row[o_nu])
         f[_MU] = row[o_mu]
         f[_E_LAST] = e
-        f[_PCE_LAST] = row[o_pce]
+        if o_pce >= 0:                        # the passivity controller's field, in runs that have it
+            f[_PCE_LAST] = row[o_pce]
         st[_TRK_POS] = (tp + 1) % LT
         st[_TRK_FILL] = min(st[_TRK_FILL] + 1, LT)
         re = int(row[o_re])
@@ -255,9 +256,9 @@ class RunMetrics:
         n = layout.n_iface
         self._off = np.array([o["t"], o["phase"], o["status"], o["power_in"], o["energy_in"], o["mu"], o["nu"],
                               o["violation"], o["gap"], o["u"], o["y_exp"], n, o["reidentify"], o["y_vir"],
-                              o["pc_energy"]], dtype=np.int64)
+                              o.get("pc_energy", -1)], dtype=np.int64)
         self._f = np.full(17, np.nan)
-        self._f[[_PEAK, _MIN_E, _MAX_U, _MAX_Y, _SG2, _SV2, _VPEAK]] = 0.0
+        self._f[[_PEAK, _MIN_E, _MAX_U, _MAX_Y, _SG2, _SV2, _VPEAK, _PCE_LAST]] = 0.0
         self._f[_MIN_P] = np.inf
         self._f[_MIN_NU] = 1.0
         self._st = np.zeros(11, dtype=np.int64)
@@ -441,7 +442,8 @@ def metrics_for(cfg, layout: TickLayout, y_amp: float | None = None) -> RunMetri
 
 def metrics_of_ticks(ticks: dict[str, np.ndarray], cfg, y_amp: float | None = None) -> dict[str, Any]:
     """:class:`RunMetrics` of a whole log's tick arrays (``runlog.read_ticks``) and its configuration."""
-    layout = TickLayout(cfg.virtual.n_dof, cfg.virtual.n_iface, cfg.adaptation.n_harmonics)
+    layout = TickLayout(cfg.virtual.n_dof, cfg.virtual.n_iface, cfg.adaptation.n_harmonics,
+                        compensator=cfg.compensator.kind != "harmonic", passivity=cfg.compensator.passivity.enabled)
     n = len(ticks["t"])
     rows = np.zeros((n, layout.width))
     for name in layout.offset:

@@ -178,7 +178,7 @@ def test_the_passivity_controller_in_the_loop_on_a_delayed_spring(numerical_cfg)
     from controller.compiled import CompiledController
     from controller.hybrid import HybridController
     from runner.build import build_controller
-    rows = {}
+    rows, layouts = {}, {}
     for name, extra in (("off", ()), ("on", ("compensator.passivity.enabled=true", "compensator.passivity.alpha_max=inf"))):
         cfg = numerical_cfg('compensator.kind="none"', *extra)
         for compiled in (False, True):
@@ -195,12 +195,13 @@ def test_the_passivity_controller_in_the_loop_on_a_delayed_spring(numerical_cfg)
                 u_hist.append(float(u[0]))
                 out.append(row.copy())
             rows[name, compiled] = np.array(out)
-    lay = c.layout
+            layouts[name] = c.layout
+    assert "pc_energy" not in layouts["off"].offset                      # only in a run that has the controller
     for compiled in (False, True):
         off, on = rows["off", compiled], rows["on", compiled]
-        assert np.min(off[:, lay.offset["energy_in"]]) < -1e-3           # an active interface
-        assert np.min(on[:, lay.offset["pc_energy"]]) >= 0.0
-        assert np.max(on[:, lay.offset["pc_alpha"]]) > 0.0
+        assert np.min(off[:, layouts["off"].offset["energy_in"]]) < -1e-3  # an active interface
+        assert np.min(on[:, layouts["on"].offset["pc_energy"]]) >= 0.0
+        assert np.max(on[:, layouts["on"].offset["pc_alpha"]]) > 0.0
     np.testing.assert_allclose(rows["on", True], rows["on", False], rtol=0, atol=1e-12 * np.abs(rows["on", False]).max())
 
 

@@ -148,7 +148,9 @@ def test_log_holds_every_field_of_every_tick(numerical_cfg, numerical_p_gu, tmp_
 
 def test_fields_match_the_record():
     f = tick_fields(TickLayout(n_vir=1, n_iface=1, n_omega=1))
-    assert sum(x.size for x in f) == 31          # 25 scalars, 1 per virtual DOF, 2 for theta, 3 for comp
+    assert sum(x.size for x in f) == 26          # 23 scalars, 1 per virtual DOF, 2 for theta
+    g = tick_fields(TickLayout(n_vir=1, n_iface=2, n_omega=1, compensator=True, passivity=True))
+    assert {x.name: x.size for x in g}.items() >= {"comp": 6, "pc_alpha": 1, "pc_energy": 1}.items()
     assert [x.name for x in f][:2] == ["t", "phase"]
 
 

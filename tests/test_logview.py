@@ -48,7 +48,7 @@ def run_log(tmp_path_factory):
         for i in range(N):
             row = []
             for f in fields:
-                row += theta[i].tolist() if f.name == "theta" else [cols[f.name][i]] * f.size
+                row += theta[i].tolist() if f.name == "theta" else [cols[f.name][i]]
             lg.record(*row)
             if i in (0, 1000):
                 lg.event(t[i], "phase", f"phase {cols['phase'][i]:g}")
@@ -156,7 +156,7 @@ def test_export_all_fields_to_stdout_with_window(run_log, capsys):
     assert rc == 0, err
     rows = list(csv.reader(io.StringIO(out)))
     assert rows[0][:3] == ["t", "phase", "f_ext"] and rows[0][-1] == "compute_time"
-    assert "theta[3]" in rows[0] and len(rows[0]) == 33  # 26 scalars + theta[4] + comp[3]
+    assert "theta[3]" in rows[0] and len(rows[0]) == 28  # 24 scalars + theta[4]
     assert len(rows) - 1 == 10  # t = 1.000 .. 1.009
 
 

@@ -57,7 +57,7 @@ def test_amplitude_and_phase_error_at_each_harmonic():
 
 
 def test_rms_peak_and_dissipation_of_scripted_rows():
-    lay = TickLayout(1, 1, 1)
+    lay = TickLayout(1, 1, 1, passivity=True)
     dt, n = 1e-3, 6000
     t = np.arange(n) * dt
     rows = np.zeros((n, lay.width))
