@@ -10,6 +10,8 @@ The layers (docs/design.md):
   never ``controller`` or ``runner``;
 * ``runlog`` - the MCAP log: ``tickjit`` only;
 * ``runner`` - builds and runs a test: the only package that sees controller, rig and log together;
+* ``twin`` - the digital twin (calibration from logs): ``testconfig``, ``models_mjcf``, ``rig``, ``runlog``,
+  ``tickjit``; never ``controller`` or ``runner``;
 * ``rigcli``, ``experiments``, ``benchmarks``, ``tests`` - the users of all the above.
 """
 from __future__ import annotations
@@ -22,7 +24,7 @@ import pytest
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 OURS = {"testconfig", "tickjit", "models_mjcf", "controller", "rig", "runlog", "runner", "rigcli", "experiments",
-        "benchmarks", "tests"}
+        "benchmarks", "tests", "twin"}
 
 #: package -> the packages of ours it may import
 ALLOWED = {
@@ -33,8 +35,9 @@ ALLOWED = {
     "rig": {"testconfig", "models_mjcf", "tickjit"},
     "runlog": {"tickjit"},
     "runner": {"testconfig", "models_mjcf", "controller", "rig", "runlog", "tickjit"},
-    "rigcli": {"testconfig", "models_mjcf", "controller", "rig", "runlog", "runner", "tickjit"},
-    "experiments": {"testconfig", "models_mjcf", "controller", "rig", "runlog", "runner", "rigcli", "tickjit"},
+    "twin": {"testconfig", "models_mjcf", "rig", "runlog", "tickjit"},
+    "rigcli": {"testconfig", "models_mjcf", "controller", "rig", "runlog", "runner", "tickjit", "twin"},
+    "experiments": {"testconfig", "models_mjcf", "controller", "rig", "runlog", "runner", "rigcli", "tickjit", "twin"},
 }
 #: modules no algorithm may touch: no MuJoCo, sockets, clocks, files or processes in controller/
 NO_IO = {"mujoco", "socket", "select", "time", "os", "pathlib", "subprocess", "io", "shutil", "tempfile",
