@@ -25,6 +25,8 @@ SUBCOMMANDS: dict[str, str] = {
     "sweep": "rigcli.sweep",
     "log": "rigcli.log",
     "characterize": "rigcli.characterize",
+    "excite": "rigcli.excite",
+    "calibrate": "rigcli.calibrate",
     "serve": "rigcli.serve",
     "conformance": "rigcli.conformance",
     "render": "rigcli.render",
