@@ -744,9 +744,13 @@ def _passivity(k: CtrlKernel, p_in: float) -> None:
     s[S_PC_E] = e
 
 
-@njit
+@njit(inline="always")
 def tick(k: CtrlKernel, y_exp: np.ndarray, force: np.ndarray, row: np.ndarray) -> None:
-    """One control tick (HybridController.step): the demand goes to ``k.u``, the signals into ``row``."""
+    """One control tick (HybridController.step): the demand goes to ``k.u``, the signals into ``row``.
+
+    Inlined into the runner's compiled loop (runner.kernel.run_block): a call passes the kernel's
+    named tuple of arrays by value, which cost more than the tick's own branches.
+    """
     f, i, s, n = k.f, k.i, k.s, k.n
     kk = n[N_K]
     dt = f[F_DT]

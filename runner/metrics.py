@@ -187,8 +187,10 @@ def _accumulate(rows, off, f, st, tail, pmax, pmin, periods, period, demand_limi
         f[_E_LAST] = e
         if o_pce >= 0:                        # the passivity controller's field, in runs that have it
             f[_PCE_LAST] = row[o_pce]
-        st[_TRK_POS] = (tp + 1) % LT
-        st[_TRK_FILL] = min(st[_TRK_FILL] + 1, LT)
+        tp += 1
+        st[_TRK_POS] = tp if tp < LT else 0
+        if st[_TRK_FILL] < LT:
+            st[_TRK_FILL] += 1
         re = int(row[o_re])
         if re != st[_REID_LAST]:
             if re == 1:                       # controller.reidentify.PROBING: a probe started
