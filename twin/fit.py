@@ -482,11 +482,13 @@ def calibrate(logs: list[IdentLog], rig, specs: list[ParamSpec], options: FitOpt
             # a bandwidth's lag and a delay are one valley below the band: the delays come first, alone
             prob.free[lags] = False
         gain = 1.0
+        solved = 0
         for rounds in range(1, opt.max_rounds + 1):
             change = prob.reweight(x) if rounds > 1 else 0.0
             if rounds > 1 and gain < 0.05 and change < 1.0:
                 break                      # the weights have settled and the last round gained little
             x, c0, c1 = prob.solve(x, opt.max_nfev if rounds == 1 else max(4, opt.max_nfev // 2))
+            solved = rounds
             gain = 1.0 - c1 / c0 if c0 > 0 else 0.0
             report(f"round {rounds}", c0, c1, change)
             if rounds == 1 and delays:
@@ -561,12 +563,12 @@ def calibrate(logs: list[IdentLog], rig, specs: list[ParamSpec], options: FitOpt
                 interval[s.name] = (min(a, b), max(a, b)) if x[j] - h > 0 else (min(a, b), math.inf)
             else:
                 ci[s.name] = h * abs(s.from_x(x[j] + 1.0) - s.from_x(x[j]))
-                interval[s.name] = (v - ci[s.name], v + ci[s.name])
+                interval[s.name] = (max(v - ci[s.name], s.lower), min(v + ci[s.name], s.upper))
         cal = Calibration(
             specs=specs, start={s.name: s.start for s in specs}, values=values, ci=ci, ci_jacobian=ci_jac,
             interval=interval,
             corr_names=[s.name for s in prob.cont], corr=corr, identifiable={}, reason={}, derived={}, rms={},
-            logs=logs, traces={}, sensors={}, s2=s2, jacobian=None, residual=r, segments=[], block=block, n_residual=n_res, nfev=prob.nfev, rounds=rounds,
+            logs=logs, traces={}, sensors={}, s2=s2, jacobian=None, residual=r, segments=[], block=block, n_residual=n_res, nfev=prob.nfev, rounds=solved,
             wall_s=0.0, options=opt)
         for j, s in enumerate(prob.cont):
             others = [(abs(corr[j, i]), cal.corr_names[i]) for i in range(p) if i != j and np.isfinite(corr[j, i])]

@@ -35,6 +35,15 @@ def fmt(v: float, digits: int = 5) -> str:
     return f"{v:.{digits}g}"
 
 
+def _rel(path) -> str:
+    """A path relative to the working directory when it lies below it."""
+    p = pathlib.Path(path).resolve()
+    try:
+        return str(p.relative_to(pathlib.Path.cwd()))
+    except ValueError:
+        return str(p)
+
+
 def _short(name: str) -> str:
     return name.replace("actuator.guide_friction.", "friction.").replace("tendon.spring_*.", "springs.")
 
@@ -128,12 +137,15 @@ def _plot_log(cal, lg, path: pathlib.Path) -> None:
     FigureCanvasAgg(fig)
     ax = fig.subplots(2, 2, sharex=True)
     v = lg.valid
+    st = max(1, lg.n // 6000)                # a trace of at most ~6000 points: the figure, not the data
+    t = t[::st]
     for col, (meas, key, unit, scale, label) in enumerate(((lg.y, "y", "mm", 1e3, "position y_exp"),
                                                          (lg.f, "f", "N", 1.0, "force"))):
         a = ax[0, col]
-        a.plot(t[v], meas[v] * scale, color="0.55", lw=0.8, label="logged")
-        a.plot(t, tr[f"{key}_start"] * scale, color="C3", lw=0.8, alpha=0.8, label="start model")
-        a.plot(t, tr[f"{key}_final"] * scale, color="C0", lw=0.8, ls="--", label="calibrated twin")
+        vs = v[::st]
+        a.plot(t[vs], meas[::st][vs] * scale, color="0.55", lw=0.8, label="logged")
+        a.plot(t, tr[f"{key}_start"][::st] * scale, color="C3", lw=0.8, alpha=0.8, label="start model")
+        a.plot(t, tr[f"{key}_final"][::st] * scale, color="C0", lw=0.8, ls="--", label="calibrated twin")
         a.set_ylabel(f"{label} [{unit}]")
         a.grid(True, alpha=0.3)
         a.legend(fontsize=7, loc="upper right")
@@ -141,7 +153,7 @@ def _plot_log(cal, lg, path: pathlib.Path) -> None:
         for which, color, lab in (("start", "C3", "start model"), ("final", "C0", "calibrated twin")):
             e = np.where(v, meas - tr[f"{key}_{which}"], 0.0)
             rms = cal.rms[lg.name]["position" if key == "y" else "force"][which]
-            b.plot(t, sosfiltfilt(sos, e) * scale, color=color, lw=0.8,
+            b.plot(t, sosfiltfilt(sos, e)[::st] * scale, color=color, lw=0.8,
                    label=f"{lab}: rms {rms * scale:.3g} {unit} (band < {fc:.0f} Hz)")
         b.set_ylabel(f"residual, logged - model [{unit}]")
         b.set_xlabel("rig time [s]")
@@ -185,12 +197,16 @@ def _plot_params(cal, path: pathlib.Path, truth: dict | None) -> None:
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()
     y = np.arange(n)[::-1]
+    ratios = [cal.values[s.name] / s.start for s in specs] + [truth[s.name] / s.start for s in specs
+                                                             if truth is not None and s.name in truth]
+    xmax = float(min(5.0, max(2.0, 1.15 * max(ratios))))
+    xmin = float(max(-5.0, min(0.0, 1.15 * min(ratios))))
     for yi, s in zip(y, specs):
         v = cal.values[s.name] / s.start
         lo, hi = (np.array(cal.interval[s.name]) / s.start)
         ok = cal.identifiable[s.name]
         color = "C0" if ok else "C1"
-        lo_c, hi_c = max(lo, 0.0), min(hi, 3.0)
+        lo_c, hi_c = max(min(lo, hi), xmin), min(max(lo, hi), xmax)
         ax.plot([lo_c, hi_c], [yi, yi], color=color, lw=3, alpha=0.5)
         ax.plot(v, yi, "o", color=color, ms=5)
         if truth is not None and s.name in truth:
@@ -199,7 +215,7 @@ def _plot_params(cal, path: pathlib.Path, truth: dict | None) -> None:
     ax.set_yticks(y, [_short(s.name) for s in specs], fontsize=7)
     ax.set_xlabel("value / start value (bar: 95 % interval; orange: not identifiable" +
                   ("; x: truth)" if truth else ")"))
-    ax.set_xlim(0, 2.0)
+    ax.set_xlim(xmin, xmax)
     ax.grid(True, axis="x", alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -229,8 +245,8 @@ def write_report(cal, out_dir: str | pathlib.Path, title: str = "Calibration", t
           f"s^2 = {cal.s2:.3g} over {cal.n_residual} weighted residual samples. How the fit works and what each "
           "excitation identifies: [docs/calibration.md](../../docs/calibration.md).", ""]
     if twin:
-        L += [f"The twin: `{twin.get('scene')}` (a model folder in Menagerie shape) and the configuration "
-              f"fragment `{twin.get('fragment')}`.", ""]
+        L += [f"The twin: `{_rel(twin.get('scene'))}` (a model folder in Menagerie shape) and the configuration "
+              f"fragment `{_rel(twin.get('fragment'))}`.", ""]
     L += ["## Logs", "", "| log | signal | duration [s] | ticks compared | SHA-256 |", "|---|---|---|---|---|"]
     for lg in cal.logs:
         L.append(f"| `{lg.name}` | {lg.signal or '-'} | {lg.duration_s:.2f} | {int(lg.valid.sum())} | "
