@@ -119,7 +119,7 @@ def stage1(case: str, mu_case: float, tau: float, quick: bool) -> dict[str, list
         "polynomial": [(f"step {1e3 * s:g} ms, delay × {c:g}",
                         _point("polynomial", {**given, "step_s": s, "delay_scale": c}, mu_case=mu_case))
                        for s in steps for c in scales],
-        "ats": [(f"filter {f:g} Hz, window {w:g} s, {b} bounds",
+        "ats": [(f"{f'low pass {f:g} Hz' if f else 'no low pass'}, window {w:g} s, {b} bounds",
                  _point("ats", {**given, "filter_hz": f, "window_s": w, **bounds[b]}, mu_case=mu_case))
                 for f in filters for w in windows for b in (["nominal"] if quick else bounds)],
         "pc": [(f"α_max = {a:g} N s/m", _point("none", alpha_max=a, mu_case=mu_case)) for a in alphas],
