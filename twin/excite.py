@@ -4,7 +4,9 @@
 the simulated rig, or a HIL target through
 :class:`rig.hil.udp.UdpRigDriver`, via :func:`rig.make.make_driver`) with
 one :class:`twin.signals.Signal` and logs every tick on ``/hybrid/tick``:
-``t`` (the measurement's rig time), ``u`` (the demand written after it),
+``t`` (the measurement's rig time), ``u`` (the demand written after it: the
+signal at that rig time, so a host that misses samples of a HIL target still
+plays the signal on the target's clock),
 ``y_exp``, ``force`` and the rig's ``status`` flags, with the configuration,
 the MJCF and the signal's parameters as attachments and metadata. A HIL
 target is the clock master (``read`` waits for its sample); the simulated
@@ -92,19 +94,19 @@ def run_excitation(cfg, sig: Signal, path: str | pathlib.Path, rig=None, progres
                         schema_name="rtht_rig/msg/ExciteTick")
     rows = np.zeros((_BLOCK, len(EXCITE_FIELDS)))
     n_rows = 0
-    k = 0
     reason, message = "completed", f"{sig.name}: {sig.duration_s:.2f} s"
     pos_lim, f_lim = cfg.safety.position_m, cfg.safety.force_n
     u_all = sig.demand
     cmd = Command(position_demand=np.zeros(1))
-
     t_last = 0.0
+    n_logged = 0
 
     def row(m, u):
-        nonlocal n_rows, t_last
+        nonlocal n_rows, t_last, n_logged
         rows[n_rows] = (m.t, u, float(m.position[0]), float(m.force[0]), float(m.status))
         t_last = m.t
         n_rows += 1
+        n_logged += 1
         if n_rows == _BLOCK:
             n_rows = _flush(logger, rows, n_rows)
 
@@ -122,22 +124,29 @@ def run_excitation(cfg, sig: Signal, path: str | pathlib.Path, rig=None, progres
             event(rig.read().t, "start", f"{sig.name} on {rig.describe().get('driver')}", **sig.params)
             n = u_all.size
             every = max(1, n // 100)
-            while k < n:
+            t0 = None
+            ticks = 0
+            while True:
                 m = rig.read()
+                if t0 is None:
+                    t0 = m.t
+                k = int(round((m.t - t0) / dt))        # the rig's clock, not the host's ticks, plays the signal
+                if k >= n:
+                    break
                 x, f = float(m.position[0]), float(m.force[0])
                 if not (abs(x) <= pos_lim and abs(f) <= f_lim):
                     reason = "safety"
                     message = (f"host interlock at t = {m.t:.4f} s: position {x:.4g} m (limit {pos_lim:g}), "
                                f"force {f:.4g} N (limit {f_lim:g}); demand ramped to the centre")
                     event(m.t, "safety", message)
-                    _ramp_to_centre(rig, cmd, float(u_all[k - 1]) if k else 0.0, dt, row)
+                    _ramp_to_centre(rig, cmd, float(cmd.position_demand[0]), dt, row)   # from the last demand
                     break
-                u = float(u_all[k])
+                u = float(u_all[max(k, 0)])
                 row(m, u)
                 cmd.position_demand[0] = u
                 rig.write(cmd)
-                k += 1
-                if k % every == 0:
+                ticks += 1
+                if ticks % every == 0:
                     for ev in rig.events():
                         event(*ev)
                     if progress is not None:
@@ -162,10 +171,10 @@ def run_excitation(cfg, sig: Signal, path: str | pathlib.Path, rig=None, progres
     finally:
         t_end = t_last
         logger.event(t_end, reason if reason != "completed" else "end", message)
-        logger.message("/summary", t_end, {"stop_reason": reason, "message": message, "ticks": k,
+        logger.message("/summary", t_end, {"stop_reason": reason, "message": message, "ticks": n_logged,
                                            "signal": sig.name})
         logger.close(status="closed" if reason == "completed" else reason)
-    return ExciteResult(str(path), sig.name, reason, message, k, time.perf_counter() - t_wall)
+    return ExciteResult(str(path), sig.name, reason, message, n_logged, time.perf_counter() - t_wall)
 
 
 def _flush(logger, rows: np.ndarray, n: int) -> int:

@@ -557,10 +557,12 @@ def calibrate(logs: list[IdentLog], rig, specs: list[ParamSpec], options: FitOpt
             v = values[s.name]
             if not math.isfinite(h):
                 ci[s.name], interval[s.name] = math.inf, (-math.inf, math.inf)
-            elif s.mode == "tau":
-                a, b = s.from_x(x[j] + h), s.from_x(max(0.0, x[j] - h))
-                ci[s.name] = abs(a - v)
-                interval[s.name] = (min(a, b), max(a, b)) if x[j] - h > 0 else (min(a, b), math.inf)
+            elif s.mode == "tau":                 # the bandwidth falls as its time constant grows
+                lo_bw = s.from_x(x[j] + h)
+                hi_bw = s.from_x(x[j] - h) if x[j] - h > 0 else 0.0
+                hi_bw = math.inf if hi_bw == 0.0 else hi_bw     # 0 Hz: the ideal sensor, no upper bound
+                ci[s.name] = abs(lo_bw - v) if v > 0 else math.inf
+                interval[s.name] = (lo_bw, hi_bw)
             else:
                 ci[s.name] = h * abs(s.from_x(x[j] + 1.0) - s.from_x(x[j]))
                 interval[s.name] = (max(v - ci[s.name], s.lower), min(v + ci[s.name], s.upper))

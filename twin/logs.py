@@ -10,8 +10,10 @@ next control period (so ``y_exp[k]`` is the response to ``u[0..k-1]``).
 
 Rows are placed on the rig's clock (``t`` in steps of the control period
 ``dt``): a row flagged ``STALE`` (a repeated measurement, its time the host's
-guess) is dropped, and a sample the host missed leaves a hole in which the
-demand is held (what a HIL target does) and nothing is compared. A log must start at rest near the rig's centre
+guess) is dropped, and a sample the host missed leaves a hole in which nothing
+is compared and the demand is interpolated between its neighbours (the host
+kept sending commands that followed its signal; a target projects a late one
+along its slope). A log must start at rest near the rig's centre
 (the replay starts there).
 
 Problems are :class:`LogError`, one line naming the file and what is wrong.
@@ -151,9 +153,9 @@ def read_ident_log(path: str | pathlib.Path) -> IdentLog:
     f = np.full(n, np.nan)
     valid = np.zeros(n, bool)
     u_rows = np.asarray(d["u"], float)[fresh]
-    # the demand holds from its row to the next one (a missed sample: the target holds it)
-    idx = np.searchsorted(k, np.arange(n), side="right") - 1
-    u[:] = u_rows[idx]
+    # a missed sample: the demand between two rows is interpolated (the host kept sending commands that
+    # followed its signal; a target projects a late command along its slope)
+    u[:] = np.interp(np.arange(n), k, u_rows)
     y[k] = np.asarray(d["y_exp"], float)[fresh]
     f[k] = np.asarray(d["force"], float)[fresh]
     valid[k] = True

@@ -136,9 +136,13 @@ def _tau(bandwidth_hz: float) -> float:
     return 0.0 if bandwidth_hz <= 0 or math.isinf(bandwidth_hz) else 1.0 / (2 * math.pi * bandwidth_hz)
 
 
+#: a time constant below this is the ideal sensor (a bandwidth above 1.6 MHz, far above any control rate) [s]
+_TAU_IDEAL_S = 1e-7
+
+
 def _bandwidth(tau_s: float) -> float:
-    """Bandwidth [Hz] of a time constant [s]; tau <= 0 is the ideal sensor, 0 Hz."""
-    return 0.0 if tau_s <= 0 else 1.0 / (2 * math.pi * tau_s)
+    """Bandwidth [Hz] of a time constant [s]; tau below :data:`_TAU_IDEAL_S` is the ideal sensor, 0 Hz."""
+    return 0.0 if tau_s < _TAU_IDEAL_S else 1.0 / (2 * math.pi * tau_s)
 
 
 def model_targets(model: mujoco.MjModel) -> list[str]:
