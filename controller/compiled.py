@@ -49,6 +49,7 @@ def kernel_of(c: HybridController) -> K.CtrlKernel:
         rp = reid.params
         f[K.F_RE_MU], f[K.F_RE_GAP], f[K.F_RE_AMP], f[K.F_RE_ULIM] = (rp.mu_thresh, rp.gap_thresh_m, rp.amplitude_m,
                                                                      rp.u_limit_m)
+        f[K.F_RE_RESTART] = rp.mu_restart_rel
     comp, pc = c.comp, c.pc
     if pc is not None:
         f[K.F_PC_AMAX] = pc.alpha_max
@@ -226,6 +227,8 @@ class CompiledController:
         compiled("the controller's tick", K.tick, k, np.zeros(ni), np.zeros(ni), self.layout.new_row())
         compiled("the controller's skip", K.skip, k, 1, np.zeros(ni), 0)
         compiled("the controller's hold", K.hold, k, 0)
+        if self.ref.reid is not None:
+            compiled("the re-identification's restart", K.restart, k)
 
     def skip(self, n: int, force) -> None:
         K.skip(self.kernel, int(n), np.atleast_1d(np.asarray(force, dtype=float)), self.hold_ticks)
@@ -280,6 +283,5 @@ class CompiledController:
         if any(e[2].get("state") == "installed" for e in events):   # ref installed P_gu and restarted Algorithm 1
             k.P[:] = ref.lms.p_gu
             k.f[K.F_LAM_MAX] = ref.lms.lambda_max
-            k.s[K.S_A_MU], k.s[K.S_A_GAMMA] = sup.a_mu, sup.a_gamma
-            k.s[K.S_SUP_MU], k.s[K.S_SUP_GAMMA], k.s[K.S_E_OBS] = sup.mu, sup.gamma, sup.e_obs
+            K.restart(k)                  # Algorithm 1 afresh at mu_restart_rel mu_init: the kernel's arithmetic
         return events

@@ -394,7 +394,7 @@ class HybridController:
         """Act on the re-identification's change of state; return what to log, ``(kind, message, data)``.
 
         A probe that ended is fitted (:func:`controller.reidentify.fit_segments`); a usable
-        P_gu is installed and Algorithm 1 restarts from a fresh mu, theta kept.
+        P_gu is installed and Algorithm 1 restarts at ``mu_restart_rel mu_init``, theta kept.
         """
         reid = self.reid
         if reid is None or not reid.notify:
@@ -419,12 +419,13 @@ class HybridController:
                                    "the P_gu it had", {"state": "failed", **info})]
         self._install(P)
         return [("reidentify", f"P_gu re-identified ({reid.attempts} of {reid.params.max_attempts}); adaptation "
-                               f"resumes from mu = {self.params.mu_init:g} 1/s",
+                               f"resumes from mu = {self.supervisor.mu:.6g} 1/s "
+                               f"({reid.params.mu_restart_rel:g} mu_init)",
                  {"state": "installed", "adaptation_t_s": t, "p_gu": P.tolist(), **info})]
 
     def _install(self, P: np.ndarray) -> None:
-        """Adapt with ``P`` from the next tick, Algorithm 1 from a fresh start."""
+        """Adapt with ``P`` from the next tick, Algorithm 1 afresh at ``mu = mu_restart_rel mu_init``."""
         self.lms.set_p_gu(P)
         self._lam_max = self.lms.lambda_max
         self._pt = self.lms.p_gu.T.tolist()
-        self.supervisor.restart()
+        self.supervisor.restart(self.reid.params.mu_restart_rel)

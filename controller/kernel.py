@@ -30,7 +30,7 @@ import numpy as np
 
 from tickjit import njit
 
-__all__ = ["CtrlKernel", "tick", "skip", "hold"]
+__all__ = ["CtrlKernel", "tick", "skip", "hold", "restart"]
 
 
 # Indices of the float constants ``k.f`` (numba reads module-level ints as constants)
@@ -59,7 +59,8 @@ F_RE_GAP = 21
 F_RE_AMP = 22
 F_RE_ULIM = 23
 F_PC_AMAX = 24
-F_SIZE = 25
+F_RE_RESTART = 25    # reidentify.mu_restart_rel: Algorithm 1 restarts at this share of mu_init
+F_SIZE = 26
 
 # Indices of the int constants ``k.i`` (numba reads module-level ints as constants)
 I_NI = 0
@@ -885,6 +886,22 @@ def hold(k: CtrlKernel, n_ticks: int) -> None:
     """Hold theta and Algorithm 1 for ``n_ticks`` from the next tick (PowerFlowSupervisor.hold)."""
     if k.i[I_PHASE] == ADAPTATION and n_ticks > k.n[N_HOLD_LEFT]:
         k.n[N_HOLD_LEFT] = n_ticks
+
+
+@njit
+def restart(k: CtrlKernel) -> None:
+    """Algorithm 1 afresh after a re-identification, at ``mu = mu_restart_rel mu_init`` (PowerFlowSupervisor.restart).
+
+    ``a_mu = r^(1 / b_mu)`` with ``r = F_RE_RESTART`` in (0, 1], so that Eq. (14) gives ``r mu_init``;
+    ``a_gamma = 0``, ``gamma = 0``, ``E_obs = 0``; the counters and the hold budget are kept.
+    """
+    f, s = k.f, k.s
+    a = f[F_RE_RESTART] ** (1.0 / f[F_B_MU])
+    s[S_A_MU] = a
+    s[S_A_GAMMA] = 0.0
+    s[S_SUP_MU] = f[F_MU_INIT] * a ** f[F_B_MU]
+    s[S_SUP_GAMMA] = 0.0
+    s[S_E_OBS] = 0.0
 
 
 @njit

@@ -5,7 +5,7 @@ Algorithm 1 does what it should: it takes ``mu`` towards 0 and keeps the test
 safe. The test is then safe but useless, the gap stays large. This module
 watches for that state and, when it lasts, re-identifies ``P_gu`` with a
 short probe on top of the running feedforward, after which the adaptation
-resumes from a fresh ``mu`` under the same supervisor.
+resumes from a fresh, reduced ``mu`` under the same supervisor.
 
 Watching (every excitation period of ``period_ticks``): the gap amplitude
 ``A_g = max_i (max g_i - min g_i) / 2`` over the period, the largest
@@ -33,9 +33,14 @@ The fit (:func:`fit_segments`) takes the offset and the basis harmonics of
 each segment in least squares (the identification's own fit) and, the
 system being linear around its periodic state, ``H_u[:, :, j] = (c_{j+1} -
 c_0) / A``; ``P_gu`` follows from Eq. (8). The controller then installs it
-(:meth:`controller.lms.LMSFilter.set_p_gu`) and restarts Algorithm 1 from
-``a_mu = 1``, ``a_gamma = 0``. At most ``max_attempts`` re-identifications
-run in one test.
+(:meth:`controller.lms.LMSFilter.set_p_gu`) and restarts Algorithm 1 at
+``mu = mu_restart_rel mu_init`` (``a_mu = mu_restart_rel^(1/b_mu)``, ``a_gamma = 0``): a changed
+rig's unsupervised border can lie far below ``mu_init``, and a restart past it throws theta off
+before the supervisor takes mu down again (``drive.kp_pos`` 190 -> 60 on the rig of section 5 at
+10 Hz: final gap 48 % -> 92 % of y_amp^VIR at mu_init; the border lies between 0.01 and 0.03
+mu_init). A low restart does not by itself close a large gap: the mistracking gap's own power
+outflow keeps ``P_in`` below ``P_lim`` and Algorithm 1 takes mu to 0 within tens of ms. At most
+``max_attempts`` re-identifications run in one test.
 
 The per-tick part is :meth:`ReIdentifier.step` here (the readable reference)
 and ``controller.kernel._reidentify`` (the implementation); the fit is this
@@ -49,6 +54,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from controller.identification import _lstsq_fit, p_gu_from_response
+from testconfig.schema import Reidentify as _Section   # the defaults and ranges are written there once
 
 __all__ = ["ReidentifyParams", "ReIdentifier", "fit_segments", "WATCHING", "PROBING", "FIT_DUE", "DONE",
            "REFUSED", "STATE_NAMES"]
@@ -71,6 +77,7 @@ class ReidentifyParams:
     settle_s, record_s : per segment [s].
     u_limit_m : the demand the probe must never push the feedforward past [m].
     max_attempts : re-identifications per test, >= 1.
+    mu_restart_rel : after an installed P_gu, Algorithm 1 restarts at ``mu = mu_restart_rel mu_init``, in (0, 1] [-].
     """
 
     mu_thresh: float
@@ -81,6 +88,7 @@ class ReidentifyParams:
     record_s: float
     u_limit_m: float = math.inf
     max_attempts: int = 1
+    mu_restart_rel: float = _Section.__dataclass_fields__["mu_restart_rel"].default
 
 
 class ReIdentifier:
@@ -113,6 +121,8 @@ class ReIdentifier:
             v = getattr(p, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be finite and > 0, got {v!r}")
+        if not (isinstance(p.mu_restart_rel, (int, float)) and 0.0 < p.mu_restart_rel <= 1.0):
+            raise ValueError(f"mu_restart_rel must be in (0, 1], got {p.mu_restart_rel!r}")
         if int(p.max_attempts) < 1:
             raise ValueError(f"max_attempts must be >= 1, got {p.max_attempts!r}")
         self.n_trigger = self.period * max(1, int(math.ceil(p.after_s / (self.period * self.dt) - 1e-9)))

@@ -138,14 +138,26 @@ class PowerFlowSupervisor:
         self._hold_budget = float(self.hold_capacity_ticks)
         self.e_obs = 0.0
 
-    def restart(self):
-        """A fresh start of the gain after a re-identification: ``a_mu = 1``, ``a_gamma = 0``, ``E_obs = 0``.
+    def restart(self, mu_rel=1.0):
+        """A fresh start of the gain after a re-identification, at ``mu = mu_rel mu_init``.
 
-        The counters (violations, holds) and the hold budget are kept: it is the same test.
+        ``a_mu = mu_rel^(1 / b_mu)`` (so that Eq. 14 gives ``mu_init mu_rel``), ``a_gamma = 0``,
+        ``E_obs = 0``. ``mu_rel`` in (0, 1]; 1 is the full restart at ``mu_init``. The counters
+        (violations, holds) and the hold budget are kept: it is the same test. The compiled tick
+        runs the same arithmetic (``controller.kernel.restart``).
+
+        Parameters
+        ----------
+        mu_rel : float, optional
+            The restart gain as a share of ``mu_init``, in (0, 1]. Default 1.
         """
-        self.a_mu = 1.0
+        r = float(mu_rel)
+        if not 0.0 < r <= 1.0:
+            raise ValueError(f"mu_rel must be in (0, 1], got {mu_rel!r}")
+        a = r ** (1.0 / self._b_mu)
+        self.a_mu = a
         self.a_gamma = 0.0
-        self.mu = self._mu_init
+        self.mu = self._mu_init * a ** self._b_mu
         self.gamma = 0.0
         self.e_obs = 0.0
 

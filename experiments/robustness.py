@@ -7,7 +7,8 @@ validation's 10 Hz case values) and, for the peak filter, on the numerical case 
 1. ``mu_init``: from the stable regime to 100x past the unsupervised border.
 2. ``identification``: P_gu's magnitude x0.5 ... x2 and its phase 0 ... 180 deg wrong.
 3. ``change``: the rig changes mid-test, after the filter has converged (drive gain, load-cell
-   delay, spring stiffness), with and without the online re-identification ([reidentify]).
+   delay, spring stiffness), without the online re-identification ([reidentify]) and with it,
+   Algorithm 1 restarting at mu_init and at ``reidentify.mu_restart_rel``'s default share of it.
 4. ``sensors``: load-cell noise and delay.
 5. ``peak_filter``: its Q (and none at all) against Delta_down a_mu on the numerical case.
 6. ``energy``: the energy-aware violation test against a permissive P_lim, past the border.
@@ -44,12 +45,15 @@ from rigcli.sweep import _Executor, plot_map, write_tables  # noqa: E402
 from runner.loop import run_hybrid_test  # noqa: E402
 from runner.sweep import Axis, Sweep, SweepError, run_sweep  # noqa: E402
 from testconfig import ConfigError, load_config  # noqa: E402
+from testconfig.schema import Reidentify  # noqa: E402
 
 STUDIES = ("mu_init", "identification", "change", "sensors", "peak_filter", "energy", "montecarlo")
 #: the 10 Hz case of experiments/validation.py (Table 4 with this rig's mu_init and Delta_down a_mu)
 CASE_10HZ = ["excitation.frequency_hz=10.0", "excitation.amplitude_n=[10.0]", "adaptation.mu_init=2500.0",
              "supervisor.da_mu_down=0.002"]
 SUP = Axis(["supervisor.enabled"], values=[True, False])
+#: reidentify.mu_restart_rel's default (the change study sets it against the full restart at mu_init)
+MU_RESTART_REL = Reidentify.__dataclass_fields__["mu_restart_rel"].default
 #: the springs of models_mjcf/linear_rig: two tendons, F = 2 k_s x (1 - L0 / sqrt(L^2 + x^2)), L = 0.06 m
 SPRING_KS, SPRING_L0, SPRING_L = 6736.1, 0.051432, 0.060
 
@@ -110,10 +114,13 @@ def studies(quick: bool, rig: dict, numerical: dict, p_gu_rig: list | None, p_gu
     ch = _with(given, run={"duration_s": 4.0 if quick else 16.0},
                reidentify={"after_s": 1.0, "settle_s": 0.5 if quick else 1.0, "record_s": 0.5 if quick else 1.0})
     ch["rig"] = dict(ch["rig"], events=[{"t_s": t_change, "target": "drive.kp_pos", "value": 190.0}])
+    # without re-identification, with it restarting Algorithm 1 at mu_init (1) and at the default share
     out["change"] = Sweep("change", ch, [
         Axis(["rig.events[0].target", "rig.events[0].value"], values=changes),
-        Axis(["reidentify.enabled"], values=[False, True]), SUP],
-        map=["rig.events[0].target+rig.events[0].value", "supervisor.enabled+reidentify.enabled"])
+        Axis(["reidentify.enabled", "reidentify.mu_restart_rel"],
+             values=[[False, MU_RESTART_REL], [True, 1.0], [True, MU_RESTART_REL]]), SUP],
+        map=["rig.events[0].target+rig.events[0].value",
+             "supervisor.enabled+reidentify.enabled+reidentify.mu_restart_rel"])
     # 4. load-cell noise and delay
     noise = [0.02, 0.5] if quick else [0.0, 0.02, 0.1, 0.5, 2.0]
     delay = [1e-4, 1e-3] if quick else [0.0, 1e-4, 3e-4, 1e-3, 2e-3]
@@ -217,10 +224,11 @@ def findings(name: str, sweep: Sweep, results: list[dict]) -> list[str]:
             m = r["metrics"]
             tried = ("it probed" if m.get("reidentifications") else
                      "it refused to probe" if m.get("reidentify_refused") else "it did not probe")
+            rel = r["values"].get("reidentify.mu_restart_rel", MU_RESTART_REL)
             lines.append(f"After {r['values']['rig.events[0].target']} := {r['values']['rig.events[0].value']:g}: "
                          f"supervised {p['outcome']} (final gap {_pct(p['metrics'].get('final_gap_rel'))}), "
-                         f"with re-identification {r['outcome']} (final gap {_pct(r['metrics'].get('final_gap_rel'))},"
-                         f" {tried}).")
+                         f"with re-identification restarting at {rel:g} mu_init {r['outcome']} "
+                         f"(final gap {_pct(r['metrics'].get('final_gap_rel'))}, {tried}).")
     if name == "peak_filter":
         for r in results:
             lines.append(f"{_label(r, other)}: final mu {r['metrics'].get('final_mu', float('nan')):.3g} 1/s, final "

@@ -313,8 +313,11 @@ class Reidentify(Section):
     is recorded without and then with a probe on top of the running feedforward (one segment per
     interface input, ``settle_s`` then ``record_s`` each), H_u is the difference of the fitted
     harmonics over the probe amplitude, and the adaptation resumes under the same supervisor from
-    a fresh mu (a_mu = 1, a_gamma = 0). It is not tried when the probe could take the demand past
-    the rig's limit, and at most ``max_attempts`` times.
+    a fresh, reduced mu: ``mu_restart_rel`` mu_init (a_mu = mu_restart_rel^(1/b_mu), a_gamma = 0).
+    A changed rig's unsupervised border can lie far below mu_init (drive.kp_pos 190 -> 60 on the
+    rig of section 5 at 10 Hz: between 0.01 and 0.03 mu_init), and a restart past it throws theta
+    off before the supervisor takes mu down again. It is not tried when the probe could take the
+    demand past the rig's limit, and at most ``max_attempts`` times.
     """
 
     enabled: bool = param(False, "online re-identification of P_gu")
@@ -325,6 +328,9 @@ class Reidentify(Section):
     settle_s: float = param(1.0, "settling time per segment (baseline, then each input)", unit="s", gt=0)
     record_s: float = param(1.0, "recording time per segment", unit="s", gt=0)
     max_attempts: int = param(1, "re-identifications per run at most", ge=1)
+    mu_restart_rel: float = param(0.01, "after a re-identification, Algorithm 1 restarts at mu = this share of "
+                                  "mu_init (a_mu = mu_restart_rel^(1/b_mu), a_gamma = 0; 1: at mu_init)",
+                                  gt=0, le=1)
 
 
 # --------------------------------------------------------------------------- [compensator]

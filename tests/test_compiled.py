@@ -228,12 +228,14 @@ def test_energy_aware_supervision_and_online_reidentification(numerical_cfg, num
     """Beyond the paper: the leaky energy test and a re-identification of P_gu mid-run, compiled as the reference.
 
     P_gu is given 120 deg wrong: the supervisor takes mu to ~0, the watcher probes, the fit (one
-    function for both) installs a new P_gu and Algorithm 1 restarts.
+    function for both) installs a new P_gu and Algorithm 1 restarts at ``mu_restart_rel`` mu_init
+    (< 1: a_mu = r^(1/b_mu), the kernel's restart against the supervisor's).
     """
+    r = 0.3
     cfg = numerical_cfg("run.duration_s=6", "run.name=reid", "identification.error_phase_deg=120",
                         "supervisor.energy_limit_j=-0.002", "supervisor.energy_leak_s=0.2",
                         "reidentify.enabled=true", "reidentify.after_s=0.5", "reidentify.settle_s=0.4",
-                        "reidentify.record_s=0.4")
+                        "reidentify.record_s=0.4", f"reidentify.mu_restart_rel={r}")
     ref, imp = _pair(cfg, tmp_path, p_gu=numerical_p_gu)
     diffs = _same_logs(ref.log_path, imp.log_path)
     assert max(diffs.values()) <= REL, diffs
@@ -250,3 +252,10 @@ def test_energy_aware_supervision_and_online_reidentification(numerical_cfg, num
     probing = ad & (ticks["reidentify"] == 1.0)
     th = ticks["theta"][probing]
     assert np.all(th == th[0])                               # theta frozen while probing
+    # the tick after the install: Algorithm 1 from a_mu = r^(1/b_mu), one step of it at most
+    first = np.flatnonzero(ad & (ticks["reidentify"] == 3.0))[0]
+    a0 = r ** (1.0 / cfg.supervisor.b_mu)
+    a = ticks["a_mu"][first]
+    assert a0 - cfg.supervisor.da_mu_down - 1e-12 <= a <= a0 + 1e-12, (a, a0)
+    assert ticks["mu"][first] <= r * cfg.adaptation.mu_init * (1 + 1e-12)
+    assert f"({r:g} mu_init)" in ev[1][-1][1]

@@ -57,3 +57,7 @@ def test_the_reidentification_probes_only_where_it_is_enabled(robustness):
     on = [r for r in res if r["values"]["reidentify.enabled"] and r["values"]["supervisor.enabled"]]
     assert all(r["metrics"]["reidentifications"] == 0 for r in off)
     assert any(r["metrics"]["reidentifications"] >= 1 for r in on)
+    from testconfig.schema import Reidentify
+    default = Reidentify.__dataclass_fields__["mu_restart_rel"].default
+    assert {r["values"]["reidentify.mu_restart_rel"] for r in on} == {1.0, default}   # the restart shown
+    assert f"restarting at {default:g} mu_init" in (robustness / "report.md").read_text()

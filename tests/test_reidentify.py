@@ -93,3 +93,48 @@ def test_bad_settings_are_refused():
         ReIdentifier(_params(record_s=1e-4), [OMEGA], 2, DT, PERIOD)
     with pytest.raises(ValueError, match="settle_s"):
         ReIdentifier(_params(settle_s=0.0), [OMEGA], 2, DT, PERIOD)
+    with pytest.raises(ValueError, match="mu_restart_rel"):
+        ReIdentifier(_params(mu_restart_rel=0.0), [OMEGA], 2, DT, PERIOD)
+    with pytest.raises(ValueError, match="mu_restart_rel"):
+        ReIdentifier(_params(mu_restart_rel=1.5), [OMEGA], 2, DT, PERIOD)
+
+
+@pytest.mark.parametrize("r", [1.0, 0.1, 0.01])
+def test_after_a_reidentification_algorithm1_restarts_at_its_share_of_mu_init(numerical_cfg, r):
+    """``reidentify.mu_restart_rel`` from the configuration to the restart: the reference's and the kernel's.
+
+    After a re-identification the supervisor restarts at ``mu = r mu_init`` (``a_mu = r^(1/b_mu)``,
+    ``a_gamma = 0``, ``E_obs = 0``), its counters kept; the compiled restart gives the same bits.
+    """
+    from controller import kernel as K
+    from runner.build import build_controller
+    cfg = numerical_cfg("reidentify.enabled=true", f"reidentify.mu_restart_rel={r}",
+                        "supervisor.energy_limit_j=-0.01")
+    ctrl = build_controller(cfg, compiled=True)
+    assert ctrl.ref.reid.params.mu_restart_rel == r
+    ctrl.start_adaptation(np.eye(ctrl.basis.n_theta))
+    ref, k = ctrl.ref, ctrl.kernel
+    for p_in in (-5.0, -5.0, 1.0, float("nan")):          # some violations: a_mu < 1, a_gamma > 0, E_obs < 0
+        ref.supervisor.step(p_in)
+    k.s[K.S_A_MU], k.s[K.S_A_GAMMA] = ref.supervisor.a_mu, ref.supervisor.a_gamma
+    k.s[K.S_SUP_MU], k.s[K.S_SUP_GAMMA], k.s[K.S_E_OBS] = ref.supervisor.mu, ref.supervisor.gamma, 7.0
+    violations = ref.supervisor.violations
+    assert violations == 3 and ref.supervisor.a_mu < 1.0
+    ref._install(np.eye(ctrl.basis.n_theta))              # what a usable fit does
+    K.restart(k)
+    sup, mu_init, b_mu = ref.supervisor, cfg.adaptation.mu_init, cfg.supervisor.b_mu
+    assert sup.mu == pytest.approx(r * mu_init, rel=1e-12) and sup.a_mu == r ** (1.0 / b_mu)
+    assert sup.a_gamma == sup.gamma == sup.e_obs == 0.0 and sup.violations == violations
+    if r == 1.0:
+        assert sup.mu == mu_init and sup.a_mu == 1.0
+    for idx, v in ((K.S_A_MU, sup.a_mu), (K.S_A_GAMMA, sup.a_gamma), (K.S_SUP_MU, sup.mu),
+                   (K.S_SUP_GAMMA, sup.gamma), (K.S_E_OBS, sup.e_obs)):
+        assert k.s[idx] == v                              # bit for bit
+    assert k.f[K.F_RE_RESTART] == r
+
+
+def test_a_restart_share_outside_0_1_is_a_config_error_naming_the_key(numerical_cfg):
+    from testconfig import ConfigError
+    for v in ("0", "-0.1", "1.5", "nan"):
+        with pytest.raises(ConfigError, match=r"reidentify\.mu_restart_rel"):
+            numerical_cfg("reidentify.enabled=true", f"reidentify.mu_restart_rel={v}")
