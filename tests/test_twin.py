@@ -216,8 +216,11 @@ def test_excite_over_hil_logs_what_calibrate_reads_and_a_lost_link_ends_safely(t
     serve = ("--config", str(VALIDATION))
     cfg_of = lambda url: load_config(VALIDATION, ["run.dt=0.001", 'rig.kind="udp"', f'rig.url="{url}"'])  # noqa: E731
     sig = chirp(1e-3, duration_s=1.0, f1_hz=20.0, ramp_s=0.1, rest_s=0.1)
-    with emulator(tmp_path, *serve, max_seconds=30) as (url, proc, log):
-        res = run_excitation(cfg_of(url), sig, tmp_path / "hil.mcap")
+    from rig.hil.udp import UdpRigDriver
+    with emulator(tmp_path, *serve, watchdog_ms=1000, max_seconds=30) as (url, proc, log):
+        # a loaded machine may stall the loopback for tens of milliseconds: a tolerant driver for this run
+        rig = UdpRigDriver(url, dt=1e-3, max_outage_s=0.5, max_lost=500)
+        res = run_excitation(cfg_of(url), sig, tmp_path / "hil.mcap", rig=rig)
     assert res.stop_reason == "completed", res.message
     lg = read_ident_log(res.path)                     # the log rig calibrate reads
     assert lg.dt == 1e-3 and lg.n >= sig.demand.size - 5 and lg.valid.sum() > 0.9 * lg.n

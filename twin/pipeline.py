@@ -249,16 +249,19 @@ def _twin_readme(cal: Calibration, scene: pathlib.Path, stamp: str) -> str:
          "Grade **[ID]**: identified from the logs below by nonlinear least squares (the logged demand replayed "
          "through this model and its drive, measured position and force compared in the band below "
          f"{cal.options.cutoff_hz:g} Hz; docs/calibration.md). Intervals: 95 %, from the Jacobian at the "
-         f"optimum, covariance s^2 (J^T J)^-1 with s^2 = {cal.s2:.3g}.", "",
+         "optimum: a block-robust sandwich (the residual of a drive on encoder counts is correlated over tens "
+         "of milliseconds), never narrower than the Jacobian's own covariance s^2 (J^T J)^-1 "
+         f"(s^2 = {cal.s2:.3g}), whose half-width is the last column.", "",
          "## Logs", "", "| log | signal | duration [s] | SHA-256 |", "|---|---|---|---|"]
     for lg in cal.logs:
         L.append(f"| `{lg.path.name}` | {lg.signal or '-'} | {lg.duration_s:.2f} | `{lg.sha256}` |")
-    L += ["", "## Fitted values", "", "| parameter | unit | nominal | fitted [ID] | 95 % interval | identifiable |",
-          "|---|---|---|---|---|---|"]
+    L += ["", "## Fitted values", "",
+          "| parameter | unit | nominal | fitted [ID] | 95 % interval | identifiable | Jacobian's +/- |",
+          "|---|---|---|---|---|---|---|"]
     for r in rows:
         ident = "yes" if r["identifiable"] else f"no: {r['reason']}"
         L.append(f"| `{r['name']}` | {r['unit']} | {fmt(r['start'])} | {fmt(r['value'])} | "
-                 f"[{fmt(r['lo'])}, {fmt(r['hi'])}] | {ident} |")
+                 f"[{fmt(r['lo'])}, {fmt(r['hi'])}] | {ident} | {fmt(r['ci_jacobian'], 3)} |")
     if cal.derived:
         L += ["", "Spring law of Eq. (16), least squares over +/-25 mm (Table 3's form):", ""]
         for k, d in cal.derived.items():

@@ -115,7 +115,7 @@ def parameter_rows(cal, truth: dict | None = None) -> list[dict]:
         v = cal.values[s.name]
         lo, hi = cal.interval[s.name]
         row = {"name": s.name, "unit": s.unit, "start": s.start, "value": v, "ci": cal.ci[s.name],
-               "lo": lo, "hi": hi, "identifiable": cal.identifiable[s.name], "reason": cal.reason[s.name]}
+               "ci_jacobian": cal.ci_jacobian[s.name], "lo": lo, "hi": hi, "identifiable": cal.identifiable[s.name], "reason": cal.reason[s.name]}
         if truth is not None and s.name in truth:
             tv = truth[s.name]
             row["truth"] = tv
@@ -253,11 +253,14 @@ def write_report(cal, out_dir: str | pathlib.Path, title: str = "Calibration", t
                  f"`{lg.sha256[:16]}` |")
     L += ["", "## Fitted parameters", ""]
     rows = parameter_rows(cal, truth)
+    L += ["The 95 % interval is the block-robust one (never narrower than the Jacobian's); the Jacobian's own "
+          "half-width, from s^2 (J^T J)^-1, is the column beside it.", ""]
     if truth is not None:
-        L += ["| parameter | unit | start | true | fitted | 95 % interval | error | truth in interval | identifiable |",
-              "|---|---|---|---|---|---|---|---|---|"]
+        L += ["| parameter | unit | start | true | fitted | 95 % interval | Jacobian's +/- | error | truth in interval "
+              "| identifiable |", "|---|---|---|---|---|---|---|---|---|---|"]
     else:
-        L += ["| parameter | unit | start | fitted | 95 % interval | identifiable |", "|---|---|---|---|---|---|"]
+        L += ["| parameter | unit | start | fitted | 95 % interval | Jacobian's +/- | identifiable |",
+              "|---|---|---|---|---|---|---|"]
     for r in rows:
         ident = "yes" if r["identifiable"] else f"**no**: {r['reason']}"
         if r["identifiable"] and r["reason"]:
@@ -267,9 +270,10 @@ def write_report(cal, out_dir: str | pathlib.Path, title: str = "Calibration", t
             err = f"{r['error_pct']:+.2f} %" if "error_pct" in r and math.isfinite(r["error_pct"]) else "-"
             inside = ("yes" if r.get("within_ci") else "no") if "truth" in r else "-"
             L.append(f"| `{r['name']}` | {r['unit']} | {fmt(r['start'])} | {fmt(r.get('truth'))} | "
-                     f"{fmt(r['value'])} | {iv} | {err} | {inside} | {ident} |")
+                     f"{fmt(r['value'])} | {iv} | {fmt(r['ci_jacobian'], 3)} | {err} | {inside} | {ident} |")
         else:
-            L.append(f"| `{r['name']}` | {r['unit']} | {fmt(r['start'])} | {fmt(r['value'])} | {iv} | {ident} |")
+            L.append(f"| `{r['name']}` | {r['unit']} | {fmt(r['start'])} | {fmt(r['value'])} | {iv} | "
+                     f"{fmt(r['ci_jacobian'], 3)} | {ident} |")
     L += ["", "![parameters](parameters.png)", ""]
     if cal.derived:
         L += ["### Derived: the spring law f = k x + k3 x^3 (Eq. 16, least squares over +/-25 mm)", "",

@@ -3,7 +3,7 @@
 :func:`write_model_folder` copies the source assembly's folder
 (``<assembly>.xml``, ``scene.xml``, ``LICENSE``, ``CHANGELOG.md``, assets)
 and writes the fitted model parameters into the MJCF attributes they come
-from (by element name, the scenario-event naming: ``tendon.spring_*.stiffness``
+from, in the file's own text (its layout and comments kept; by element name, the scenario-event naming: ``tendon.spring_*.stiffness``
 is the ``stiffness`` of every ``spatial`` tendon matching ``spring_*``; LuGre
 parameters are slots of the actuator's ``lugre``; a body's mass scales its own
 geoms' ``mass``). The written file is compiled and every fitted value read
@@ -23,6 +23,7 @@ import datetime
 import fnmatch
 import math
 import pathlib
+import re
 import shutil
 import tomllib
 import xml.etree.ElementTree as ET
@@ -55,17 +56,20 @@ def _named(root: ET.Element, kind: str, pattern: str) -> list[ET.Element]:
     return [e for e in pool if fnmatch.fnmatchcase(e.get("name", ""), pattern)]
 
 
-def _set_one(e: ET.Element, kind: str, param: str, value: float, name: str) -> str:
-    """Write ``value`` into element ``e``; returns a note of what changed."""
+def _set_one(e: ET.Element, kind: str, param: str, value: float, name: str, touched: list) -> str:
+    """Write ``value`` into element ``e`` (its attributes; ``touched`` collects ``(element, attribute)``);
+    returns a note of what changed."""
     if kind in ("joint", "tendon") or (kind == "actuator" and param in ("damping", "resistance")):
         old = e.get(param, "")
         e.set(param, _num(value))
+        touched.append((e, param))
         return f"{e.tag} '{e.get('name')}' {param}: {old or '(default)'} -> {_num(value)}"
     if kind == "actuator" and param in _LUGRE_SLOT:
         vals = [float(v) for v in e.get("lugre", "0 0 0 0 0").split()]
         old = vals[_LUGRE_SLOT[param]]
         vals[_LUGRE_SLOT[param]] = float(value)
         e.set("lugre", " ".join(_num(v) for v in vals))
+        touched.append((e, "lugre"))
         return f"{e.tag} '{e.get('name')}' lugre[{param.removeprefix('lugre_')}]: {old!r} -> {_num(value)}"
     if kind == "actuator" and param == "motor_constant":
         vals = [float(v) for v in e.get("motorconst", "0 0").split()]
@@ -74,23 +78,27 @@ def _set_one(e: ET.Element, kind: str, param: str, value: float, name: str) -> s
         if not k_old > 0:
             raise WriteError(f"{name}: actuator '{e.get('name')}' has no motorconst to scale")
         e.set("motorconst", " ".join(_num(v * value / k_old) for v in vals))
+        touched.append((e, "motorconst"))
         return f"{e.tag} '{e.get('name')}' motorconst: K {k_old!r} -> {_num(value)}"
     if kind == "actuator" and param == "gain":
         attr = "kp" if e.tag == "position" else None
         if attr:
             old = e.get(attr, "")
             e.set(attr, _num(value))
+            touched.append((e, attr))
             return f"{e.tag} '{e.get('name')}' kp: {old} -> {_num(value)}"
         vals = (e.get("gainprm") or "1").split()
         old = vals[0]
         vals[0] = _num(value)
         e.set("gainprm", " ".join(vals))
+        touched.append((e, "gainprm"))
         return f"{e.tag} '{e.get('name')}' gainprm[0]: {old} -> {_num(value)}"
     if kind == "body" and param == "mass":
         inertial = e.find("inertial")
         if inertial is not None and inertial.get("mass"):
             old = inertial.get("mass")
             inertial.set("mass", _num(value))
+            touched.append((inertial, "mass"))
             return f"body '{e.get('name')}' inertial mass: {old} -> {_num(value)}"
         geoms = e.findall("geom")
         if not geoms or any(g.get("mass") is None for g in geoms):
@@ -98,10 +106,45 @@ def _set_one(e: ET.Element, kind: str, param: str, value: float, name: str) -> s
                              "give its geoms a mass (or the body an inertial) to write a fitted mass")
         total = sum(float(g.get("mass")) for g in geoms)
         for g in geoms:
+            if not g.get("name"):
+                raise WriteError(f"{name}: body '{e.get('name')}' has an unnamed geom; name its geoms to write a mass")
             g.set("mass", _num(float(g.get("mass")) * value / total))
+            touched.append((g, "mass"))
         return (f"body '{e.get('name')}' mass {total!r} -> {_num(value)} (its geoms' masses scaled by "
                 f"{value / total:.6g})")
     raise WriteError(f"{name}: cannot write a fitted '{param}' of a {kind} into the MJCF")
+
+
+def _start_tag(text: str, tag: str, name: str) -> re.Match:
+    """The start tag ``<tag ... name="name" ...>`` in ``text`` (attributes may span lines)."""
+    m = re.search(rf'<{tag}\b[^>]*?\bname="{re.escape(name)}"[^>]*>', text)
+    if m is None:
+        raise WriteError(f"cannot find <{tag} name=\"{name}\"> in the MJCF text")
+    return m
+
+
+def _set_attr(tag_text: str, attr: str, value: str) -> str:
+    """``tag_text`` (one start tag) with ``attr="value"``, replaced in place or added before its end."""
+    pat = re.compile(rf'(\s){attr}="[^"]*"')
+    if pat.search(tag_text):
+        return pat.sub(lambda m: f'{m.group(1)}{attr}="{value}"', tag_text, count=1)
+    end = len(tag_text) - (2 if tag_text.endswith("/>") else 1)
+    return f'{tag_text[:end].rstrip()} {attr}="{value}"{tag_text[end:]}'
+
+
+def _edit_text(text: str, touched: list, parents: dict) -> str:
+    """Write the touched attributes into the original text, element by element (its layout and comments kept)."""
+    for e, attr in touched:
+        if e.get("name"):
+            m = _start_tag(text, e.tag, e.get("name"))
+        else:                                   # an unnamed inertial: the first one inside its named body
+            body = parents[e]
+            b = _start_tag(text, body.tag, body.get("name"))
+            m = re.compile(rf"<{e.tag}\b[^>]*>").search(text, b.end())
+            if m is None or "<body" in text[b.end():m.start()]:
+                raise WriteError(f"cannot find the <{e.tag}> of body '{body.get('name')}' in the MJCF text")
+        text = text[:m.start()] + _set_attr(m.group(0), attr, e.get(attr)) + text[m.end():]
+    return text
 
 
 def write_model_folder(source_scene: str | pathlib.Path, out_dir: str | pathlib.Path, values: dict[str, float],
@@ -136,21 +179,20 @@ def write_model_folder(source_scene: str | pathlib.Path, out_dir: str | pathlib.
     shutil.copytree(folder, dst, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
     text = assembly.read_text()
     root = ET.fromstring(text, parser=ET.XMLParser(target=ET.TreeBuilder(insert_comments=True)))
-    notes = []
+    notes, touched = [], []
     for name, value in values.items():
         kind, pattern, param = name.split(".")
         hits = _named(root, kind, pattern)
         if not hits:
             raise WriteError(f"{name}: no {kind} named '{pattern}' in {assembly.name}")
         for e in hits:
-            notes.append(_set_one(e, kind, param, value, name))
-    head = text[:text.index("<mujoco")]
+            notes.append(_set_one(e, kind, param, value, name, touched))
+    parents = {c: p for p in root.iter() for c in p}
     stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     banner = ("<!--\n  CALIBRATED copy of models_mjcf/" + folder.name + f" (rig calibrate, {stamp}); README.md gives\n"
               "  the fitted values with their 95 % intervals and the logs they came from. Changed here:\n"
               + "".join(f"    {n}\n" for n in notes) + "-->\n")
-    body = ET.tostring(root, encoding="unicode").replace(" />", "/>")
-    (dst / assembly.name).write_text(banner + head + body + "\n")
+    (dst / assembly.name).write_text(banner + _edit_text(text, touched, parents))
     (dst / "README.md").write_text(readme)
     old_log = (dst / "CHANGELOG.md").read_text() if (dst / "CHANGELOG.md").exists() else "# Changelog\n"
     lines = old_log.splitlines()
