@@ -50,6 +50,7 @@ def kernel_of(c: HybridController) -> K.CtrlKernel:
         f[K.F_RE_MU], f[K.F_RE_GAP], f[K.F_RE_AMP], f[K.F_RE_ULIM] = (rp.mu_thresh, rp.gap_thresh_m, rp.amplitude_m,
                                                                      rp.u_limit_m)
         f[K.F_RE_RESTART] = rp.mu_restart_rel
+        f[K.F_RE_GRACE_E] = rp.grace_energy_j
     comp, pc = c.comp, c.pc
     if pc is not None:
         f[K.F_PC_AMAX] = pc.alpha_max
@@ -64,6 +65,7 @@ def kernel_of(c: HybridController) -> K.CtrlKernel:
         i[K.I_RE], i[K.I_RE_PERIOD], i[K.I_RE_NTRIG] = 1, reid.period, reid.n_trigger
         i[K.I_RE_NSEG], i[K.I_RE_NSETTLE], i[K.I_RE_NRAMP] = reid.n_segment, reid.n_settle, reid.n_ramp
         i[K.I_RE_NTICKS], i[K.I_RE_NSEGS] = reid.n_ticks, reid.n_segments
+        i[K.I_RE_GRACE] = reid.n_grace
     if ident is not None:
         i[K.I_ID_NTICKS], i[K.I_ID_NSEG], i[K.I_ID_NSETTLE] = ident.n_ticks, ident.n_segment, ident.n_settle
         i[K.I_ID_NRECORD], i[K.I_ID_NRAMP] = ident.n_record, ident.n_ramp
@@ -85,13 +87,14 @@ def kernel_of(c: HybridController) -> K.CtrlKernel:
     s[K.S_P_IN], s[K.S_E_IN], s[K.S_MU], s[K.S_GAMMA] = c.monitor.p_in, c.monitor.e_in, c.mu, c.gamma
     s[K.S_MU_BAR], s[K.S_NU], s[K.S_A_MU], s[K.S_A_GAMMA] = c.mu_bar, c.nu, sup.a_mu, sup.a_gamma
     s[K.S_HOLD_BUDGET], s[K.S_SUP_MU], s[K.S_SUP_GAMMA] = sup._hold_budget, sup.mu, sup.gamma
-    s[K.S_E_OBS] = sup.e_obs
+    s[K.S_E_OBS], s[K.S_GRACE_EOUT] = sup.e_obs, sup.grace_e_out
     if pc is not None:
         s[K.S_PC_E], s[K.S_PC_ALPHA] = pc.energy, pc.alpha
     n = np.zeros(K.N_SIZE, dtype=np.int64)
     n[K.N_K], n[K.N_PRIMED], n[K.N_VIOLATED], n[K.N_HELD] = c.k, rate._primed, sup.violated, sup.held
     n[K.N_VIOLATIONS], n[K.N_HELD_TICKS] = sup.violations, sup.held_ticks
     n[K.N_HELD_VIOLATIONS], n[K.N_HOLDS_CUT], n[K.N_HOLD_LEFT] = sup.held_violations, sup.holds_cut, sup._hold_left
+    n[K.N_GRACE_LEFT], n[K.N_GRACE_VIOL], n[K.N_GRACE_END] = sup.grace_left, sup.grace_violations, sup.grace_end
     if reid is not None:
         _reid_to_kernel(reid, s, n)
     if ni == 1:
@@ -162,6 +165,9 @@ class _SupervisorView:
     held_violations = property(lambda self: int(self._k.n[K.N_HELD_VIOLATIONS]))
     holds_cut = property(lambda self: int(self._k.n[K.N_HOLDS_CUT]))
     e_obs = property(lambda self: float(self._k.s[K.S_E_OBS]))
+    grace_left = property(lambda self: int(self._k.n[K.N_GRACE_LEFT]))
+    grace_e_out = property(lambda self: float(self._k.s[K.S_GRACE_EOUT]))
+    grace_violations = property(lambda self: int(self._k.n[K.N_GRACE_VIOL]))
 
 
 class CompiledController:
@@ -278,10 +284,13 @@ class CompiledController:
         ref.k = self.k
         sup = ref.supervisor
         sup.mu = float(k.s[K.S_SUP_MU])
+        sup.grace_end, sup.grace_e_out = int(k.n[K.N_GRACE_END]), float(k.s[K.S_GRACE_EOUT])   # for the message
+        sup.grace_violations = int(k.n[K.N_GRACE_VIOL])
         events = ref.service()
         _reid_to_kernel(reid, k.s, k.n)
+        k.n[K.N_GRACE_END] = sup.grace_end                   # logged: cleared
         if any(e[2].get("state") == "installed" for e in events):   # ref installed P_gu and restarted Algorithm 1
             k.P[:] = ref.lms.p_gu
             k.f[K.F_LAM_MAX] = ref.lms.lambda_max
-            K.restart(k)                  # Algorithm 1 afresh at mu_restart_rel mu_init: the kernel's arithmetic
+            K.restart(k)                  # Algorithm 1 afresh at mu_restart_rel mu_init, the grace: the kernel's arithmetic
         return events

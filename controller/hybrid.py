@@ -38,7 +38,7 @@ from controller.identification import HarmonicIdentifier
 from controller.lms import LMSFilter
 from controller.record import ADAPTATION, IDENTIFICATION, STOPPED, TickLayout
 from controller.reidentify import FIT_DUE, PROBING, REFUSED, ReIdentifier, ReidentifyParams
-from controller.supervisor import PowerFlowSupervisor, PowerMonitor, SupervisorParams
+from controller.supervisor import GRACE_ENERGY, GRACE_NONE, PowerFlowSupervisor, PowerMonitor, SupervisorParams
 from controller.virtual import VirtualSubstructure
 
 __all__ = ["HybridController", "IDENTIFICATION", "ADAPTATION", "STOPPED"]
@@ -344,6 +344,8 @@ class HybridController:
             mu, gamma = self.supervisor.step(self.p_in)
             W = self.basis.matrix(t)
             reid = self.reid
+            if reid is not None and self.supervisor.grace_end:
+                reid.notify = True                    # the grace after a re-identification ended: log it
             frozen = self.supervisor.held or (reid is not None and reid.probing)
             self.mu_bar, self.nu = self.lms.update(W, gap, 0.0 if frozen else mu, gamma)
             self.mu, self.gamma = mu, gamma
@@ -394,13 +396,30 @@ class HybridController:
         """Act on the re-identification's change of state; return what to log, ``(kind, message, data)``.
 
         A probe that ended is fitted (:func:`controller.reidentify.fit_segments`); a usable
-        P_gu is installed and Algorithm 1 restarts at ``mu_restart_rel mu_init``, theta kept.
+        P_gu is installed and Algorithm 1 restarts at ``mu_restart_rel mu_init``, theta kept, with
+        its grace of ``grace_s`` / ``grace_energy_j``; the end of that grace is logged too.
         """
         reid = self.reid
         if reid is None or not reid.notify:
             return []
         reid.notify = False
         t = self.k * self.dt
+        sup = self.supervisor
+        grace = []
+        if sup.grace_end:
+            by_energy = sup.grace_end == GRACE_ENERGY
+            grace = [("reidentify", (f"grace after the re-identification ended: the transfer system put out "
+                                     f"{sup.grace_e_out:.3g} J > grace_energy_j = {reid.params.grace_energy_j:g} J; "
+                                     "Algorithm 1 acts on every violation again" if by_energy else
+                                     f"grace after the re-identification ended after {reid.params.grace_s:g} s "
+                                     f"(energy put out {sup.grace_e_out:.3g} J of {reid.params.grace_energy_j:g} J)")
+                      + f", mu = {sup.mu:.3g} 1/s, {sup.grace_violations} violations did not lower a_mu",
+                      {"state": "grace ended", "by": "energy" if by_energy else "time", "e_out_j": sup.grace_e_out,
+                       "grace_violations": sup.grace_violations, "adaptation_t_s": t})]
+            sup.grace_end = GRACE_NONE
+        return grace + self._service_state(reid, t)
+
+    def _service_state(self, reid: ReIdentifier, t: float) -> list[tuple[str, str, dict]]:
         if reid.state == PROBING:
             return [("reidentify", f"re-identification {reid.attempts + 1}: mu = {self.supervisor.mu:.3g} 1/s "
                                    f"and gap amplitude {reid.last_amp:.3g} m for {reid.n_trigger * self.dt:.3g} s: "
@@ -418,14 +437,16 @@ class HybridController:
             return [("reidentify", f"re-identification failed ({info['reason']}): adaptation resumes with "
                                    "the P_gu it had", {"state": "failed", **info})]
         self._install(P)
+        grace = (f", violations do not lower a_mu for {reid.params.grace_s:g} s while the energy put out stays "
+                 f"within {reid.params.grace_energy_j:g} J" if reid.n_grace else "")
         return [("reidentify", f"P_gu re-identified ({reid.attempts} of {reid.params.max_attempts}); adaptation "
                                f"resumes from mu = {self.supervisor.mu:.6g} 1/s "
-                               f"({reid.params.mu_restart_rel:g} mu_init)",
+                               f"({reid.params.mu_restart_rel:g} mu_init){grace}",
                  {"state": "installed", "adaptation_t_s": t, "p_gu": P.tolist(), **info})]
 
     def _install(self, P: np.ndarray) -> None:
-        """Adapt with ``P`` from the next tick, Algorithm 1 afresh at ``mu = mu_restart_rel mu_init``."""
+        """Adapt with ``P`` from the next tick, Algorithm 1 afresh at ``mu = mu_restart_rel mu_init``, with the grace."""
         self.lms.set_p_gu(P)
         self._lam_max = self.lms.lambda_max
         self._pt = self.lms.p_gu.T.tolist()
-        self.supervisor.restart(self.reid.params.mu_restart_rel)
+        self.supervisor.restart(self.reid.params.mu_restart_rel, self.reid.n_grace, self.reid.params.grace_energy_j)

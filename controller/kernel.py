@@ -60,7 +60,8 @@ F_RE_AMP = 22
 F_RE_ULIM = 23
 F_PC_AMAX = 24
 F_RE_RESTART = 25    # reidentify.mu_restart_rel: Algorithm 1 restarts at this share of mu_init
-F_SIZE = 26
+F_RE_GRACE_E = 26    # reidentify.grace_energy_j: the energy the grace after a restart may let out [J]
+F_SIZE = 27
 
 # Indices of the int constants ``k.i`` (numba reads module-level ints as constants)
 I_NI = 0
@@ -115,7 +116,8 @@ I_EXC = 48
 I_O_COMP = 49
 I_O_PCA = 50
 I_O_PCE = 51
-I_SIZE = 52
+I_RE_GRACE = 52      # reidentify.grace_s in ticks: the grace after a restart (0: none)
+I_SIZE = 53
 
 # Indices of the float state ``k.s``: the logged signals, then Algorithm 1's own variables (numba reads module-level ints as constants)
 S_P_IN = 0
@@ -134,7 +136,8 @@ S_RE_UMAX = 12
 S_RE_AMP = 13
 S_PC_E = 14
 S_PC_ALPHA = 15
-S_SIZE = 16
+S_GRACE_EOUT = 16    # E_out since the restart of a grace [J]
+S_SIZE = 17
 
 # Indices of the int state ``k.n`` (numba reads module-level ints as constants)
 N_K = 0
@@ -152,7 +155,10 @@ N_RE_COUNT = 11
 N_RE_INPER = 12
 N_RE_NOTIFY = 13
 N_RE_ATTEMPTS = 14
-N_SIZE = 15
+N_GRACE_LEFT = 15
+N_GRACE_VIOL = 16
+N_GRACE_END = 17     # GRACE_TIME / GRACE_ENERGY in the tick a grace ended (the runner's service clears it)
+N_SIZE = 18
 
 #: values of I_PEAK / I_LMS / I_BASIS: the paths of the reference components
 PEAK_NONE, PEAK_SINGLE, PEAK_MULTI = 0, 1, 2
@@ -166,6 +172,8 @@ KIND_HARMONIC, KIND_NONE, KIND_GAIN, KIND_POLYNOMIAL, KIND_ATS = 0, 1, 2, 3, 4
 KIND_CODES = {"harmonic": KIND_HARMONIC, "none": KIND_NONE, "gain": KIND_GAIN, "polynomial": KIND_POLYNOMIAL,
               "ats": KIND_ATS}
 EXC_HARMONIC, EXC_RANDOM = 0, 1
+#: values of N_GRACE_END (controller.supervisor.GRACE_*)
+GRACE_NONE, GRACE_TIME, GRACE_ENERGY = 0, 1, 2
 
 
 class CtrlKernel(NamedTuple):
@@ -216,7 +224,7 @@ class CtrlKernel(NamedTuple):
 
 @njit(inline="always")
 def _supervisor(k: CtrlKernel, p_in: float):
-    """Algorithm 1 with the hold budget (controller.supervisor.PowerFlowSupervisor.step)."""
+    """Algorithm 1 with the hold budget and the grace (controller.supervisor.PowerFlowSupervisor.step)."""
     f, i, s, n = k.f, k.i, k.s, k.n
     p_lim = f[F_P_LIM]
     enabled = i[I_ENABLED] != 0
@@ -225,6 +233,18 @@ def _supervisor(k: CtrlKernel, p_in: float):
         e = f[F_E_RHO] * s[S_E_OBS] + p_in * f[F_DT]
         s[S_E_OBS] = e
         ev = not e >= f[F_E_LIM]
+    grace = False
+    if n[N_GRACE_LEFT]:                   # after a re-identification: the bounded grace
+        n[N_GRACE_LEFT] -= 1
+        e = s[S_GRACE_EOUT] - p_in * f[F_DT]
+        s[S_GRACE_EOUT] = e
+        if e <= f[F_RE_GRACE_E]:
+            grace = True
+            if not n[N_GRACE_LEFT]:
+                n[N_GRACE_END] = GRACE_TIME
+        else:                             # the budget is spent (or NaN): Algorithm 1 from this tick
+            n[N_GRACE_LEFT] = 0
+            n[N_GRACE_END] = GRACE_ENERGY
     cap = i[I_HOLD_CAP]
     if cap:
         b = s[S_HOLD_BUDGET] + f[F_HOLD_SHARE]
@@ -264,8 +284,11 @@ def _supervisor(k: CtrlKernel, p_in: float):
             return f[F_MU_INIT], 0.0
         a = s[S_A_GAMMA] + f[F_DA_GAMMA_UP]
         s[S_A_GAMMA] = a if a < 1.0 else 1.0
-        a = s[S_A_MU] - f[F_DA_MU_DOWN]
-        s[S_A_MU] = a if a > 0.0 else 0.0
+        if grace:
+            n[N_GRACE_VIOL] += 1
+        else:
+            a = s[S_A_MU] - f[F_DA_MU_DOWN]
+            s[S_A_MU] = a if a > 0.0 else 0.0
     s[S_SUP_GAMMA] = f[F_GAMMA_MAX] * s[S_A_GAMMA] ** f[F_B_GAMMA]
     s[S_SUP_MU] = f[F_MU_INIT] * s[S_A_MU] ** f[F_B_MU]
     return s[S_SUP_MU], s[S_SUP_GAMMA]
@@ -805,6 +828,8 @@ def tick(k: CtrlKernel, y_exp: np.ndarray, force: np.ndarray, row: np.ndarray) -
         mu, gamma = _supervisor(k, p_in)
         _basis(k, t)
         re_on = i[I_RE] != 0
+        if re_on and n[N_GRACE_END]:
+            n[N_RE_NOTIFY] = 1            # the grace ended: the runner logs it (HybridController.service)
         frozen = n[N_HELD] != 0 or (re_on and (n[N_RE_STATE] == RE_PROBING or n[N_RE_STATE] == RE_FIT_DUE))
         mb, nu = _lms(k, 0.0 if frozen else mu, gamma)
         s[S_MU_BAR] = mb
@@ -894,14 +919,17 @@ def restart(k: CtrlKernel) -> None:
 
     ``a_mu = r^(1 / b_mu)`` with ``r = F_RE_RESTART`` in (0, 1], so that Eq. (14) gives ``r mu_init``;
     ``a_gamma = 0``, ``gamma = 0``, ``E_obs = 0``; the counters and the hold budget are kept.
+    A grace of ``I_RE_GRACE`` ticks starts with ``E_out = 0`` (none when 0).
     """
-    f, s = k.f, k.s
+    f, s, n = k.f, k.s, k.n
     a = f[F_RE_RESTART] ** (1.0 / f[F_B_MU])
     s[S_A_MU] = a
     s[S_A_GAMMA] = 0.0
     s[S_SUP_MU] = f[F_MU_INIT] * a ** f[F_B_MU]
     s[S_SUP_GAMMA] = 0.0
     s[S_E_OBS] = 0.0
+    n[N_GRACE_LEFT] = k.i[I_RE_GRACE]
+    s[S_GRACE_EOUT] = 0.0
 
 
 @njit

@@ -39,8 +39,11 @@ rig's unsupervised border can lie far below ``mu_init``, and a restart past it t
 before the supervisor takes mu down again (``drive.kp_pos`` 190 -> 60 on the rig of section 5 at
 10 Hz: final gap 48 % -> 92 % of y_amp^VIR at mu_init; the border lies between 0.01 and 0.03
 mu_init). A low restart does not by itself close a large gap: the mistracking gap's own power
-outflow keeps ``P_in`` below ``P_lim`` and Algorithm 1 takes mu to 0 within tens of ms. At most
-``max_attempts`` re-identifications run in one test.
+outflow keeps ``P_in`` below ``P_lim`` and Algorithm 1 takes mu to 0 within tens of ms. Hence the
+grace (:meth:`controller.supervisor.PowerFlowSupervisor.restart`): for ``grace_s`` after the
+restart a violation does not lower ``a_mu`` while the energy put out since the restart stays
+within ``grace_energy_j``; past either, Algorithm 1 as ever. At most ``max_attempts``
+re-identifications run in one test.
 
 The per-tick part is :meth:`ReIdentifier.step` here (the readable reference)
 and ``controller.kernel._reidentify`` (the implementation); the fit is this
@@ -78,6 +81,8 @@ class ReidentifyParams:
     u_limit_m : the demand the probe must never push the feedforward past [m].
     max_attempts : re-identifications per test, >= 1.
     mu_restart_rel : after an installed P_gu, Algorithm 1 restarts at ``mu = mu_restart_rel mu_init``, in (0, 1] [-].
+    grace_s : after the restart, violations do not lower a_mu for this long [s], >= 0 (0: no grace) ...
+    grace_energy_j : ... while the energy put out since the restart stays within this [J], finite and > 0.
     """
 
     mu_thresh: float
@@ -89,6 +94,8 @@ class ReidentifyParams:
     u_limit_m: float = math.inf
     max_attempts: int = 1
     mu_restart_rel: float = _Section.__dataclass_fields__["mu_restart_rel"].default
+    grace_s: float = _Section.__dataclass_fields__["grace_s"].default
+    grace_energy_j: float = _Section.__dataclass_fields__["grace_energy_j"].default
 
 
 class ReIdentifier:
@@ -123,6 +130,13 @@ class ReIdentifier:
                 raise ValueError(f"{name} must be finite and > 0, got {v!r}")
         if not (isinstance(p.mu_restart_rel, (int, float)) and 0.0 < p.mu_restart_rel <= 1.0):
             raise ValueError(f"mu_restart_rel must be in (0, 1], got {p.mu_restart_rel!r}")
+        if not (isinstance(p.grace_s, (int, float)) and math.isfinite(p.grace_s) and p.grace_s >= 0.0):
+            raise ValueError(f"grace_s must be finite and >= 0 s, got {p.grace_s!r}")
+        if not (isinstance(p.grace_energy_j, (int, float)) and math.isfinite(p.grace_energy_j)
+                and p.grace_energy_j > 0.0):
+            raise ValueError(f"grace_energy_j must be finite and > 0 J, got {p.grace_energy_j!r}")
+        #: ticks of the grace after a restart (PowerFlowSupervisor.restart)
+        self.n_grace = int(round(p.grace_s / self.dt))
         if int(p.max_attempts) < 1:
             raise ValueError(f"max_attempts must be >= 1, got {p.max_attempts!r}")
         self.n_trigger = self.period * max(1, int(math.ceil(p.after_s / (self.period * self.dt) - 1e-9)))

@@ -19,6 +19,16 @@ also counts a tick as a violation while ``E_obs < energy_limit_j``: a steady
 outflow ``P`` is caught once ``P energy_leak_s < energy_limit_j``, whatever
 its level against ``P_lim``; a short burst is forgotten within a few
 ``energy_leak_s``.
+
+Beyond the paper, only after a re-identification (:meth:`PowerFlowSupervisor.restart` with
+``grace_ticks > 0``): a bounded grace. For ``grace_ticks`` ticks from the restart a violation
+does not lower ``a_mu`` (it is counted and flagged, ``a_gamma`` rises as ever), as long as the
+energy put out since the restart ::
+
+    E_out[k] = E_out[k-1] - P_in[k] dt,    E_out = 0 at the restart
+
+stays within ``grace_energy_j``. The tick it exceeds it (or is NaN), the grace ends and that
+tick's violation test is Algorithm 1's own; the same after the last grace tick.
 """
 
 import math
@@ -27,7 +37,10 @@ import numpy as np
 
 from testconfig.schema import SupervisorParams   # the parameter record; each range is written there once
 
-__all__ = ["SupervisorParams", "PowerFlowSupervisor", "PowerMonitor"]
+__all__ = ["SupervisorParams", "PowerFlowSupervisor", "PowerMonitor", "GRACE_NONE", "GRACE_TIME", "GRACE_ENERGY"]
+
+#: values of ``grace_end``: the grace has not ended (in the last tick), ran its time, ran out of energy
+GRACE_NONE, GRACE_TIME, GRACE_ENERGY = 0, 1, 2
 
 
 class PowerFlowSupervisor:
@@ -73,6 +86,15 @@ class PowerFlowSupervisor:
         budget, since the last reset.
     e_obs : float
         The leaky energy observer [J] (0 while the energy-aware test is off).
+    grace_left : int
+        Ticks of the grace after a re-identification still to run (0: none running).
+    grace_e_out : float
+        Energy put out since the last restart with a grace [J] (counted while it runs).
+    grace_violations : int
+        Violations that did not lower ``a_mu`` because of a grace, since the last reset.
+    grace_end : int
+        GRACE_TIME or GRACE_ENERGY in the tick a grace ended (kept until the caller clears it),
+        else GRACE_NONE.
 
     Notes
     -----
@@ -109,6 +131,8 @@ class PowerFlowSupervisor:
         self._gamma_max = params.gamma_max
         self._b_gamma = params.b_gamma
         self._p_lim = params.p_lim
+        self._dt_grace = float(dt) if dt is not None else None
+        self._grace_e = math.inf
         self._e_lim = params.energy_limit_j
         self.energy_aware = self._e_lim > -math.inf
         if self.energy_aware:
@@ -137,8 +161,12 @@ class PowerFlowSupervisor:
         self._hold_left = 0
         self._hold_budget = float(self.hold_capacity_ticks)
         self.e_obs = 0.0
+        self.grace_left = 0
+        self.grace_e_out = 0.0
+        self.grace_violations = 0
+        self.grace_end = GRACE_NONE
 
-    def restart(self, mu_rel=1.0):
+    def restart(self, mu_rel=1.0, grace_ticks=0, grace_energy_j=math.inf):
         """A fresh start of the gain after a re-identification, at ``mu = mu_rel mu_init``.
 
         ``a_mu = mu_rel^(1 / b_mu)`` (so that Eq. 14 gives ``mu_init mu_rel``), ``a_gamma = 0``,
@@ -146,14 +174,34 @@ class PowerFlowSupervisor:
         (violations, holds) and the hold budget are kept: it is the same test. The compiled tick
         runs the same arithmetic (``controller.kernel.restart``).
 
+        With ``grace_ticks > 0`` a grace starts (see the module docstring): ``E_out = 0``, and for
+        the next ``grace_ticks`` ticks a violation does not lower ``a_mu`` while ``E_out <=
+        grace_energy_j``. The compiled restart (``controller.kernel.restart``) does the same.
+
         Parameters
         ----------
         mu_rel : float, optional
             The restart gain as a share of ``mu_init``, in (0, 1]. Default 1.
+        grace_ticks : int, optional
+            Ticks of the grace, >= 0; 0 (default): none.
+        grace_energy_j : float, optional
+            The energy the transfer system may put out during the grace [J], finite and > 0 when
+            ``grace_ticks > 0``.
         """
         r = float(mu_rel)
         if not 0.0 < r <= 1.0:
             raise ValueError(f"mu_rel must be in (0, 1], got {mu_rel!r}")
+        n = int(grace_ticks)
+        if n < 0:
+            raise ValueError(f"grace_ticks must be >= 0, got {grace_ticks!r}")
+        if n:
+            if not (math.isfinite(grace_energy_j) and grace_energy_j > 0.0):
+                raise ValueError(f"grace_energy_j must be finite and > 0 J, got {grace_energy_j!r}")
+            if self._dt_grace is None or not (math.isfinite(self._dt_grace) and self._dt_grace > 0.0):
+                raise ValueError(f"dt must be finite and > 0 s for a grace, got {self._dt_grace!r}")
+            self._grace_e = float(grace_energy_j)
+        self.grace_left = n
+        self.grace_e_out = 0.0
         a = r ** (1.0 / self._b_mu)
         self.a_mu = a
         self.a_gamma = 0.0
@@ -209,6 +257,17 @@ class PowerFlowSupervisor:
         if self.energy_aware:
             self.e_obs = e = self._rho * self.e_obs + p_in * self._dt
             ev = not e >= self._e_lim          # NaN too
+        grace = False
+        if self.grace_left:                    # after a re-identification: the bounded grace
+            self.grace_left -= 1
+            self.grace_e_out = e = self.grace_e_out - p_in * self._dt_grace
+            if e <= self._grace_e:
+                grace = True
+                if not self.grace_left:
+                    self.grace_end = GRACE_TIME
+            else:                              # the budget is spent (or NaN): Algorithm 1 from this tick
+                self.grace_left = 0
+                self.grace_end = GRACE_ENERGY
         if self.hold_capacity_ticks:
             b = self._hold_budget + self.hold_share_max
             self._hold_budget = b = b if b < self.hold_capacity_ticks else float(self.hold_capacity_ticks)
@@ -245,8 +304,11 @@ class PowerFlowSupervisor:
                 return self._mu_init, 0.0
             a = self.a_gamma + self._da_gamma_up
             self.a_gamma = a if a < 1.0 else 1.0
-            a = self.a_mu - self._da_mu_down
-            self.a_mu = a if a > 0.0 else 0.0
+            if grace:
+                self.grace_violations += 1
+            else:
+                a = self.a_mu - self._da_mu_down
+                self.a_mu = a if a > 0.0 else 0.0
         self.gamma = self._gamma_max * self.a_gamma ** self._b_gamma
         self.mu = self._mu_init * self.a_mu ** self._b_mu
         return self.mu, self.gamma

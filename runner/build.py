@@ -73,7 +73,7 @@ def reidentify_params(cfg: TestConfig) -> ReidentifyParams | None:
     return ReidentifyParams(mu_thresh=r.mu_rel * cfg.adaptation.mu_init, gap_thresh_m=r.gap_rel * y_amp_vir(cfg),
                             after_s=r.after_s, amplitude_m=r.amplitude_m, settle_s=r.settle_s, record_s=r.record_s,
                             u_limit_m=demand_limit(cfg), max_attempts=r.max_attempts,
-                            mu_restart_rel=r.mu_restart_rel)
+                            mu_restart_rel=r.mu_restart_rel, grace_s=r.grace_s, grace_energy_j=r.grace_energy_j)
 
 
 def with_identification_error(cfg: TestConfig, p_gu: np.ndarray) -> np.ndarray:

@@ -29,11 +29,15 @@ __all__ = ["TestConfig", "Run", "RigConfig", "RigLimits", "Sensors", "SensorPara
            "Identification", "Adaptation", "Algorithm1", "Reidentify", "SupervisorParams", "Supervisor", "PeakFilter",
            "Compensator", "COMPENSATOR_PARAMS", "HarmonicParams", "NoneParams", "GainParams", "PolynomialParams",
            "AtsParams", "Passivity",
-           "GapRate", "Safety", "Realtime", "Log", "Target", "TargetFaults", "HIL_URL"]
+           "GapRate", "Safety", "Realtime", "Log", "Target", "TargetFaults", "HIL_URL", "HIL_URL_OPTIONS"]
 
 INF = math.inf
 #: the form of a HIL target's address
-HIL_URL = re.compile(r"udp://[^:/\s]+:\d{1,5}")
+HIL_URL = re.compile(r"udp://[^:/\s?]+:\d{1,5}(\?[^\s]*)?")
+#: the host driver's link options a HIL URL may carry (``udp://HOST:PORT?max_outage_ms=100&max_lost=200``):
+#: handshake timeout [ms], late tolerance [ms], consecutive lost ticks and time without a packet [ms]
+#: before the host stops safely, the watchdog [ms] and the disable ramp [ms] it asks the target for
+HIL_URL_OPTIONS = ("handshake_ms", "late_ms", "max_lost", "max_outage_ms", "watchdog_ms", "ramp_ms")
 
 
 # --------------------------------------------------------------------------- [run]
@@ -139,7 +143,8 @@ DRIVE_PARAMS = {"direct": DirectDriveParams, "cascaded": CascadedDriveParams}
 @dataclass(frozen=True, kw_only=True)
 class RigConfig(Section):
     kind: Literal["sim", "udp"] = param("sim", "which rig: the embedded simulated rig, or a HIL target over UDP")
-    url: str = param("", "udp://HOST:PORT of the target (kind = 'udp')")
+    url: str = param("", "udp://HOST:PORT of the target (kind = 'udp'), optionally ?KEY=VALUE&... of "
+                                 "HIL_URL_OPTIONS (the host's link limits)")
     model: str = param("numerical_case", "models_mjcf assembly name or path of an MJCF file")
     drive: Literal["direct", "cascaded"] = param("direct", "drive model")
     drive_params: DirectDriveParams | CascadedDriveParams = param(
@@ -151,6 +156,18 @@ class RigConfig(Section):
     def check(self) -> None:
         if self.kind == "udp" and not HIL_URL.fullmatch(self.url):
             raise ConfigError("url", f"expected udp://HOST:PORT for kind = 'udp', got {self.url!r}")
+        if self.kind == "udp" and "?" in self.url:
+            for item in self.url.split("?", 1)[1].split("&"):
+                key, eq, value = item.partition("=")
+                if key not in HIL_URL_OPTIONS:
+                    raise ConfigError("url", f"unknown link option {key!r} in {self.url!r} "
+                                             f"(known: {', '.join(HIL_URL_OPTIONS)})")
+                try:
+                    ok = eq == "=" and float(value) > 0
+                except ValueError:
+                    ok = False
+                if not ok:
+                    raise ConfigError("url", f"link option {key} must be a number > 0, got {value!r}")
         object.__setattr__(self, "events", tuple(sorted(self.events, key=lambda e: e.t_s)))
 
 
@@ -318,6 +335,13 @@ class Reidentify(Section):
     rig of section 5 at 10 Hz: between 0.01 and 0.03 mu_init), and a restart past it throws theta
     off before the supervisor takes mu down again. It is not tried when the probe could take the
     demand past the rig's limit, and at most ``max_attempts`` times.
+
+    After the restart a bounded grace: for ``grace_s`` a violation does not lower a_mu (it is
+    counted, a_gamma rises as ever), as long as the energy the transfer system has put out since
+    the restart, ``E_out = -integral P_in dt``, stays within ``grace_energy_j``. Once the gap
+    mistracks after a change, its own outflow keeps P_in near P_lim and Algorithm 1 would take mu
+    to 0 within tens of ms, long before the filter can close the gap; the budget caps what the grace
+    can let out, and the host's interlocks stay as they are.
     """
 
     enabled: bool = param(False, "online re-identification of P_gu")
@@ -331,6 +355,12 @@ class Reidentify(Section):
     mu_restart_rel: float = param(0.01, "after a re-identification, Algorithm 1 restarts at mu = this share of "
                                   "mu_init (a_mu = mu_restart_rel^(1/b_mu), a_gamma = 0; 1: at mu_init)",
                                   gt=0, le=1)
+    grace_s: float = param(2.0, "after a re-identification, a power violation does not lower a_mu for this "
+                           "long, while the energy put out since the restart stays within grace_energy_j "
+                           "(0: no grace)", unit="s", ge=0)
+    grace_energy_j: float = param(0.2, "the energy the transfer system may put out during the grace, "
+                                  "E_out = -integral of P_in dt from the restart; past it the normal "
+                                  "violation test applies at once", unit="J", gt=0)
 
 
 # --------------------------------------------------------------------------- [compensator]

@@ -224,18 +224,22 @@ def test_a_numba_failure_is_one_line():
     assert "\n" not in msg and "the controller's tick" in msg and "RTHT_NO_JIT=1" in msg
 
 
-def test_energy_aware_supervision_and_online_reidentification(numerical_cfg, numerical_p_gu, tmp_path):
+@pytest.mark.parametrize("grace_s", [0.0, 0.5])
+def test_energy_aware_supervision_and_online_reidentification(numerical_cfg, numerical_p_gu, tmp_path, grace_s):
     """Beyond the paper: the leaky energy test and a re-identification of P_gu mid-run, compiled as the reference.
 
     P_gu is given 120 deg wrong: the supervisor takes mu to ~0, the watcher probes, the fit (one
     function for both) installs a new P_gu and Algorithm 1 restarts at ``mu_restart_rel`` mu_init
-    (< 1: a_mu = r^(1/b_mu), the kernel's restart against the supervisor's).
+    (< 1: a_mu = r^(1/b_mu), the kernel's restart against the supervisor's), with a grace of
+    ``grace_s`` that runs its time (this case takes energy in after the restart; a grace that runs
+    out of energy: :func:`test_the_grace_after_a_reidentification_in_algorithm1`).
     """
     r = 0.3
     cfg = numerical_cfg("run.duration_s=6", "run.name=reid", "identification.error_phase_deg=120",
                         "supervisor.energy_limit_j=-0.002", "supervisor.energy_leak_s=0.2",
                         "reidentify.enabled=true", "reidentify.after_s=0.5", "reidentify.settle_s=0.4",
-                        "reidentify.record_s=0.4", f"reidentify.mu_restart_rel={r}")
+                        "reidentify.record_s=0.4", f"reidentify.mu_restart_rel={r}", f"reidentify.grace_s={grace_s}",
+                        "reidentify.grace_energy_j=1.0")
     ref, imp = _pair(cfg, tmp_path, p_gu=numerical_p_gu)
     diffs = _same_logs(ref.log_path, imp.log_path)
     assert max(diffs.values()) <= REL, diffs
@@ -244,7 +248,7 @@ def test_energy_aware_supervision_and_online_reidentification(numerical_cfg, num
     ev = [[(m["kind"], m["message"], m.get("data", {}).get("state")) for _, m in read_json_channel(r.log_path, "/events")
            if m["kind"] == "reidentify"] for r in (ref, imp)]
     assert ev[0] == ev[1]
-    assert [s for _, _, s in ev[1]] == ["probing", "installed"], ev[1]
+    assert [s for _, _, s in ev[1]] == ["probing", "installed"] + (["grace ended"] if grace_s else []), ev[1]
     ticks = read_ticks(imp.log_path)
     ad = ticks["phase"] == 1
     assert set(np.unique(ticks["reidentify"][ad])) == {0.0, 1.0, 2.0, 3.0}
@@ -258,4 +262,52 @@ def test_energy_aware_supervision_and_online_reidentification(numerical_cfg, num
     a = ticks["a_mu"][first]
     assert a0 - cfg.supervisor.da_mu_down - 1e-12 <= a <= a0 + 1e-12, (a, a0)
     assert ticks["mu"][first] <= r * cfg.adaptation.mu_init * (1 + 1e-12)
-    assert f"({r:g} mu_init)" in ev[1][-1][1]
+    assert f"({r:g} mu_init)" in ev[1][1][1]
+    if grace_s:
+        assert "ended after 0.5 s" in ev[1][2][1]
+
+
+def test_the_grace_after_a_reidentification_in_algorithm1(numerical_cfg):
+    """The supervisor's grace, scripted: the kernel's Algorithm 1 against the reference, bit for bit,
+    through a grace that runs out of energy, one that runs its time, and a NaN that ends one."""
+    from controller import kernel as K
+    cfg = numerical_cfg("reidentify.enabled=true", "supervisor.energy_limit_j=-0.01", "reidentify.grace_s=0.01",
+                        "reidentify.grace_energy_j=0.004")
+    ctrl = build_controller(cfg, compiled=True)
+    ctrl.start_adaptation(np.eye(ctrl.basis.n_theta))
+    ref, k = ctrl.ref.supervisor, ctrl.kernel
+    n_grace = ctrl.ref.reid.n_grace
+    assert n_grace == round(0.01 / cfg.run.dt) > 10
+    rng = np.random.default_rng(3)
+    p_lim = cfg.supervisor.p_lim
+    ends = []
+    for case in ("energy", "time", "nan"):
+        ref.restart(cfg.reidentify.mu_restart_rel, n_grace, cfg.reidentify.grace_energy_j)
+        K.restart(k)
+        ref.grace_end = k.n[K.N_GRACE_END] = 0
+        a0 = ref.a_mu
+        for j in range(n_grace + 20):
+            if case == "energy":          # a steady outflow past P_lim: the budget goes in about 8 ticks
+                p = min(1.5 * p_lim, -cfg.reidentify.grace_energy_j / (8 * cfg.run.dt)) * (1.0 + 0.1 * rng.uniform())
+            elif case == "time":          # violations, but little energy
+                p = p_lim * (1.0 + 0.5 * rng.uniform()) if j % 2 else -p_lim
+            else:
+                p = float("nan") if j == 5 else p_lim * 1.1
+            got = ref.step(p), K._supervisor(k, p)
+            assert got[0] == got[1], (case, j)
+            for idx, v in ((K.S_A_MU, ref.a_mu), (K.S_A_GAMMA, ref.a_gamma), (K.S_E_OBS, ref.e_obs),
+                           (K.S_GRACE_EOUT, ref.grace_e_out)):
+                assert k.s[idx] == v or (math.isnan(v) and math.isnan(k.s[idx])), (case, j, idx)
+            for idx, v in ((K.N_GRACE_LEFT, ref.grace_left), (K.N_GRACE_VIOL, ref.grace_violations),
+                           (K.N_GRACE_END, ref.grace_end), (K.N_VIOLATIONS, ref.violations),
+                           (K.N_VIOLATED, ref.violated)):
+                assert k.n[idx] == v, (case, j, idx)
+            if ref.grace_end and len(ends) < ["energy", "time", "nan"].index(case) + 1:
+                ends.append((case, j, ref.grace_end))
+            if j == 2:
+                assert ref.a_mu == a0                     # violations in the grace leave a_mu
+        assert ref.a_mu < a0                              # and after it they lower it again
+    from controller.supervisor import GRACE_ENERGY, GRACE_TIME
+    assert ends[0][0] == "energy" and ends[0][2] == GRACE_ENERGY and 4 <= ends[0][1] < n_grace - 1
+    assert ends[1] == ("time", n_grace - 1, GRACE_TIME)
+    assert ends[2] == ("nan", 5, GRACE_ENERGY)

@@ -138,3 +138,85 @@ def test_a_restart_share_outside_0_1_is_a_config_error_naming_the_key(numerical_
     for v in ("0", "-0.1", "1.5", "nan"):
         with pytest.raises(ConfigError, match=r"reidentify\.mu_restart_rel"):
             numerical_cfg("reidentify.enabled=true", f"reidentify.mu_restart_rel={v}")
+
+
+# --------------------------------------------------------------------------- the grace after a restart
+GRACE_SUP = dict(mu_init=100.0, b_mu=2.0, da_mu_down=0.01, da_gamma_up=0.01, da_gamma_down=0.001, gamma_max=1.0,
+                 b_gamma=2.0, p_lim=-0.3)
+
+
+def _sup(**kw):
+    from controller.supervisor import PowerFlowSupervisor, SupervisorParams
+    return PowerFlowSupervisor(SupervisorParams(**(GRACE_SUP | kw)), dt=1e-3)
+
+
+def test_without_a_grace_the_first_violation_after_a_restart_lowers_a_mu():
+    sup = _sup()
+    sup.restart(0.01)                                    # grace_ticks = 0: Algorithm 1 as ever
+    a0 = sup.a_mu
+    sup.step(-1.0)
+    assert sup.a_mu == a0 - GRACE_SUP["da_mu_down"] and sup.grace_end == 0 and sup.grace_violations == 0
+
+
+def test_a_grace_that_runs_out_of_energy_hands_back_to_algorithm1_that_tick():
+    """P_in = -1 W at dt = 1 ms: E_out grows by 1 mJ a tick; a 50.5 mJ budget holds a_mu for 50 ticks."""
+    from controller.supervisor import GRACE_ENERGY
+    sup = _sup()
+    sup.restart(0.01, grace_ticks=1000, grace_energy_j=0.0505)
+    a0 = sup.a_mu
+    seen = []
+    for j in range(60):
+        sup.step(-1.0)
+        seen.append((sup.a_mu, sup.grace_end, sup.violated))
+    assert all(v for _, _, v in seen) and sup.violations == 60           # every tick is counted as a violation
+    assert all(a == a0 and e == 0 for a, e, _ in seen[:50])             # E_out <= 50 mJ: a_mu kept
+    assert seen[50][1] == GRACE_ENERGY and seen[50][0] == pytest.approx(a0 - GRACE_SUP["da_mu_down"])
+    assert sup.grace_left == 0 and sup.grace_violations == 50
+    assert sup.a_gamma == pytest.approx(min(1.0, 60 * GRACE_SUP["da_gamma_up"]))   # gamma rises as ever
+    assert sup.mu < 0.01 * GRACE_SUP["mu_init"]
+
+
+def test_a_grace_that_runs_its_time_and_a_nan_that_ends_one():
+    from controller.supervisor import GRACE_ENERGY, GRACE_TIME
+    sup = _sup()
+    sup.restart(0.01, grace_ticks=40, grace_energy_j=0.05)
+    a0 = sup.a_mu
+    for j in range(40):                                  # -0.5 W: 20 mJ in 40 ticks, within the budget
+        sup.step(-0.5)
+        assert sup.a_mu == a0 and sup.grace_end == (GRACE_TIME if j == 39 else 0)
+    sup.step(-0.5)                                       # the grace is over: the violation lowers a_mu
+    assert sup.a_mu == pytest.approx(a0 - GRACE_SUP["da_mu_down"]) and sup.grace_violations == 40
+    sup.restart(0.01, grace_ticks=40, grace_energy_j=0.05)
+    sup.grace_end = 0
+    sup.step(float("nan"))                               # a broken signal ends the grace (fail safe)
+    assert sup.grace_end == GRACE_ENERGY and sup.a_mu == pytest.approx(a0 - GRACE_SUP["da_mu_down"])
+
+
+def test_inflow_during_the_grace_counts_against_the_outflow():
+    sup = _sup()
+    sup.restart(0.01, grace_ticks=1000, grace_energy_j=0.05)
+    a0 = sup.a_mu
+    for j in range(200):                                 # alternating -1 W and +1 W: E_out stays within 1 mJ
+        sup.step(-1.0 if j % 2 == 0 else 1.0)
+    assert sup.a_mu == a0 and sup.grace_end == 0 and abs(sup.grace_e_out) <= 1e-3 + 1e-15
+
+
+def test_bad_grace_settings_are_refused():
+    with pytest.raises(ValueError, match="grace_s"):
+        ReIdentifier(_params(grace_s=-1.0), [OMEGA], 2, DT, PERIOD)
+    with pytest.raises(ValueError, match="grace_energy_j"):
+        ReIdentifier(_params(grace_energy_j=0.0), [OMEGA], 2, DT, PERIOD)
+    with pytest.raises(ValueError, match="grace_energy_j"):
+        ReIdentifier(_params(grace_energy_j=math.inf), [OMEGA], 2, DT, PERIOD)
+    with pytest.raises(ValueError, match="grace_energy_j"):
+        _sup().restart(0.1, grace_ticks=10, grace_energy_j=-1.0)
+    assert ReIdentifier(_params(grace_s=0.05), [OMEGA], 2, DT, PERIOD).n_grace == 500
+
+
+@pytest.mark.parametrize("key, value", [("grace_s", "-1"), ("grace_s", "nan"), ("grace_s", "inf"),
+                                        ("grace_energy_j", "0"), ("grace_energy_j", "-0.1"),
+                                        ("grace_energy_j", "inf"), ("grace_energy_j", "nan")])
+def test_a_bad_grace_is_a_config_error_naming_the_key(numerical_cfg, key, value):
+    from testconfig import ConfigError
+    with pytest.raises(ConfigError, match=rf"reidentify\.{key}"):
+        numerical_cfg("reidentify.enabled=true", f"reidentify.{key}={value}")
