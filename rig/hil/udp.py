@@ -26,10 +26,6 @@ Policy on the hot path (each case is counted in :meth:`stats` and reported in
   it is the newest one (flagged STALE when its tick has already passed).
 * **superseded**: several new measurements at once (the host fell behind):
   the newest is used, the others are counted.
-* **repeats**: a tick on a repeated (STALE) measurement whose command would
-  repeat the last one sent (same sample, demand and ENABLE flag) sends
-  nothing (counted ``repeats_not_sent``): the target holds or projects the
-  demand and flags the sample DEMAND_HELD, as for any missing command.
 * **duplicate / reordered / seq jump**: dropped by sequence number (64-packet
   window; a jump ahead of more than 2**16 is dropped too, docs/hil-protocol.md 5.1).
 * **malformed / foreign**: bad magic, version, length, CRC, type or another
@@ -54,6 +50,7 @@ from rig.driver import (Command, DriverError, Lifecycle, LifecycleError, Measure
 from rig.hil import protocol as P
 from rig.hil.protocol import MsgType, ProtocolError, Result, TargetState, Trip
 from rig.pacing import BlockArray
+from testconfig.schema import HIL_URL_OPTIONS
 
 __all__ = ["UdpRigDriver", "parse_url"]
 
@@ -118,7 +115,7 @@ class UdpRigDriver(RigDriver):
                     raise ValueError(f"HIL target {url!r}: option {key}={opts[key]!r} is not a number") from None
             return default
 
-        known = {"handshake_ms", "late_ms", "max_lost", "max_outage_ms", "watchdog_ms", "ramp_ms"}
+        known = set(HIL_URL_OPTIONS)
         unknown = set(opts) - known
         if unknown:
             raise ValueError(f"HIL target {url!r}: unknown option '{sorted(unknown)[0]}' "
@@ -154,7 +151,7 @@ class UdpRigDriver(RigDriver):
         self._rtt = BlockArray(np.int64, 1 << 14)
         self.counters = dict.fromkeys(
             ("rx_measurements", "lost", "late", "superseded", "gaps", "duplicate", "reordered", "seq_jump",
-             "malformed", "foreign", "refused", "tx_commands", "repeats_not_sent"), 0)
+             "malformed", "foreign", "refused", "tx_commands"), 0)
         self._reset_link()
 
     def _reset_link(self) -> None:
@@ -183,7 +180,6 @@ class UdpRigDriver(RigDriver):
         self._anchor_t = 0
         self._anchor_s = 0
         self._enabled_from = None                  # first sample that must show ENABLED
-        self._tx_last = (-2, None, None)           # (sample, enable, demand) of the last COMMAND sent
         self._read_meas = None                     # MEASUREMENTs of the session's n, checked in place
         self._cpack: P.CommandPacker | None = None
         self._rxm: P.MeasurementMsg | None = None  # the newest measurement, filled in place
@@ -486,7 +482,6 @@ class UdpRigDriver(RigDriver):
             self._anchor_t, self._anchor_s = self.clock(), ack.sample - 1
         self._lost_consec = 0
         self._fresh = True
-        self._tx_last = (-2, None, None)
         self._event("hil.enable", f"drive enabled from sample {ack.sample}")
 
     def _on_deactivate(self) -> None:
@@ -660,17 +655,9 @@ class UdpRigDriver(RigDriver):
         d = command.position_demand
         if len(d) != self.n_iface:
             raise ValueError(f"position_demand has {len(d)} entries, the target has n_iface = {self.n_iface}")
-        s, enable, demand = self._used_sample, command.enable, d.tolist()
-        self._fresh = True
-        if s == self._tx_last[0] and (enable, demand) == self._tx_last[1:]:
-            # a tick on a repeated (STALE) measurement that holds the demand: the target has this very
-            # command already; sent again it could only arrive late, and it would hide the missing
-            # answer from the target (no DEMAND_HELD, no projection) and clear its history
-            self.counters["repeats_not_sent"] += 1
-            return
-        self._send(self._cpack.pack(self._seq(), self.clock(), s, d, enable))
-        self._tx_last = (s, enable, demand)
+        self._send(self._cpack.pack(self._seq(), self.clock(), self._used_sample, d, command.enable))
         self.counters["tx_commands"] += 1
+        self._fresh = True
 
     # -- facts and figures -------------------------------------------------------------
     def describe(self) -> dict:
