@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from controller.identification import fit_harmonics
+from runner.build import preflight
 from runner.loop import run_hybrid_test
 from runlog import read_json_channel, read_ticks
 from tests.test_hil_faults import emulator, session_summary
@@ -52,11 +53,23 @@ def test_numerical_case_over_hil_matches_the_embedded_plant_and_stays_bounded(nu
     # the numerical case needs large, fast demands (its actuator is a soft spring above resonance):
     # 34 m/s at most embedded; over the link the demand is larger and the step after a held
     # sample (a late command) is two periods' worth: 103 m/s seen, so the target allows 200 m/s
-    with emulator(tmp_path, "--set", "run.dt=1e-3", "--set", "target.position_m=0.5",
-                  "--set", "target.demand_rate_m_s=200", watchdog_ms=200, max_seconds=60) as (url, proc, log):
-        cfg = numerical_cfg(*NUMERICAL_1KHZ, "run.name=hil", 'rig.kind="udp"', f'rig.url="{url}"')
-        hil = run_hybrid_test(cfg, tmp_path, realtime=True)
-    assert hil.stop_reason == "completed", hil.message
+    # The claim is about the plant seen over a working link: a run that a stall of this shared machine
+    # stops safely (the host's lost-target limit, the target's watchdog) is printed and repeated, three
+    # runs at most, as in the validation test below. The host tolerates 150 ms without a packet here
+    # (a lab's default is 50 ms): a CI runner on two busy cores stalls a process for tens of ms.
+    attempts = []
+    for attempt in range(3):
+        with emulator(tmp_path, "--set", "run.dt=1e-3", "--set", "target.position_m=0.5",
+                      "--set", "target.demand_rate_m_s=200", watchdog_ms=200, max_seconds=60) as (url, proc, log):
+            cfg = numerical_cfg(*NUMERICAL_1KHZ, f"run.name=hil{attempt}", 'rig.kind="udp"',
+                                f'rig.url="{url}?max_outage_ms=150"')
+            preflight(cfg)                           # the compiled tick loaded before the first deadline
+            hil = run_hybrid_test(cfg, tmp_path, realtime=True)
+        attempts.append((hil.stop_reason, hil.message))
+        print(f"HIL attempt {attempt}: {hil.stop_reason} {hil.message}")
+        if hil.stop_reason == "completed" or "lost the HIL target" not in hil.message:
+            break
+    assert hil.stop_reason == "completed", attempts
     He = response_from_p_gu(np.array(emb.p_gu), 1, 1)[0, 0, 0]
     Hh = response_from_p_gu(np.array(hil.p_gu), 1, 1)[0, 0, 0]
     lag_samples = -math.degrees(np.angle(Hh / He)) / (360 * 50 * 1e-3)
