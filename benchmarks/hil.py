@@ -1,15 +1,22 @@
 #!/usr/bin/env python3
 """The HIL link on loopback against this machine's floor, measured in the same run. Prints one JSON object.
 
-    python benchmarks/hil.py [--seconds 60] [--rates 5000,10000] [--watchdog-ms 20] [--no-floor]
+    python benchmarks/hil.py [--seconds 60] [--rates 5000,10000] [--watchdog-ms 20] [--no-floor] [--nice N]
 
 For each rate, two pairs of processes run one after the other for the same time:
 
 1. **The floor**: the least a pair of Python processes can do over UDP on
-   this machine. A target that spins to each absolute deadline, drains its
-   socket, then sends a 16-byte datagram carrying the sample number and its
-   send time; a host that blocks on its socket and answers each datagram at
-   once with the same bytes. Nothing else happens on either side.
+   this machine. A target paced as ``rig serve`` is (one
+   :class:`rig.pacing.Pacer`: absolute deadlines, sleep on the socket, spin
+   the last ``target.spin_s`` reading it, skip ahead after a stall, no
+   catch-up burst) that drains its socket at each deadline, then sends a
+   16-byte datagram carrying the sample number and its send time; a host
+   that answers at once with the same bytes, the newest datagram it has (as
+   UdpRigDriver answers the newest measurement: after a stall the others
+   are superseded, not answered). Nothing else happens on either side. The host
+   spins on its socket (as UdpRigDriver does within ``spin_s`` of a sample's
+   due time, i.e. all the time at 5 and 10 kHz): a wake-up from a blocking
+   read costs tens of microseconds here, a good part of a 100 us period.
 2. **The link**: ``rig serve`` (the compiled simulated rig behind the
    protocol, ``--once``) and a host running :class:`rig.hil.udp.UdpRigDriver`
    as the loop does (``read``, a sine demand, ``write``).
@@ -24,7 +31,12 @@ of the answer; link: the host's, ``t_rx - echo_t - echo_dwell``) p50/p99,
 the target's own lateness, and the CPU each process burnt per second of wall
 time: spinning to the deadline costs a core on each side at 10 kHz. Ratios of
 the link's figures to the floor's are the ones that mean something on a
-shared VM.
+shared VM. ``--nice N`` runs every process of the benchmark (both pairs
+inherit it) at that niceness, and so its session's scheduler autogroup
+(Linux shares the CPU fairly between sessions first, so a process's nice
+alone does not weigh against other sessions): on a VM that other work keeps
+busy, a negative value (root) gives the pairs the cores a real target would
+have to itself. Floor and link get the same, and the output says so.
 """
 from __future__ import annotations
 
@@ -69,16 +81,29 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def _set_autogroup_nice(nice: int):
+    """Set the nice of this session's scheduler autogroup; (the old value, the new one), or None."""
+    try:
+        with open("/proc/self/autogroup") as f:
+            old = int(f.read().split("nice")[1])
+        with open("/proc/self/autogroup", "w") as f:
+            f.write(str(nice))
+        return old, nice
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 # --------------------------------------------------------------------------- the floor pair
 def floor_target(rate: float, seconds: float) -> int:
-    """The floor's target: spin to each deadline, drain, send; print its figures as JSON."""
+    """The floor's target: paced as rig serve, drain, send; print its figures as JSON."""
+    from rig.pacing import Pacer
+
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind(("127.0.0.1", 0))
     print(sock.getsockname()[1], flush=True)
     _, peer = sock.recvfrom(64)                      # the host says hello
     sock.setblocking(False)
     n = int(round(seconds * rate))
-    period = 1e9 / rate
     sent_t = np.zeros(n, np.int64)
     got = np.zeros(n, np.bool_)
     rtt = np.zeros(n, np.int64)
@@ -106,24 +131,20 @@ def floor_target(rate: float, seconds: float) -> int:
                 late_at[j] = j < state["k_sent"]       # read after sample j + 1 was sent: late
                 state["new"] = True
 
+    def sleep(seconds):
+        if sel([sock], [], [], seconds)[0]:
+            drain()
+
+    pacer = Pacer(rate, spin_s=_SPIN_NS * 1e-9, max_consecutive_overruns=n + 1, clock=clock, sleep=sleep,
+                  poll=drain)
     without = 0
     gc.disable()
     cpu0, wall0 = time.process_time(), time.perf_counter()
-    t0 = clock() + 10_000_000
-    for k in range(n):
-        due = t0 + int(k * period)
-        while True:
-            rem = due - clock()
-            if rem <= 0:
-                break
-            if rem > _SPIN_NS:
-                if sel([sock], [], [], (rem - _SPIN_NS) * 1e-9)[0]:
-                    drain()
-            else:
-                drain()
+    pacer.start()
+    for k in range(n):                               # k: the sample, +1 per sample taken (skipped deadlines none)
+        lateness[k] = int(pacer.wait().lateness_s * 1e9)
         drain()
         now = clock()
-        lateness[k] = now - due
         if k > 0 and not state["new"]:
             without += 1
         state["new"] = False
@@ -145,19 +166,30 @@ def floor_target(rate: float, seconds: float) -> int:
 
 
 def floor_host(port: int) -> int:
-    """The floor's host: answer each datagram at once; print its CPU per wall second."""
+    """The floor's host: spin on the socket, answer each datagram at once; print its CPU per wall second."""
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.connect(("127.0.0.1", port))
     sock.send(b"hello")
+    sock.setblocking(False)
     buf = bytearray(64)
+    view = memoryview(buf)
     recv_into, send = sock.recv_into, sock.send
     gc.disable()
     cpu0, wall0 = time.process_time(), time.perf_counter()
+    newest = bytearray(64)
+    m_new = 0
     while True:
-        m = recv_into(buf)
+        try:
+            m = recv_into(buf)
+        except BlockingIOError:
+            if m_new:                                # the socket is drained: answer the newest
+                send(memoryview(newest)[:m_new])
+                m_new = 0
+            continue
         if m == _FLOOR.size and _FLOOR.unpack_from(buf)[0] == _END:
             break
-        send(buf[:m])
+        newest[:m] = view[:m]
+        m_new = m
     print(json.dumps({"cpu_per_wall_s": round((time.process_time() - cpu0) / (time.perf_counter() - wall0), 3)}),
           flush=True)
     return 0
@@ -215,6 +247,8 @@ def run_link(rate: float, seconds: float, watchdog_ms: float) -> dict:
             cpu_t0, cpu0, wall0 = _cpu_s(p.pid), time.process_time(), time.perf_counter()
             w = 2 * math.pi * 5.0                    # a 5 Hz sine in the rig's time, as the loop keeps it,
             t0 = None                                # from 0 at the first tick (the demand starts at rest)
+            reaction = np.zeros(n, np.int64)         # arrival of the measurement used -> its command sent [ns]
+            clock = time.perf_counter_ns
             try:
                 for i in range(n):
                     m = d.read()
@@ -222,6 +256,7 @@ def run_link(rate: float, seconds: float, watchdog_ms: float) -> dict:
                         t0 = m.t if t0 is None else t0
                         cmd.position_demand[0] = 1e-3 * math.sin(w * (m.t - t0))
                     d.write(cmd)
+                    reaction[i] = clock() - d._rx_t if not m.status & STALE else -1
                     ticks += 1
                     if i & 1023 == 0:
                         d.events()                   # as the loop does: keep the event list drained
@@ -249,7 +284,8 @@ def run_link(rate: float, seconds: float, watchdog_ms: float) -> dict:
         "ticks": ticks, "seconds": round(wall, 3), "target_samples": samples,
         "late": c["commands_late"], "late_share": round(c["commands_late"] / max(1, samples), 5),
         "without_answer_share": round(c["samples_without_command"] / max(1, samples), 5),
-        "rtt_us": s["rtt"], "target_lateness_us": pace["lateness"], "target_compute_us": pace["compute"],
+        "rtt_us": s["rtt"], "host_reaction_us": _pcts(reaction[:ticks][reaction[:ticks] >= 0]),
+        "target_lateness_us": pace["lateness"], "target_compute_us": pace["compute"],
         "target_overruns": pace["overruns"], "target_skipped_deadlines": pace["skipped_total"],
         "host": {k: s[k] for k in ("rx_measurements", "lost", "late", "superseded", "gaps", "duplicate",
                                    "reordered", "malformed", "foreign")},
@@ -283,6 +319,7 @@ def main(argv=None) -> int:
     ap.add_argument("--rates", default="5000,10000", help="comma-separated rates [Hz] (default 5000,10000)")
     ap.add_argument("--watchdog-ms", type=float, default=20.0, help="the target's watchdog (default 20)")
     ap.add_argument("--no-floor", action="store_true", help="measure the link only")
+    ap.add_argument("--nice", type=int, default=0, help="niceness of every process of the benchmark (default 0)")
     ap.add_argument("--floor-target", metavar="RATE:SECONDS", help=argparse.SUPPRESS)
     ap.add_argument("--floor-host", metavar="PORT", type=int, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -291,12 +328,21 @@ def main(argv=None) -> int:
         return floor_target(rate, seconds)
     if args.floor_host:
         return floor_host(args.floor_host)
+    group_nice = None
+    if args.nice:
+        os.nice(args.nice)                           # inherited by every process started below
+        group_nice = _set_autogroup_nice(args.nice)
     load0 = os.getloadavg()[0]
-    runs = [one_rate(float(r), args.seconds, args.watchdog_ms, not args.no_floor)
-            for r in args.rates.split(",") if r.strip()]
+    try:
+        runs = [one_rate(float(r), args.seconds, args.watchdog_ms, not args.no_floor)
+                for r in args.rates.split(",") if r.strip()]
+    finally:
+        if group_nice is not None:
+            _set_autogroup_nice(group_nice[0])       # as it was
     print(json.dumps({"benchmark": "hil", "transport": "udp loopback", "rig": "SimRig (rig serve, compiled)",
                       "late": "the target read the answer to sample k after it had sent sample k + 1",
-                      "seconds": args.seconds, "runs": runs,
+                      "seconds": args.seconds, "nice": os.getpriority(os.PRIO_PROCESS, 0),
+                      "autogroup_nice": group_nice[1] if group_nice else None, "runs": runs,
                       "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
                                   "loadavg_1min_before": round(load0, 2),
                                   "loadavg_1min_after": round(os.getloadavg()[0], 2)}}, indent=1))
