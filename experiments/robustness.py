@@ -8,7 +8,9 @@ validation's 10 Hz case values) and, for the peak filter, on the numerical case 
 2. ``identification``: P_gu's magnitude x0.5 ... x2 and its phase 0 ... 180 deg wrong.
 3. ``change``: the rig changes mid-test, after the filter has converged (drive gain, load-cell
    delay, spring stiffness), without the online re-identification ([reidentify]) and with it,
-   Algorithm 1 restarting at mu_init and at ``reidentify.mu_restart_rel``'s default share of it.
+   Algorithm 1 restarting at ``reidentify.mu_restart_rel``'s default share of mu_init without the
+   grace and with ``reidentify.grace_s`` / ``grace_energy_j``'s default grace, and at mu_init
+   itself with the grace (where the grace must not help: its budget or the supervisor take over).
 4. ``sensors``: load-cell noise and delay.
 5. ``peak_filter``: its Q (and none at all) against Delta_down a_mu on the numerical case.
 6. ``energy``: the energy-aware violation test against a permissive P_lim, past the border.
@@ -54,6 +56,9 @@ CASE_10HZ = ["excitation.frequency_hz=10.0", "excitation.amplitude_n=[10.0]", "a
 SUP = Axis(["supervisor.enabled"], values=[True, False])
 #: reidentify.mu_restart_rel's default (the change study sets it against the full restart at mu_init)
 MU_RESTART_REL = Reidentify.__dataclass_fields__["mu_restart_rel"].default
+#: reidentify.grace_s's and grace_energy_j's defaults (the change study sets the grace against none)
+GRACE_S = Reidentify.__dataclass_fields__["grace_s"].default
+GRACE_J = Reidentify.__dataclass_fields__["grace_energy_j"].default
 #: the springs of models_mjcf/linear_rig: two tendons, F = 2 k_s x (1 - L0 / sqrt(L^2 + x^2)), L = 0.06 m
 SPRING_KS, SPRING_L0, SPRING_L = 6736.1, 0.051432, 0.060
 
@@ -114,13 +119,15 @@ def studies(quick: bool, rig: dict, numerical: dict, p_gu_rig: list | None, p_gu
     ch = _with(given, run={"duration_s": 4.0 if quick else 16.0},
                reidentify={"after_s": 1.0, "settle_s": 0.5 if quick else 1.0, "record_s": 0.5 if quick else 1.0})
     ch["rig"] = dict(ch["rig"], events=[{"t_s": t_change, "target": "drive.kp_pos", "value": 190.0}])
-    # without re-identification, with it restarting Algorithm 1 at mu_init (1) and at the default share
+    # without re-identification; with it at the default restart share without and with the grace; at mu_init
+    # with the grace
     out["change"] = Sweep("change", ch, [
         Axis(["rig.events[0].target", "rig.events[0].value"], values=changes),
-        Axis(["reidentify.enabled", "reidentify.mu_restart_rel"],
-             values=[[False, MU_RESTART_REL], [True, 1.0], [True, MU_RESTART_REL]]), SUP],
+        Axis(["reidentify.enabled", "reidentify.mu_restart_rel", "reidentify.grace_s"],
+             values=[[False, MU_RESTART_REL, GRACE_S], [True, MU_RESTART_REL, 0.0], [True, MU_RESTART_REL, GRACE_S],
+                     [True, 1.0, GRACE_S]]), SUP],
         map=["rig.events[0].target+rig.events[0].value",
-             "supervisor.enabled+reidentify.enabled+reidentify.mu_restart_rel"])
+             "supervisor.enabled+reidentify.enabled+reidentify.mu_restart_rel+reidentify.grace_s"])
     # 4. load-cell noise and delay
     noise = [0.02, 0.5] if quick else [0.0, 0.02, 0.1, 0.5, 2.0]
     delay = [1e-4, 1e-3] if quick else [0.0, 1e-4, 3e-4, 1e-3, 2e-3]
@@ -213,22 +220,7 @@ def findings(name: str, sweep: Sweep, results: list[dict]) -> list[str]:
                      + (f" ({'; '.join(_label(r, other) for r in sup_unsafe[:6])})" if sup_unsafe and other else "")
                      + ".")
     if name == "change":
-        reid = [r for r in results if r["values"].get("reidentify.enabled") and r["values"].get(sup_key)]
-        plain = {json.dumps(r["values"]["rig.events[0].target"] + str(r["values"]["rig.events[0].value"])): r
-                 for r in results if not r["values"].get("reidentify.enabled") and r["values"].get(sup_key)}
-        for r in reid:
-            key = json.dumps(r["values"]["rig.events[0].target"] + str(r["values"]["rig.events[0].value"]))
-            p = plain.get(key)
-            if p is None:
-                continue
-            m = r["metrics"]
-            tried = ("it probed" if m.get("reidentifications") else
-                     "it refused to probe" if m.get("reidentify_refused") else "it did not probe")
-            rel = r["values"].get("reidentify.mu_restart_rel", MU_RESTART_REL)
-            lines.append(f"After {r['values']['rig.events[0].target']} := {r['values']['rig.events[0].value']:g}: "
-                         f"supervised {p['outcome']} (final gap {_pct(p['metrics'].get('final_gap_rel'))}), "
-                         f"with re-identification restarting at {rel:g} mu_init {r['outcome']} "
-                         f"(final gap {_pct(r['metrics'].get('final_gap_rel'))}, {tried}).")
+        lines += _change_findings(results, sup_key)
     if name == "peak_filter":
         for r in results:
             lines.append(f"{_label(r, other)}: final mu {r['metrics'].get('final_mu', float('nan')):.3g} 1/s, final "
@@ -238,6 +230,64 @@ def findings(name: str, sweep: Sweep, results: list[dict]) -> list[str]:
             lines.append(f"{_label(r, other)}: {r['outcome']}, final gap {_pct(r['metrics'].get('final_gap_rel'))}, "
                          f"energy out {r['metrics'].get('energy_outflow_j', float('nan')):.3g} J, "
                          f"{r['metrics'].get('violations')} violations.")
+    return lines
+
+
+def _change_findings(results: list[dict], sup_key: str) -> list[str]:
+    """The change study in words: per change, the supervised test without re-identification, with it
+    restarting at the default share without and with the grace, and at mu_init with the grace; and when
+    the grace recovers the test and when it must not try."""
+    def key(r):
+        return (r["values"]["rig.events[0].target"], r["values"]["rig.events[0].value"])
+
+    def variant(v):
+        if not v.get("reidentify.enabled"):
+            return "off"
+        rel, g = v.get("reidentify.mu_restart_rel", MU_RESTART_REL), v.get("reidentify.grace_s", GRACE_S)
+        return ("full" if rel == 1.0 else "grace" if g > 0 else "plain") if rel in (1.0, MU_RESTART_REL) else None
+
+    by: dict = {}
+    for r in results:
+        if r["values"].get(sup_key):
+            by.setdefault(key(r), {})[variant(r["values"])] = r
+
+    def cell(r):
+        m = r["metrics"]
+        tried = "" if m.get("reidentifications") or not r["values"].get("reidentify.enabled") else (
+            ", refused to probe" if m.get("reidentify_refused") else ", no probe")
+        return (f"{r['outcome']} (final gap {_pct(m.get('final_gap_rel'))}, final mu {m.get('final_mu', math.nan):.3g} "
+                f"1/s, energy out {m.get('energy_outflow_j', math.nan):.3g} J{tried})")
+
+    lines = []
+    recovered, not_recovered, budget = [], [], []
+    for (tgt, val), v in by.items():
+        if not {"off", "plain", "grace"} <= v.keys():
+            continue
+        parts = [f"without re-identification {cell(v['off'])}",
+                 f"re-identified, restarting at {MU_RESTART_REL:g} mu_init without the grace {cell(v['plain'])}",
+                 f"with the grace ({GRACE_S:g} s, {GRACE_J:g} J) {cell(v['grace'])}"]
+        if "full" in v:
+            parts.append(f"restarting at mu_init with the grace {cell(v['full'])}")
+        lines.append(f"After {tgt} := {val:g}, supervised: " + "; ".join(parts) + ".")
+        g, pl = v["grace"], v["plain"]
+        probed = g["metrics"].get("reidentifications")
+        label = f"{tgt.split('.')[-1]} := {val:g}"
+        if probed and g["outcome"] == "synchronized" and pl["outcome"] != "synchronized":
+            recovered.append(label)
+        elif probed and g["outcome"] != "synchronized":
+            not_recovered.append(f"{label} ({g['outcome']}, final mu {g['metrics'].get('final_mu', math.nan):.3g})")
+        f = v.get("full")
+        if f is not None and f["metrics"].get("reidentifications") and f["outcome"] != "synchronized":
+            budget.append(f"{label}: {f['outcome']}, energy out {f['metrics'].get('energy_outflow_j', math.nan):.3g} J")
+    lines.append(f"The grace recovers a re-identified test that the restart alone leaves unsynchronized: "
+                 f"{len(recovered)}" + (f" ({'; '.join(recovered)})" if recovered else "") + ".")
+    lines.append("Re-identified with the grace but not synchronized (after the grace, or once its energy budget "
+                 f"is spent, Algorithm 1 takes mu down as ever and the test stays safe): {len(not_recovered)}"
+                 + (f" ({'; '.join(not_recovered)})" if not_recovered else "") + ".")
+    lines.append("Where the grace must not try, a restart at mu_init past the changed rig's border: the grace "
+                 "lets theta run off until its energy budget or its time ends it, and the supervisor, or the "
+                 f"host's interlocks, take over: {len(budget)}" + (f" ({'; '.join(budget)})" if budget else "")
+                 + ".")
     return lines
 
 

@@ -60,4 +60,10 @@ def test_the_reidentification_probes_only_where_it_is_enabled(robustness):
     from testconfig.schema import Reidentify
     default = Reidentify.__dataclass_fields__["mu_restart_rel"].default
     assert {r["values"]["reidentify.mu_restart_rel"] for r in on} == {1.0, default}   # the restart shown
-    assert f"restarting at {default:g} mu_init" in (robustness / "report.md").read_text()
+    grace = Reidentify.__dataclass_fields__["grace_s"].default
+    assert {(r["values"]["reidentify.mu_restart_rel"], r["values"]["reidentify.grace_s"]) for r in on} == {
+        (default, 0.0), (default, grace), (1.0, grace)}                               # without and with the grace
+    report = (robustness / "report.md").read_text()
+    assert f"restarting at {default:g} mu_init without the grace" in report
+    assert f"with the grace ({grace:g} s, " in report and "The grace recovers" in report
+    assert "Where the grace must not try" in report

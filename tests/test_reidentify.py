@@ -220,3 +220,41 @@ def test_a_bad_grace_is_a_config_error_naming_the_key(numerical_cfg, key, value)
     from testconfig import ConfigError
     with pytest.raises(ConfigError, match=rf"reidentify\.{key}"):
         numerical_cfg("reidentify.enabled=true", f"reidentify.{key}={value}")
+
+
+@pytest.mark.slow
+def test_on_the_rig_the_grace_lets_a_changed_test_synchronize_and_its_budget_hands_back_safely(tmp_path):
+    """drive.kp_pos 190 -> 60 at t = 4 s on the rig of section 5 (experiments/robustness.py's change study).
+
+    Re-identified, restarted at the default 0.01 mu_init: without a grace Algorithm 1 takes mu to 0
+    within tens of ms and the gap stays ~50 % of y_amp^VIR; with the default grace (2 s, 0.2 J) the
+    filter closes it (< 5 %), the grace running its time; with a budget too small for the transient
+    (0.05 J) the grace runs out of energy and the supervisor takes over, safely.
+    """
+    import tomllib
+    import experiments.robustness as R
+    from runlog import read_json_channel
+    from runner.loop import run_hybrid_test
+    from runner.metrics import outcome
+    from runner.sweep import point_config
+    from testconfig.load import apply_overrides
+    from testconfig.schema import Reidentify
+    from tests.conftest import ROOT
+    rig = tomllib.loads((ROOT / "configs" / "validation.toml").read_text())
+    apply_overrides(rig, R.CASE_10HZ)
+    sw = R.studies(False, rig, {}, R._p_gu(rig), None, 1)["change"]
+    d = Reidentify.__dataclass_fields__
+    assert (d["grace_s"].default, d["grace_energy_j"].default) == (2.0, 0.2)
+    got = {}
+    for name, grace in (("none", {"reidentify.grace_s": 0.0}), ("default", {}),
+                        ("tight", {"reidentify.grace_energy_j": 0.05})):
+        vals = {"rig.events[0].target": "drive.kp_pos", "rig.events[0].value": 60.0, "reidentify.enabled": True,
+                "supervisor.enabled": True, "reidentify.mu_restart_rel": Reidentify().mu_restart_rel} | grace
+        res = run_hybrid_test(point_config(sw, vals, name), tmp_path / name)
+        ev = [m.get("data", m) for _, m in read_json_channel(res.log_path, "/events") if m["kind"] == "reidentify"]
+        got[name] = (outcome(res.stop_reason, res.metrics), res.metrics["final_gap_rel"], res.metrics["final_mu"],
+                     [e.get("by") for e in ev if e.get("state") == "grace ended"])
+        assert res.metrics["reidentifications"] == 1, name
+    assert got["none"][0] == "stable" and got["none"][1] > 0.3 and got["none"][2] == 0.0, got
+    assert got["default"][0] == "synchronized" and got["default"][1] < 0.05 and got["default"][3] == ["time"], got
+    assert got["tight"][0] == "stable" and got["tight"][3] == ["energy"] and got["tight"][2] == 0.0, got
