@@ -31,8 +31,8 @@ import numpy as np
 from runner.build import preflight
 from runner.loop import RunResult, run_hybrid_test
 from testconfig import ConfigError, TestConfig, config_hash, load_config
+from testconfig import hil_overrides as _hil_overrides
 from tickjit import JitError
-from testconfig.schema import HIL_URL
 
 __all__ = ["experiment_parser", "experiment_setup", "make_config", "RunSpec", "run_all", "Progress",
            "write_summary", "md_table", "report", "fail", "n_jobs_for", "adaptation_ticks", "block_reduce",
@@ -67,11 +67,10 @@ def fail(message: str, code: int = 2):
 
 def hil_overrides(url: str | None) -> list[str]:
     """``--hil URL`` as the ``--set`` strings it stands for (exits on a malformed URL)."""
-    if url is None:
-        return []
-    if not HIL_URL.fullmatch(url):
-        fail(f"--hil {url!r}: expected udp://HOST:PORT")
-    return ['rig.kind="udp"', f'rig.url="{url}"']
+    try:
+        return _hil_overrides(url)
+    except ConfigError as e:
+        fail(str(e))
 
 
 def make_config(args, base: dict, *extra: str, name: str | None = None) -> TestConfig:

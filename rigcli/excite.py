@@ -78,17 +78,15 @@ def _signal_kwargs(name: str, args) -> dict:
 
 def run(args) -> int:
     """``rig excite``: returns the exit status."""
-    from testconfig import ConfigError, load_config
-    from testconfig.schema import HIL_URL
+    from testconfig import ConfigError, hil_overrides, load_config
     from twin.excite import run_excitation
     from twin.signals import SIGNALS, check_demand, make_signal
 
-    over = list(args.overrides)
-    if args.hil is not None:
-        if not HIL_URL.fullmatch(args.hil):
-            print(f"{_PROG}: error: --hil {args.hil!r}: expected udp://HOST:PORT", file=sys.stderr)
-            return 2
-        over += ['rig.kind="udp"', f'rig.url="{args.hil}"']
+    try:
+        over = list(args.overrides) + hil_overrides(args.hil)
+    except ConfigError as e:
+        print(f"{_PROG}: error: {e}", file=sys.stderr)
+        return 2
     try:
         cfg = load_config(args.config or _DEFAULT_CONFIG, over)
         names = SIGNALS if args.signal == "all" else (args.signal,)

@@ -122,16 +122,14 @@ def run(args) -> int:
     """``rig run``: returns the exit status."""
     from runner.build import preflight
     from runner.loop import run_hybrid_test
-    from testconfig import ConfigError, load_config
-    from testconfig.schema import HIL_URL
+    from testconfig import ConfigError, hil_overrides, load_config
     from tickjit import JitError
 
-    over = list(args.overrides)
-    if args.hil is not None:
-        if not HIL_URL.fullmatch(args.hil):
-            print(f"{_PROG}: error: --hil {args.hil!r}: expected udp://HOST:PORT", file=sys.stderr)
-            return 2
-        over += ['rig.kind="udp"', f'rig.url="{args.hil}"']
+    try:
+        over = list(args.overrides) + hil_overrides(args.hil)
+    except ConfigError as e:
+        print(f"{_PROG}: error: {e}", file=sys.stderr)
+        return 2
     try:
         cfg = load_config(args.config, over)
         p_gu = preflight(cfg)

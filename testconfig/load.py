@@ -18,10 +18,10 @@ from typing import Any
 
 import tomli_w
 
-from testconfig.schema import TestConfig
+from testconfig.schema import HIL_URL, TestConfig
 from testconfig.spec import ConfigError, build, to_dict
 
-__all__ = ["load_config", "loads_config", "parse_override", "apply_overrides", "dump_toml", "config_hash", "replace", "as_dict"]
+__all__ = ["hil_overrides", "load_config", "loads_config", "parse_override", "apply_overrides", "dump_toml", "config_hash", "replace", "as_dict"]
 
 
 def parse_override(text: str) -> tuple[list[str], Any]:
@@ -62,6 +62,19 @@ def apply_overrides(raw: dict, overrides: list[str] | tuple = ()) -> dict:
         parts, value = parse_override(text)
         _deep_update(raw, _nest(parts, value))
     return raw
+
+
+def hil_overrides(url: str | None) -> list[str]:
+    """``--hil URL`` as the ``--set`` strings it stands for (``[]`` without one).
+
+    Raises :class:`ConfigError` (key ``--hil``) when ``url`` is not ``udp://HOST:PORT[?KEY=VALUE&...]``;
+    the link options themselves are checked with the configuration (``rig.url``).
+    """
+    if url is None:
+        return []
+    if not HIL_URL.fullmatch(url):
+        raise ConfigError("--hil", f"expected udp://HOST:PORT, got {url!r}")
+    return ['rig.kind="udp"', f'rig.url="{url}"']
 
 
 def load_config(path: str | pathlib.Path | None = None, overrides: list[str] | tuple = (),
