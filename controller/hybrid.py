@@ -408,11 +408,11 @@ class HybridController:
         grace = []
         if sup.grace_end:
             by_energy = sup.grace_end == GRACE_ENERGY
-            grace = [("reidentify", (f"grace after the re-identification ended: the transfer system put out "
+            grace = [("reidentify", (f"grace after the re-identification ended: the transfer system put out (gross) "
                                      f"{sup.grace_e_out:.3g} J > grace_energy_j = {reid.params.grace_energy_j:g} J; "
                                      "Algorithm 1 acts on every violation again" if by_energy else
                                      f"grace after the re-identification ended after {reid.params.grace_s:g} s "
-                                     f"(energy put out {sup.grace_e_out:.3g} J of {reid.params.grace_energy_j:g} J)")
+                                     f"(gross energy put out {sup.grace_e_out:.3g} J of {reid.params.grace_energy_j:g} J)")
                       + f", mu = {sup.mu:.3g} 1/s, {sup.grace_violations} violations did not lower a_mu",
                       {"state": "grace ended", "by": "energy" if by_energy else "time", "e_out_j": sup.grace_e_out,
                        "grace_violations": sup.grace_violations, "adaptation_t_s": t})]
@@ -437,7 +437,7 @@ class HybridController:
             return [("reidentify", f"re-identification failed ({info['reason']}): adaptation resumes with "
                                    "the P_gu it had", {"state": "failed", **info})]
         self._install(P)
-        grace = (f", violations do not lower a_mu for {reid.params.grace_s:g} s while the energy put out stays "
+        grace = (f", violations do not lower a_mu for {reid.params.grace_s:g} s while the gross energy put out stays "
                  f"within {reid.params.grace_energy_j:g} J" if reid.n_grace else "")
         return [("reidentify", f"P_gu re-identified ({reid.attempts} of {reid.params.max_attempts}); adaptation "
                                f"resumes from mu = {self.supervisor.mu:.6g} 1/s "

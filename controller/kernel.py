@@ -60,7 +60,7 @@ F_RE_AMP = 22
 F_RE_ULIM = 23
 F_PC_AMAX = 24
 F_RE_RESTART = 25    # reidentify.mu_restart_rel: Algorithm 1 restarts at this share of mu_init
-F_RE_GRACE_E = 26    # reidentify.grace_energy_j: the energy the grace after a restart may let out [J]
+F_RE_GRACE_E = 26    # reidentify.grace_energy_j: the gross outflow the grace after a restart may let out [J]
 F_SIZE = 27
 
 # Indices of the int constants ``k.i`` (numba reads module-level ints as constants)
@@ -136,7 +136,7 @@ S_RE_UMAX = 12
 S_RE_AMP = 13
 S_PC_E = 14
 S_PC_ALPHA = 15
-S_GRACE_EOUT = 16    # E_out since the restart of a grace [J]
+S_GRACE_EOUT = 16    # gross E_out since the restart of a grace: sum of max(0, -P_in) dt [J]
 S_SIZE = 17
 
 # Indices of the int state ``k.n`` (numba reads module-level ints as constants)
@@ -236,8 +236,10 @@ def _supervisor(k: CtrlKernel, p_in: float):
     grace = False
     if n[N_GRACE_LEFT]:                   # after a re-identification: the bounded grace
         n[N_GRACE_LEFT] -= 1
-        e = s[S_GRACE_EOUT] - p_in * f[F_DT]
-        s[S_GRACE_EOUT] = e
+        e = s[S_GRACE_EOUT]
+        if not p_in >= 0.0:               # gross outflow only (NaN too): inflow never pays for outflow
+            e = e - p_in * f[F_DT]
+            s[S_GRACE_EOUT] = e
         if e <= f[F_RE_GRACE_E]:
             grace = True
             if not n[N_GRACE_LEFT]:
@@ -919,7 +921,7 @@ def restart(k: CtrlKernel) -> None:
 
     ``a_mu = r^(1 / b_mu)`` with ``r = F_RE_RESTART`` in (0, 1], so that Eq. (14) gives ``r mu_init``;
     ``a_gamma = 0``, ``gamma = 0``, ``E_obs = 0``; the counters and the hold budget are kept.
-    A grace of ``I_RE_GRACE`` ticks starts with ``E_out = 0`` (none when 0).
+    A grace of ``I_RE_GRACE`` ticks starts with the gross outflow ``E_out = 0`` (none when 0).
     """
     f, s, n = k.f, k.s, k.n
     a = f[F_RE_RESTART] ** (1.0 / f[F_B_MU])

@@ -41,9 +41,9 @@ before the supervisor takes mu down again (``drive.kp_pos`` 190 -> 60 on the rig
 mu_init). A low restart does not by itself close a large gap: the mistracking gap's own power
 outflow keeps ``P_in`` below ``P_lim`` and Algorithm 1 takes mu to 0 within tens of ms. Hence the
 grace (:meth:`controller.supervisor.PowerFlowSupervisor.restart`): for ``grace_s`` after the
-restart a violation does not lower ``a_mu`` while the energy put out since the restart stays
-within ``grace_energy_j``; past either, Algorithm 1 as ever. At most ``max_attempts``
-re-identifications run in one test.
+restart a violation does not lower ``a_mu`` while the gross energy put out since the restart
+(``integral max(0, -P_in) dt``, inflow never offsets it) stays within ``grace_energy_j``;
+past either, Algorithm 1 as ever. At most ``max_attempts`` re-identifications run in one test.
 
 The per-tick part is :meth:`ReIdentifier.step` here (the readable reference)
 and ``controller.kernel._reidentify`` (the implementation); the fit is this
@@ -82,7 +82,7 @@ class ReidentifyParams:
     max_attempts : re-identifications per test, >= 1.
     mu_restart_rel : after an installed P_gu, Algorithm 1 restarts at ``mu = mu_restart_rel mu_init``, in (0, 1] [-].
     grace_s : after the restart, violations do not lower a_mu for this long [s], >= 0 (0: no grace) ...
-    grace_energy_j : ... while the energy put out since the restart stays within this [J], finite and > 0.
+    grace_energy_j : ... while the gross energy put out since the restart stays within this [J], finite and > 0.
     """
 
     mu_thresh: float

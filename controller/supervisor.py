@@ -23,11 +23,13 @@ its level against ``P_lim``; a short burst is forgotten within a few
 Beyond the paper, only after a re-identification (:meth:`PowerFlowSupervisor.restart` with
 ``grace_ticks > 0``): a bounded grace. For ``grace_ticks`` ticks from the restart a violation
 does not lower ``a_mu`` (it is counted and flagged, ``a_gamma`` rises as ever), as long as the
-energy put out since the restart ::
+gross energy put out since the restart ::
 
-    E_out[k] = E_out[k-1] - P_in[k] dt,    E_out = 0 at the restart
+    E_out[k] = E_out[k-1] + max(0, -P_in[k]) dt,    E_out = 0 at the restart
 
-stays within ``grace_energy_j``. The tick it exceeds it (or is NaN), the grace ends and that
+stays within ``grace_energy_j``. Only outflow counts: energy taken in never pays for energy put
+out (a net integral let an inflow that built up theta buy the grace a longer outflow, and the
+test went unsafe after it). The tick it exceeds it (or ``P_in`` is NaN), the grace ends and that
 tick's violation test is Algorithm 1's own; the same after the last grace tick.
 """
 
@@ -89,7 +91,8 @@ class PowerFlowSupervisor:
     grace_left : int
         Ticks of the grace after a re-identification still to run (0: none running).
     grace_e_out : float
-        Energy put out since the last restart with a grace [J] (counted while it runs).
+        Gross energy put out since the last restart with a grace, the sum of ``max(0, -P_in) dt``
+        [J] (counted while it runs; inflow does not lower it).
     grace_violations : int
         Violations that did not lower ``a_mu`` because of a grace, since the last reset.
     grace_end : int
@@ -175,8 +178,9 @@ class PowerFlowSupervisor:
         runs the same arithmetic (``controller.kernel.restart``).
 
         With ``grace_ticks > 0`` a grace starts (see the module docstring): ``E_out = 0``, and for
-        the next ``grace_ticks`` ticks a violation does not lower ``a_mu`` while ``E_out <=
-        grace_energy_j``. The compiled restart (``controller.kernel.restart``) does the same.
+        the next ``grace_ticks`` ticks a violation does not lower ``a_mu`` while the gross outflow
+        ``E_out = sum max(0, -P_in) dt <= grace_energy_j``. The compiled restart
+        (``controller.kernel.restart``) does the same.
 
         Parameters
         ----------
@@ -185,7 +189,8 @@ class PowerFlowSupervisor:
         grace_ticks : int, optional
             Ticks of the grace, >= 0; 0 (default): none.
         grace_energy_j : float, optional
-            The energy the transfer system may put out during the grace [J], finite and > 0 when
+            The gross energy the transfer system may put out during the grace (its outflow, not
+            offset by inflow) [J], finite and > 0 when
             ``grace_ticks > 0``.
         """
         r = float(mu_rel)
@@ -260,7 +265,9 @@ class PowerFlowSupervisor:
         grace = False
         if self.grace_left:                    # after a re-identification: the bounded grace
             self.grace_left -= 1
-            self.grace_e_out = e = self.grace_e_out - p_in * self._dt_grace
+            e = self.grace_e_out
+            if not p_in >= 0.0:                # gross outflow only (NaN too): inflow never pays for outflow
+                self.grace_e_out = e = e - p_in * self._dt_grace
             if e <= self._grace_e:
                 grace = True
                 if not self.grace_left:

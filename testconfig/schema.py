@@ -337,11 +337,12 @@ class Reidentify(Section):
     demand past the rig's limit, and at most ``max_attempts`` times.
 
     After the restart a bounded grace: for ``grace_s`` a violation does not lower a_mu (it is
-    counted, a_gamma rises as ever), as long as the energy the transfer system has put out since
-    the restart, ``E_out = -integral P_in dt``, stays within ``grace_energy_j``. Once the gap
-    mistracks after a change, its own outflow keeps P_in near P_lim and Algorithm 1 would take mu
-    to 0 within tens of ms, long before the filter can close the gap; the budget caps what the grace
-    can let out, and the host's interlocks stay as they are.
+    counted, a_gamma rises as ever), as long as the gross energy the transfer system has put out
+    since the restart, ``E_out = integral max(0, -P_in) dt`` (inflow never offsets it), stays within
+    ``grace_energy_j``. Once the gap mistracks after a change, its own outflow keeps P_in near P_lim
+    and Algorithm 1 would take mu to 0 within tens of ms, long before the filter can close the gap;
+    the budget caps what the grace can let out (a net integral let inflow pay for outflow: spring
+    x1.6 restarted at mu_init went unsafe after the grace), and the host's interlocks stay as they are.
     """
 
     enabled: bool = param(False, "online re-identification of P_gu")
@@ -356,11 +357,12 @@ class Reidentify(Section):
                                   "mu_init (a_mu = mu_restart_rel^(1/b_mu), a_gamma = 0; 1: at mu_init)",
                                   gt=0, le=1)
     grace_s: float = param(2.0, "after a re-identification, a power violation does not lower a_mu for this "
-                           "long, while the energy put out since the restart stays within grace_energy_j "
+                           "long, while the gross energy put out since the restart stays within grace_energy_j "
                            "(0: no grace)", unit="s", ge=0)
-    grace_energy_j: float = param(0.2, "the energy the transfer system may put out during the grace, "
-                                  "E_out = -integral of P_in dt from the restart; past it the normal "
-                                  "violation test applies at once", unit="J", gt=0)
+    grace_energy_j: float = param(0.2, "the gross energy the transfer system may put out during the grace, "
+                                  "E_out = integral of max(0, -P_in) dt from the restart (outflow only, "
+                                  "never offset by inflow); past it the normal violation test applies at "
+                                  "once", unit="J", gt=0)
 
 
 # --------------------------------------------------------------------------- [compensator]

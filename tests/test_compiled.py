@@ -269,7 +269,8 @@ def test_energy_aware_supervision_and_online_reidentification(numerical_cfg, num
 
 def test_the_grace_after_a_reidentification_in_algorithm1(numerical_cfg):
     """The supervisor's grace, scripted: the kernel's Algorithm 1 against the reference, bit for bit,
-    through a grace that runs out of energy, one that runs its time, and a NaN that ends one."""
+    through a grace that runs out of energy, one that runs its time, a NaN that ends one, and one
+    whose inflow would have offset its outflow under a net E_out (the gross outflow ends it)."""
     from controller import kernel as K
     cfg = numerical_cfg("reidentify.enabled=true", "supervisor.energy_limit_j=-0.01", "reidentify.grace_s=0.01",
                         "reidentify.grace_energy_j=0.004")
@@ -281,7 +282,9 @@ def test_the_grace_after_a_reidentification_in_algorithm1(numerical_cfg):
     rng = np.random.default_rng(3)
     p_lim = cfg.supervisor.p_lim
     ends = []
-    for case in ("energy", "time", "nan"):
+    cases = ("energy", "time", "nan", "offset")
+    net = {}
+    for case in cases:
         ref.restart(cfg.reidentify.mu_restart_rel, n_grace, cfg.reidentify.grace_energy_j)
         K.restart(k)
         ref.grace_end = k.n[K.N_GRACE_END] = 0
@@ -289,10 +292,14 @@ def test_the_grace_after_a_reidentification_in_algorithm1(numerical_cfg):
         for j in range(n_grace + 20):
             if case == "energy":          # a steady outflow past P_lim: the budget goes in about 8 ticks
                 p = min(1.5 * p_lim, -cfg.reidentify.grace_energy_j / (8 * cfg.run.dt)) * (1.0 + 0.1 * rng.uniform())
-            elif case == "time":          # violations, but little energy
-                p = p_lim * (1.0 + 0.5 * rng.uniform()) if j % 2 else -p_lim
-            else:
+            elif case == "time":          # violations, but little (gross) energy out
+                p = p_lim * (1.0 + 0.5 * rng.uniform()) if j % 4 == 1 else -p_lim
+            elif case == "nan":
                 p = float("nan") if j == 5 else p_lim * 1.1
+            else:                         # as much in as out, tick for tick: the net E_out stays ~0
+                p = (1.0 if j % 2 else -1.0) * -cfg.reidentify.grace_energy_j / (8 * cfg.run.dt)
+                p *= 1.0 + 0.1 * rng.uniform() if j % 2 else 1.0
+                net[j] = net.get(j - 1, 0.0) - p * cfg.run.dt
             got = ref.step(p), K._supervisor(k, p)
             assert got[0] == got[1], (case, j)
             for idx, v in ((K.S_A_MU, ref.a_mu), (K.S_A_GAMMA, ref.a_gamma), (K.S_E_OBS, ref.e_obs),
@@ -302,7 +309,7 @@ def test_the_grace_after_a_reidentification_in_algorithm1(numerical_cfg):
                            (K.N_GRACE_END, ref.grace_end), (K.N_VIOLATIONS, ref.violations),
                            (K.N_VIOLATED, ref.violated)):
                 assert k.n[idx] == v, (case, j, idx)
-            if ref.grace_end and len(ends) < ["energy", "time", "nan"].index(case) + 1:
+            if ref.grace_end and len(ends) < cases.index(case) + 1:
                 ends.append((case, j, ref.grace_end))
             if j == 2:
                 assert ref.a_mu == a0                     # violations in the grace leave a_mu
@@ -311,3 +318,6 @@ def test_the_grace_after_a_reidentification_in_algorithm1(numerical_cfg):
     assert ends[0][0] == "energy" and ends[0][2] == GRACE_ENERGY and 4 <= ends[0][1] < n_grace - 1
     assert ends[1] == ("time", n_grace - 1, GRACE_TIME)
     assert ends[2] == ("nan", 5, GRACE_ENERGY)
+    # the gross outflow ends the grace in about 16 ticks (8 outflow ticks), where the net one never would
+    assert ends[3][0] == "offset" and ends[3][2] == GRACE_ENERGY and 10 <= ends[3][1] < n_grace - 1
+    assert all(e <= cfg.reidentify.grace_energy_j for j, e in net.items() if j < n_grace), net

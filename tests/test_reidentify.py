@@ -192,13 +192,46 @@ def test_a_grace_that_runs_its_time_and_a_nan_that_ends_one():
     assert sup.grace_end == GRACE_ENERGY and sup.a_mu == pytest.approx(a0 - GRACE_SUP["da_mu_down"])
 
 
-def test_inflow_during_the_grace_counts_against_the_outflow():
+def test_inflow_during_the_grace_never_pays_for_outflow():
+    """The budget counts the gross outflow, integral max(0, -P_in) dt: alternating -1 W and +1 W
+    (net ~0, which a net E_out = -integral P_in dt would let run the whole grace) spends the
+    50.5 mJ budget in the 51st outflow tick."""
+    from controller.supervisor import GRACE_ENERGY
     sup = _sup()
-    sup.restart(0.01, grace_ticks=1000, grace_energy_j=0.05)
+    sup.restart(0.01, grace_ticks=1000, grace_energy_j=0.0505)
     a0 = sup.a_mu
-    for j in range(200):                                 # alternating -1 W and +1 W: E_out stays within 1 mJ
-        sup.step(-1.0 if j % 2 == 0 else 1.0)
-    assert sup.a_mu == a0 and sup.grace_end == 0 and abs(sup.grace_e_out) <= 1e-3 + 1e-15
+    net = 0.0
+    for j in range(100):
+        p = -1.0 if j % 2 == 0 else 1.0
+        sup.step(p)
+        net -= p * 1e-3
+        assert sup.a_mu == a0 and sup.grace_end == 0
+        assert sup.grace_e_out == pytest.approx(1e-3 * (j // 2 + 1))   # inflow ticks leave it as it was
+    assert abs(net) <= 1e-3 + 1e-15                      # the net integral would still be within 1 mJ
+    sup.step(-1.0)                                       # the 51st outflow tick: the budget is spent
+    assert sup.grace_end == GRACE_ENERGY and sup.grace_left == 0
+    assert sup.a_mu == pytest.approx(a0 - GRACE_SUP["da_mu_down"])
+
+
+def test_an_inflow_first_buys_the_grace_no_outflow():
+    """The safety gap of the net budget (spring x1.6 restarted at mu_init: energy flowed in while
+    theta built up, and the net E_out never reached the budget): 1 J taken in at the start of the
+    grace must not let more than grace_energy_j out after it."""
+    from controller.supervisor import GRACE_ENERGY
+    sup = _sup()
+    sup.restart(0.01, grace_ticks=1000, grace_energy_j=0.0505)
+    a0 = sup.a_mu
+    for _ in range(100):                                 # +10 W for 100 ms: 1 J in, no violation
+        sup.step(10.0)
+    assert sup.grace_e_out == 0.0 and sup.a_mu == a0
+    ended = None
+    for j in range(200):                                 # then -1 W: 1 mJ out a tick
+        sup.step(-1.0)
+        if sup.grace_end and ended is None:
+            ended = j
+    assert ended == 50                                   # net, it would have run to the end of the grace
+    assert sup.grace_end == GRACE_ENERGY and sup.grace_violations == 50
+    assert sup.a_mu == 0.0 and sup.mu == 0.0             # Algorithm 1 acted on the violations after it
 
 
 def test_bad_grace_settings_are_refused():
