@@ -10,7 +10,8 @@ validation's 10 Hz case values) and, for the peak filter, on the numerical case 
    delay, spring stiffness), without the online re-identification ([reidentify]) and with it,
    Algorithm 1 restarting at ``reidentify.mu_restart_rel``'s default share of mu_init without the
    grace and with ``reidentify.grace_s`` / ``grace_energy_j``'s default grace, and at mu_init
-   itself with the grace (where the grace must not help: its budget or the supervisor take over).
+   itself with the grace (where the grace must not help: its budget, the gross energy put out,
+   or the supervisor take over).
 4. ``sensors``: load-cell noise and delay.
 5. ``peak_filter``: its Q (and none at all) against Delta_down a_mu on the numerical case.
 6. ``energy``: the energy-aware violation test against a permissive P_lim, past the border.
@@ -278,16 +279,18 @@ def _change_findings(results: list[dict], sup_key: str) -> list[str]:
             not_recovered.append(f"{label} ({g['outcome']}, final mu {g['metrics'].get('final_mu', math.nan):.3g})")
         f = v.get("full")
         if f is not None and f["metrics"].get("reidentifications") and f["outcome"] != "synchronized":
-            budget.append(f"{label}: {f['outcome']}, energy out {f['metrics'].get('energy_outflow_j', math.nan):.3g} J")
+            budget.append((f"{label}: {f['outcome']}, energy out {f['metrics'].get('energy_outflow_j', math.nan):.3g} J",
+                           f["outcome"] == "unsafe"))
     lines.append(f"The grace recovers a re-identified test that the restart alone leaves unsynchronized: "
                  f"{len(recovered)}" + (f" ({'; '.join(recovered)})" if recovered else "") + ".")
     lines.append("Re-identified with the grace but not synchronized (after the grace, or once its energy budget "
                  f"is spent, Algorithm 1 takes mu down as ever and the test stays safe): {len(not_recovered)}"
                  + (f" ({'; '.join(not_recovered)})" if not_recovered else "") + ".")
     lines.append("Where the grace must not try, a restart at mu_init past the changed rig's border: the grace "
-                 "lets theta run off until its energy budget or its time ends it, and the supervisor, or the "
-                 f"host's interlocks, take over: {len(budget)}" + (f" ({'; '.join(budget)})" if budget else "")
-                 + ".")
+                 "lets theta run off until its energy budget (the gross energy put out since the restart, inflow "
+                 "never offsetting it) or its time ends it, and the supervisor, or the host's interlocks, take "
+                 f"over: {len(budget)}" + (f" ({'; '.join(b for b, _ in budget)})" if budget else "")
+                 + f"; unsafe among them: {sum(u for _, u in budget)}.")
     return lines
 
 

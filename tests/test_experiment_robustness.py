@@ -66,4 +66,4 @@ def test_the_reidentification_probes_only_where_it_is_enabled(robustness):
     report = (robustness / "report.md").read_text()
     assert f"restarting at {default:g} mu_init without the grace" in report
     assert f"with the grace ({grace:g} s, " in report and "The grace recovers" in report
-    assert "Where the grace must not try" in report
+    assert "Where the grace must not try" in report and "unsafe among them: " in report
