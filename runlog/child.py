@@ -33,7 +33,8 @@ The process
 -----------
 * ignores SIGINT (and SIGTSTP): Ctrl-C is for the logging process, which
   then closes the log; it also runs in its own process group;
-* runs at SCHED_IDLE, else nice 19 (:func:`lower_priority`);
+* runs at SCHED_IDLE, else nice 19 (:func:`lower_priority`), and gets the normal policy
+  back when the log is closed (:func:`normal_priority`, where the system allows it);
 * reads the pipe non-blocking and sleeps 5 ms when it is empty
   (:class:`FrameReader`): a reader blocked in ``read`` is woken by every
   write, which cost the parent 15-100 us per ``os.write`` on a VM;
@@ -209,6 +210,22 @@ def lower_priority() -> None:
         os.nice(19)
     except (AttributeError, OSError):
         pass
+
+
+def normal_priority(pid: int = 0) -> bool:
+    """Give process ``pid`` (0: this one) the normal scheduling policy back; True if it took.
+
+    The logging process calls it on its writer when it closes the log: the test is over, and a
+    writer at SCHED_IDLE on a machine that other work keeps busy could otherwise wait for a free
+    core for as long as that work runs, and the close with it. Leaving SCHED_IDLE takes
+    CAP_SYS_NICE or a permissive RLIMIT_NICE; without them the writer finishes at its low priority.
+    """
+    try:
+        if os.sched_getscheduler(pid) == os.SCHED_IDLE:
+            os.sched_setscheduler(pid, os.SCHED_OTHER, os.sched_param(0))
+        return True
+    except (AttributeError, OSError):
+        return False
 
 
 def _version(dist: str) -> str:

@@ -68,7 +68,7 @@ from typing import Any
 
 import numpy as np
 
-from runlog.child import FRAME, JSON_HEAD, K_ATTACH, K_CHANNEL, K_CONFIG, K_END, K_JSON, K_META, K_TICKS
+from runlog.child import FRAME, JSON_HEAD, K_ATTACH, K_CHANNEL, K_CONFIG, K_END, K_JSON, K_META, K_TICKS, normal_priority
 from runlog.fields import DEFAULT_SCHEMA_NAME, DEFAULT_TOPIC, Field, schema_text
 
 __all__ = ["McapLogger", "McapWriterError"]
@@ -688,6 +688,7 @@ class McapLogger:
                             f.close()
                     except OSError:
                         pass
+                normal_priority(proc.pid)    # the run is over: its writer need not yield any more
                 try:
                     code = proc.wait(timeout=timeout)
                 except subprocess.TimeoutExpired:

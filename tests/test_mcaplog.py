@@ -480,6 +480,35 @@ def _check_ticks(path, at_least, exactly=None):
     return log
 
 
+@pytest.mark.skipif(not hasattr(os, "SCHED_IDLE"), reason="SCHED_IDLE is Linux's")
+def test_the_writer_yields_while_logging_and_not_while_closing(tmp_path, monkeypatch):
+    """At SCHED_IDLE the writer runs only on a core nothing else wants; on a machine that other work
+    keeps busy its close would wait for that work (a Ctrl-C'd run hung for 40 s under two busy
+    processes). close() gives it the normal policy back before it waits."""
+    import runlog.writer as W
+    from runlog.child import normal_priority
+
+    seen = []
+    real = W.normal_priority
+    monkeypatch.setattr(W, "normal_priority", lambda pid: seen.append((pid, os.sched_getscheduler(pid))) or real(pid))
+    lg = McapLogger(tmp_path / "p.mcap", [Field("t", unit="s")], batch=10)
+    pid = lg._proc.pid
+    lg.record(0.0)
+    lg.close()
+    assert seen == [(pid, os.SCHED_IDLE)]          # idle while logging, raised once, at close
+    # the function itself, on a process of our own at SCHED_IDLE
+    p = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        os.sched_setscheduler(p.pid, os.SCHED_IDLE, os.sched_param(0))
+        took = normal_priority(p.pid)
+        assert (os.sched_getscheduler(p.pid) == os.SCHED_OTHER) == took
+        if os.geteuid() == 0:
+            assert took
+    finally:
+        p.kill()
+        p.wait()
+
+
 def test_ctrl_c_of_the_process_group_leaves_a_readable_file(tmp_path):
     proc, path = _start_script(tmp_path, "sigint")
     try:
