@@ -413,7 +413,10 @@ def test_pipe_is_enlarged(tmp_path):
 
 
 _SCRIPT = """
-import os, sys, time
+import os, signal, sys, time
+# as from a terminal: a shell that starts the suite in the background leaves SIGINT ignored, and
+# Python then installs no KeyboardInterrupt handler of its own
+signal.signal(signal.SIGINT, signal.default_int_handler)
 from runlog import McapLogger, Field
 fields = [Field("t", unit="s"), Field("x", 2)]
 mode = sys.argv[2]
