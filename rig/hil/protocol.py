@@ -659,24 +659,32 @@ _CRC_UNPACK_FROM = CRC.unpack_from
 _crc32 = zlib.crc32
 
 
-class MeasurementPacker:
-    """MEASUREMENT packets of one session with ``n`` DOF, packed into one reused buffer.
-
-    :meth:`pack` gives byte for byte what :func:`pack_measurement` gives (a test holds them equal),
-    as new ``bytes`` (a copy of about 0.1 us, so that a caller may keep the packet).
-    """
+class _Packer:
+    """Packets of one type, session and ``n`` (layout ``s``) packed into one reused buffer."""
 
     __slots__ = ("session", "n", "size", "_buf", "_body", "_pack_into", "_crc_at")
 
-    def __init__(self, session: int, n: int):
+    def __init__(self, session: int, n: int, s: struct.Struct):
         _check_session(session)
-        s = _meas_struct(n)
         self.session, self.n = session, n
         self.size = s.size + CRC_SIZE
         self._buf = bytearray(self.size)
         self._body = memoryview(self._buf)[: s.size]
         self._pack_into = s.pack_into
         self._crc_at = s.size
+
+
+class MeasurementPacker(_Packer):
+    """MEASUREMENT packets of one session with ``n`` DOF, packed into one reused buffer.
+
+    :meth:`pack` gives byte for byte what :func:`pack_measurement` gives (a test holds them equal),
+    as new ``bytes`` (a copy of about 0.1 us, so that a caller may keep the packet).
+    """
+
+    __slots__ = ()
+
+    def __init__(self, session: int, n: int):
+        super().__init__(session, n, _meas_struct(n))
 
     def pack(self, seq: int, t_send_ns: int, sample: int, t_sample_ns: int, echo_t_ns: int, echo_dwell_ns: int,
              echo_seq: int, status: int, state: int, commands_late: int, position, force, demand) -> bytes:
@@ -689,20 +697,13 @@ class MeasurementPacker:
         return bytes(b)
 
 
-class CommandPacker:
+class CommandPacker(_Packer):
     """COMMAND packets of one session with ``n`` DOF, packed into one reused buffer (as :class:`MeasurementPacker`)."""
 
-    __slots__ = ("session", "n", "size", "_buf", "_body", "_pack_into", "_crc_at")
+    __slots__ = ()
 
     def __init__(self, session: int, n: int):
-        _check_session(session)
-        s = _cmd_struct(n)
-        self.session, self.n = session, n
-        self.size = s.size + CRC_SIZE
-        self._buf = bytearray(self.size)
-        self._body = memoryview(self._buf)[: s.size]
-        self._pack_into = s.pack_into
-        self._crc_at = s.size
+        super().__init__(session, n, _cmd_struct(n))
 
     def pack(self, seq: int, t_send_ns: int, sample: int, demand, enable: bool = True) -> bytes:
         """The packet: answers ``sample``; ``demand``: ``n`` floats [m]."""
