@@ -83,12 +83,7 @@ def run(args) -> int:
     from twin.signals import SIGNALS, check_demand, make_signal
 
     try:
-        over = list(args.overrides) + hil_overrides(args.hil)
-    except ConfigError as e:
-        print(f"{_PROG}: error: {e}", file=sys.stderr)
-        return 2
-    try:
-        cfg = load_config(args.config or _DEFAULT_CONFIG, over)
+        cfg = load_config(args.config or _DEFAULT_CONFIG, list(args.overrides) + hil_overrides(args.hil))
         names = SIGNALS if args.signal == "all" else (args.signal,)
         sigs = [make_signal(n, cfg.run.dt, **_signal_kwargs(n, args)) for n in names]
         for s in sigs:

@@ -126,12 +126,7 @@ def run(args) -> int:
     from tickjit import JitError
 
     try:
-        over = list(args.overrides) + hil_overrides(args.hil)
-    except ConfigError as e:
-        print(f"{_PROG}: error: {e}", file=sys.stderr)
-        return 2
-    try:
-        cfg = load_config(args.config, over)
+        cfg = load_config(args.config, list(args.overrides) + hil_overrides(args.hil))
         p_gu = preflight(cfg)
     except ConfigError as e:
         print(f"{_PROG}: error: {e}", file=sys.stderr)

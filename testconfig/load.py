@@ -18,7 +18,7 @@ from typing import Any
 
 import tomli_w
 
-from testconfig.schema import HIL_URL, TestConfig
+from testconfig.schema import TestConfig, parse_hil_url
 from testconfig.spec import ConfigError, build, to_dict
 
 __all__ = ["hil_overrides", "load_config", "loads_config", "parse_override", "apply_overrides", "dump_toml", "config_hash", "replace", "as_dict"]
@@ -72,8 +72,10 @@ def hil_overrides(url: str | None) -> list[str]:
     """
     if url is None:
         return []
-    if not HIL_URL.fullmatch(url):
-        raise ConfigError("--hil", f"expected udp://HOST:PORT, got {url!r}")
+    try:
+        parse_hil_url(url)
+    except ValueError:
+        raise ConfigError("--hil", f"expected udp://HOST:PORT, got {url!r}") from None
     return ['rig.kind="udp"', f'rig.url="{url}"']
 
 

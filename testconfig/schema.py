@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 import pathlib
-import re
+import urllib.parse
 from dataclasses import dataclass
 from typing import Literal
 
@@ -29,15 +29,31 @@ __all__ = ["TestConfig", "Run", "RigConfig", "RigLimits", "Sensors", "SensorPara
            "Identification", "Adaptation", "Algorithm1", "Reidentify", "SupervisorParams", "Supervisor", "PeakFilter",
            "Compensator", "COMPENSATOR_PARAMS", "HarmonicParams", "NoneParams", "GainParams", "PolynomialParams",
            "AtsParams", "Passivity",
-           "GapRate", "Safety", "Realtime", "Log", "Target", "TargetFaults", "HIL_URL", "HIL_URL_OPTIONS"]
+           "GapRate", "Safety", "Realtime", "Log", "Target", "TargetFaults", "HIL_URL_OPTIONS", "parse_hil_url"]
 
 INF = math.inf
 #: the form of a HIL target's address
-HIL_URL = re.compile(r"udp://[^:/\s?]+:\d{1,5}(\?[^\s]*)?")
 #: the host driver's link options a HIL URL may carry (``udp://HOST:PORT?max_outage_ms=100&max_lost=200``):
 #: handshake timeout [ms], late tolerance [ms], consecutive lost ticks and time without a packet [ms]
 #: before the host stops safely, the watchdog [ms] and the disable ramp [ms] it asks the target for
 HIL_URL_OPTIONS = ("handshake_ms", "late_ms", "max_lost", "max_outage_ms", "watchdog_ms", "ramp_ms")
+
+
+def parse_hil_url(url: str) -> tuple[str, int, dict[str, str]]:
+    """``udp://HOST:PORT[?KEY=VALUE&...]`` -> (host, port, {key: value}); ValueError if it is not one.
+
+    The one reading of a HIL URL: the configuration checks ``rig.url`` with it, the host driver
+    (:class:`rig.hil.udp.UdpRigDriver`) takes its address and options from it.
+    """
+    try:
+        u = urllib.parse.urlsplit(url)
+        ok = u.scheme == "udp" and bool(u.hostname) and u.port is not None and not u.path and not u.fragment
+        pairs = urllib.parse.parse_qsl(u.query, keep_blank_values=True, strict_parsing=True) if u.query else []
+    except ValueError:
+        ok = False
+    if not ok or (url.endswith("?") and not u.query):
+        raise ValueError(f"expected udp://HOST:PORT[?KEY=VALUE&...], got {url!r}")
+    return u.hostname, u.port, dict(pairs)
 
 
 # --------------------------------------------------------------------------- [run]
@@ -154,16 +170,17 @@ class RigConfig(Section):
     events: tuple[ScenarioEvent, ...] = param((), "scenario events: [[rig.events]] t_s, target, value")
 
     def check(self) -> None:
-        if self.kind == "udp" and not HIL_URL.fullmatch(self.url):
-            raise ConfigError("url", f"expected udp://HOST:PORT for kind = 'udp', got {self.url!r}")
-        if self.kind == "udp" and "?" in self.url:
-            for item in self.url.split("?", 1)[1].split("&"):
-                key, eq, value = item.partition("=")
+        if self.kind == "udp":
+            try:
+                options = parse_hil_url(self.url)[2]
+            except ValueError:
+                raise ConfigError("url", f"expected udp://HOST:PORT for kind = 'udp', got {self.url!r}") from None
+            for key, value in options.items():
                 if key not in HIL_URL_OPTIONS:
                     raise ConfigError("url", f"unknown link option {key!r} in {self.url!r} "
                                              f"(known: {', '.join(HIL_URL_OPTIONS)})")
                 try:
-                    ok = eq == "=" and float(value) > 0
+                    ok = float(value) > 0
                 except ValueError:
                     ok = False
                 if not ok:

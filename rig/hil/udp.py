@@ -41,7 +41,6 @@ import secrets
 import select
 import socket
 import time
-import urllib.parse
 
 import numpy as np
 
@@ -50,7 +49,7 @@ from rig.driver import (Command, DriverError, Lifecycle, LifecycleError, Measure
 from rig.hil import protocol as P
 from rig.hil.protocol import MsgType, ProtocolError, Result, TargetState, Trip
 from rig.pacing import BlockArray
-from testconfig.schema import HIL_URL_OPTIONS
+from testconfig.schema import HIL_URL_OPTIONS, parse_hil_url
 
 __all__ = ["UdpRigDriver", "parse_url"]
 
@@ -63,12 +62,11 @@ _MEASUREMENT = int(MsgType.MEASUREMENT)
 
 
 def parse_url(url: str) -> tuple[str, int, dict]:
-    """``udp://HOST:PORT[?key=value&...]`` -> (host, port, options)."""
-    u = urllib.parse.urlsplit(url)
-    if u.scheme != "udp" or not u.hostname or u.port is None:
-        raise ValueError(f"HIL target {url!r}: expected udp://HOST:PORT")
-    opts = {k: v[-1] for k, v in urllib.parse.parse_qs(u.query).items()}
-    return u.hostname, u.port, opts
+    """``udp://HOST:PORT[?key=value&...]`` -> (host, port, options) (:func:`testconfig.schema.parse_hil_url`)."""
+    try:
+        return parse_hil_url(url)
+    except ValueError as e:
+        raise ValueError(f"HIL target: {e}") from None
 
 
 class UdpRigDriver(RigDriver):
