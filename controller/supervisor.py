@@ -134,14 +134,13 @@ class PowerFlowSupervisor:
         self._gamma_max = params.gamma_max
         self._b_gamma = params.b_gamma
         self._p_lim = params.p_lim
-        self._dt_grace = float(dt) if dt is not None else None
+        self._dt = float(dt) if dt is not None else None    # [s]: for the energy-aware test and the grace
         self._grace_e = math.inf
         self._e_lim = params.energy_limit_j
         self.energy_aware = self._e_lim > -math.inf
         if self.energy_aware:
             if dt is None or not (math.isfinite(dt) and dt > 0.0):
                 raise ValueError(f"dt must be finite and > 0 s for the energy-aware test, got {dt!r}")
-            self._dt = float(dt)
             self._rho = math.exp(-self._dt / params.energy_leak_s)
         self.reset()
 
@@ -202,8 +201,8 @@ class PowerFlowSupervisor:
         if n:
             if not (math.isfinite(grace_energy_j) and grace_energy_j > 0.0):
                 raise ValueError(f"grace_energy_j must be finite and > 0 J, got {grace_energy_j!r}")
-            if self._dt_grace is None or not (math.isfinite(self._dt_grace) and self._dt_grace > 0.0):
-                raise ValueError(f"dt must be finite and > 0 s for a grace, got {self._dt_grace!r}")
+            if self._dt is None or not (math.isfinite(self._dt) and self._dt > 0.0):
+                raise ValueError(f"dt must be finite and > 0 s for a grace, got {self._dt!r}")
             self._grace_e = float(grace_energy_j)
         self.grace_left = n
         self.grace_e_out = 0.0
@@ -267,7 +266,7 @@ class PowerFlowSupervisor:
             self.grace_left -= 1
             e = self.grace_e_out
             if not p_in >= 0.0:                # gross outflow only (NaN too): inflow never pays for outflow
-                self.grace_e_out = e = e - p_in * self._dt_grace
+                self.grace_e_out = e = e - p_in * self._dt
             if e <= self._grace_e:
                 grace = True
                 if not self.grace_left:
