@@ -281,6 +281,19 @@ def _no_enable_keeps_history(self, answering):
     return Shaper.select(self, answering)
 
 
+def _repeat_is_new(self, sample, demand, enable):
+    """The rule before R3 said otherwise: a repeat clears the history and its demand is applied as it is."""
+    if enable and self._hist and sample <= self._hist[-1][0]:
+        self._hist.clear()
+    self.pending, self._sample, self._enable, self._demand = True, sample, enable, demand
+    return True
+
+
+def _unbounded_projection(self, demand, current):
+    self.projected = False
+    return Shaper.limit(self, demand, current)
+
+
 def _command_of(data):
     """The datagram decoded if it is a valid COMMAND, else None (the broken targets below act on
     datagrams, the session's entry point, not on its internals)."""
@@ -484,6 +497,10 @@ BROKEN: dict[str, Broken] = {b_name: b for b_name, b in {
     "late-not-reported": Broken("command-late", "MEASUREMENT's commands_late stays 0", _meas_edit(68, 0)),
     "no-enable-keeps-history": Broken("command-no-enable", "a command without the ENABLE flag keeps the history",
                                       _with_shaper(_shaper(select=_no_enable_keeps_history))),
+    "repeat-is-new": Broken("command-repeat", "a repeat of the last command clears the history and is applied",
+                            _with_shaper(_shaper(offer=_repeat_is_new))),
+    "projection-unbounded": Broken("projection-reach", "a projection may step up to the demand-rate limit",
+                                   _with_shaper(_shaper(limit=_unbounded_projection))),
     "horizon-plus-one": Broken("projection", "the projection runs one sample beyond the horizon",
                                _init(lambda self: setattr(self.shaper, "horizon", self.shaper.horizon + 1))),
     "future-accepted": Broken("command-future", "a COMMAND from the future is taken (issue 11, 7)",

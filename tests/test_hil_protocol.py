@@ -358,9 +358,59 @@ def test_session_projects_a_missing_command_along_the_last_two():
     assert s.demand == [2e-4]              # sample 3 had the answer to 2
     tick(s, 4 * MS)                        # none for 3: projected, 1 sample ahead
     assert s.demand == pytest.approx([3e-4], abs=1e-15)
-    s.datagram(h.command(0, 2, [5e-3]), HOST, 4 * MS + 10)       # late, and not newer than the newest taken:
-    tick(s, 5 * MS)                                               # the slope restarts, used as it is
-    assert s.demand == [5e-3] and s.counters["commands_late"] == 1
+    s.datagram(h.command(0, 2, [5e-3]), HOST, 4 * MS + 10)       # late, and not newer than the newest taken
+    enable, m, _ = tick(s, 5 * MS)                                # (a host's repeat): no new demand, the
+    assert s.demand == pytest.approx([4e-4], abs=1e-15)           # projection goes on, the sample flagged
+    assert m.status & Status.DEMAND_HELD and s.counters["commands_late"] == 1
+    assert s.counters["samples_without_command"] == 2
+    assert s.last_cmd_k == 5                                      # it fed the watchdog
+
+
+def test_a_repeated_command_never_sets_the_demand_back_along_the_trajectory():
+    """R3: a host that repeats its last command while it has no new measurement (the command answers
+    the sample its last one answered) leaves the projection running: before, the repeat cleared the
+    history and its old demand was applied as it is, a step back by every sample projected (at
+    10 kHz after a 4 ms host stall, 1.1 mm in one sample: a demand-rate trip)."""
+    s, h = opened()
+    tick(s, 0)
+    s.datagram(h.enable(0), HOST, 10)
+    take(s)
+    for k in range(1, 4):                  # commands answering 1, 2 on time: 0.1 mm per sample
+        tick(s, k * MS)
+        if k < 3:
+            s.datagram(h.command(0, k, [1e-4 * k]), HOST, k * MS + 10)
+    for k in range(4, 9):                  # no new measurement at the host: it repeats the answer to 2
+        tick(s, k * MS)
+        s.datagram(h.command(0, 2, [2e-4]), HOST, k * MS + 10)
+        assert s.demand == pytest.approx([1e-4 * (k - 1)], abs=1e-15), k
+    enable, m, _ = tick(s, 9 * MS)
+    assert enable and m.state == TargetState.ENABLED       # the repeats fed the watchdog
+    assert s.counters["commands_received"] == 2 + 5 and s.counters["samples_without_command"] == 6
+
+
+def test_a_projection_never_steps_more_than_half_the_demand_rate_limit():
+    """R4: the projection of a step moves the demand by at most half the rate limit's step per sample
+    (10 m/s at 1 kHz: 5 mm). Here the host held 0, fell silent, and its late answer to sample 2 jumped
+    3 mm: projected 4 samples ahead along that slope it is 15 mm from the demand applied (a trip on
+    a demand the host never sent); cut, the demand moves 5 mm per sample until the host is back."""
+    sh = Shaper(dt=1e-3, position_min=-0.05, position_max=0.05, demand_rate_max=10.0, extrapolate_s=0.01)
+    cur = [0.0]
+    for k in (0, 1):
+        sh.offer(k, [0.0], True)
+        cur, _ = sh.limit(sh.select(k), cur)
+    for k in (2, 3, 4, 5):                                 # silent: the flat slope, held at 0
+        cur, _ = sh.limit(sh.select(k), cur)
+        assert sh.projected and cur == [0.0]
+    sh.offer(2, [3e-3], True)                              # late by 4 samples
+    d = sh.select(6)
+    assert sh.projected and d == pytest.approx([15e-3])
+    cur, _ = sh.limit(d, cur)
+    assert cur == pytest.approx([5e-3], abs=1e-15)
+    cur, _ = sh.limit(sh.select(7), cur)                   # silent: 18 mm projected, 5 mm further
+    assert cur == pytest.approx([10e-3], abs=1e-15)
+    sh.offer(7, [4e-3], True)                              # the host is back, on time: as it is
+    cur, _ = sh.limit(sh.select(7), cur)
+    assert not sh.projected and cur == [4e-3]
 
 
 def test_session_watchdog_counts_samples_and_repeats_the_trip_until_answered():

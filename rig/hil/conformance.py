@@ -1464,10 +1464,6 @@ def _command_newest(ctx: Context) -> str:
             p.command(j, [x + step for x in m0.demand])
             newer[j] = p.command(j, [x + 2 * step for x in m0.demand])
             plan[j] = [x + 2 * step for x in m0.demand]
-        elif j % 4 == 2:                        # the newer one answers an older sample: still the newer
-            p.command(j, [x + step for x in m0.demand])
-            newer[j] = p.command(j - 1, [x + 0.5 * step for x in m0.demand])
-            plan[j] = [x + 0.5 * step for x in m0.demand]
         else:
             single[j] = p.command(j, m0.demand)
     p.samples(96, on_meas=answer)
@@ -1475,7 +1471,7 @@ def _command_newest(ctx: Context) -> str:
     plan = {j: d for j, d in plan.items() if (r := p.by_sample(j + 1)) is not None and r.echo_seq == newer[j]
             and (q := p.by_sample(j)) is not None and q.echo_seq == single.get(j - 1)}
     wrong = [j for j in plan if (r := p.by_sample(j + 2)) is not None and list(r.demand) != plan[j]]
-    expect(len(plan) >= 3, lambda: f"only {len(plan)} of 48 periods with two commands came on time (host too slow?)")
+    expect(len(plan) >= 3, lambda: f"only {len(plan)} of 24 periods with two commands came on time (host too slow?)")
     expect(not wrong, lambda: f"after two commands in one period MEASUREMENT {wrong[0] + 2} reports "
                               f"{list(p.by_sample(wrong[0] + 2).demand)}, the newer said {plan[wrong[0]]} "
                               f"(R3: the newest by seq wins)")
@@ -1504,6 +1500,98 @@ def _command_late(ctx: Context) -> str:
                                             f"MEASUREMENT {f + 1} reports {list(after.demand)}, it said {d} (R3)")
     p.bye()
     return "counted late, applied as it is at the next sample"
+
+
+def _command_repeat(ctx: Context) -> str:
+    H = int(math.floor(ctx.opt.extrapolate_s / ctx.dt + 1e-9))
+    R = min(4, H - 1)
+    if R < 1 or H + 3 >= ctx.wd:
+        return f"horizon {H} samples: a repeat within it cannot be told from a projection"
+    p, ack, m0 = ctx.enabled()
+    step = 0.1 * ctx.step()
+    base = list(m0.demand)
+    for attempt in range(5):                       # the slope's last command must come on time
+        box = {"i": 0, "seqs": {}}
+
+        def answer(m):
+            i = box["i"]
+            box["i"] += 1
+            if i < 6:                              # a slope
+                box["j1"], box["d1"] = m.sample, [x + step * i for x in base]
+                box["seqs"][m.sample] = p.command(m.sample, box["d1"])
+            elif i < 6 + R:                        # no new measurement at the host: it repeats its last
+                p.command(box["j1"], box["d1"])
+            elif i >= 6 + H + 2:
+                p.command(m.sample, box["d1"])
+        p.pump(ctx.opt.timeout_s + (H + 12) * ctx.dt * 3, lambda: box["i"] >= 6 + H + 8, answer)
+        j1, d1 = box["j1"], box["d1"]
+        r1, r0 = p.by_sample(j1 + 1), p.by_sample(j1)
+        if (r1 is not None and r1.echo_seq == box["seqs"][j1] and r0 is not None
+                and r0.echo_seq in box["seqs"].values()):
+            break
+        base = list(p.last().demand)
+    else:
+        raise CheckFailed("the slope's last command did not come on time in 5 attempts (host too slow?)")
+    bad = []
+    for i in range(0, R + 2):
+        r = p.by_sample(j1 + 2 + i)
+        want = [x + step * i for x in d1]
+        if r is None or any(abs(a - b) > 1e-12 for a, b in zip(r.demand, want)):
+            bad.append(f"MEASUREMENT j1 + {2 + i}: {list(r.demand) if r else '-'}, want {want}")
+    expect(not bad, lambda: f"{R} repeats of the command answering j1 = {j1}: " + "; ".join(bad[:2])
+           + " (R3: a repeat is no new command, the projection goes on)")
+    p.bye()
+    return f"{R} repeats of the last command: the projection went on"
+
+
+def _projection_reach(ctx: Context) -> str:
+    rate = min(ctx.info.demand_rate_max)
+    H = int(math.floor(ctx.opt.extrapolate_s / ctx.dt + 1e-9))
+    if not math.isfinite(rate):
+        return "no demand-rate limit: a projection has no reach to keep"
+    if H < 4 or H + 6 >= ctx.wd:
+        return f"horizon {H} samples: a late command 3 samples behind is not projected"
+    m_step = rate * ctx.dt                         # the limit's step per sample [m]
+    s = 0.3 * m_step                               # a legal step, but projected 3 samples ahead 1.2 x the limit
+    if 0.5 * m_step >= 0.4 * ctx.span():
+        return "the position limits are too close for a step of half the demand-rate limit"
+    for attempt in range(5):
+        p, ack, m0 = ctx.enabled()
+        base = list(m0.demand)
+        box = {"i": 0}
+
+        def answer(m):
+            i = box["i"]
+            box["i"] += 1
+            if i < 3:                              # flat, on time: j0 is the last of these
+                box["j0"] = m.sample
+                box["flat"] = p.command(m.sample, base)
+            elif i == 6:                           # nothing for j0 + 1 .. j0 + 3; now the answer to j0 + 1
+                box["late"] = p.command(box["j0"] + 1, [x + s for x in base])
+            elif i > 6:
+                p.command(m.sample, [x + s for x in base])
+        p.pump(ctx.opt.timeout_s, lambda: "late" in box and (f := _first_echo(p, box["late"])) is not None
+               and p.last().sample >= f + 3, answer)
+        f = _first_echo(p, box.get("late", -1))
+        f_flat = _first_echo(p, box.get("flat", -1))
+        expect(f is not None, lambda: "the late COMMAND was not echoed")
+        if f_flat is None or f - 1 - (box["j0"] + 1) < 3 or f_flat > box["j0"] + 1:
+            p.bye()                                # the flat commands or the late one came off time: again
+            continue
+        ahead = f - 1 - (box["j0"] + 1)
+        cur, got = p.by_sample(f), p.by_sample(f + 1)
+        expect(got.state == TargetState.ENABLED,
+               lambda: f"the projection of a legal step {ahead} samples ahead (x{1 + ahead} of it: "
+                       f"{(1 + ahead) * 0.3:.1f} x the demand-rate limit) was applied and tripped the target "
+                       f"(state {TargetState(got.state).name}; R4: at most half the limit's step per sample)")
+        want = [c + 0.5 * m_step for c in cur.demand]
+        expect(all(abs(a - b) <= 1e-9 * max(1.0, abs(b)) for a, b in zip(got.demand, want)),
+               lambda: f"a projection {ahead} samples ahead moved the demand {list(cur.demand)} -> "
+                       f"{list(got.demand)}; R4: by half the demand-rate limit's step, to {want}")
+        p.request("disable")
+        p.bye()
+        return f"a late step projected {ahead} samples ahead moved the demand by half the limit's step"
+    raise CheckFailed("the commands did not come at the times the check needs in 5 attempts (host too slow?)")
 
 
 def _command_no_enable(ctx: Context) -> str:
@@ -1789,6 +1877,10 @@ CHECKS: tuple[Check, ...] = (
           _command_no_enable),
     Check("projection", "R4", "1", "missing commands projected for H = floor(extrapolate/dt) samples, then held",
           _projection),
+    Check("projection-reach", "R4", "1", "a projection moves the demand by at most half the demand-rate limit "
+          "per sample", _projection_reach),
+    Check("command-repeat", "R3", "1", "a repeat of the last command is no new command: the projection goes on",
+          _command_repeat),
     Check("command-future", "R5", "1", "a command from the future: malformed, ignored, takes no seq",
           _command_future),
     Check("command-n", "R8, R34", "3.2, 9", "a COMMAND of another n: malformed only", _command_n),

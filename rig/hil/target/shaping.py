@@ -24,6 +24,10 @@ from rig.hil.protocol import Trip
 __all__ = ["Shaper", "Ramp", "DemandFault", "ramp_samples"]
 
 _INF = math.inf
+#: a projected demand (R4) moves at most this share of the demand-rate limit per sample from the demand
+#: applied: the projection of a step (the host's command jumped, then a late or missing one) must not
+#: trip the target on a demand the host never sent
+PROJECTION_RATE_SHARE = 0.5
 
 
 class DemandFault(Exception):
@@ -58,7 +62,7 @@ class Shaper:
     """
 
     __slots__ = ("dt", "position_min", "position_max", "demand_rate_max", "horizon", "_max_step",
-                 "pending", "_sample", "_enable", "_demand", "_hist")
+                 "pending", "projected", "_sample", "_enable", "_demand", "_hist")
 
     def __init__(self, dt: float, position_min: float, position_max: float, demand_rate_max: float,
                  extrapolate_s: float = 0.0):
@@ -74,17 +78,28 @@ class Shaper:
     def reset(self) -> None:
         """Forget every command (ENABLE): the next one is applied as it is, projection needs a second."""
         self.pending = False         # a command was offered since the last select()
+        self.projected = False       # what the last select() returned is a projection
         self._sample = -1
         self._enable = True
         self._demand: list = []
         self._hist: list = []        # [(sample answered, demand)] of the last two commands taken
 
-    def offer(self, sample: int, demand: list, enable: bool) -> None:
-        """A valid command was read: it answers ``sample``; ``enable`` is its ENABLE flag."""
+    def offer(self, sample: int, demand: list, enable: bool) -> bool:
+        """A valid command was read: it answers ``sample``; ``enable`` is its ENABLE flag.
+
+        Returns whether it is a new command for the demand. One with the ENABLE flag that answers
+        no newer sample than the last command taken (a host repeating its last command while it
+        has no new measurement) is not: the period goes on as one without a new command (projected
+        or held), so a repeat never sets the demand back along the trajectory.
+        """
+        h = self._hist
+        if enable and h and sample <= h[-1][0]:
+            return False
         self.pending = True
         self._sample = sample
         self._enable = enable
         self._demand = demand
+        return True
 
     def select(self, answering: int) -> list | None:
         """Take the newest command; the raw demand for the coming period, or None to hold.
@@ -103,13 +118,12 @@ class Shaper:
         without the ENABLE flag clears the history and holds.
         """
         new, self.pending = self.pending, False
+        self.projected = False
         h = self._hist
         if new:
             if not self._enable:
                 h.clear()
                 return None
-            if h and h[-1][0] >= self._sample:
-                h.clear()
             h.append((self._sample, self._demand))
             del h[:-2]
         elif not h:
@@ -119,6 +133,7 @@ class Shaper:
         if len(h) == 2 and 0 < ahead <= self.horizon:
             j0, d0 = h[0]
             r = ahead / (j1 - j0)
+            self.projected = True
             return [b + (b - a) * r for a, b in zip(d0, d1)]
         return d1 if new else None
 
@@ -127,7 +142,8 @@ class Shaper:
 
         Parameters
         ----------
-        demand : the raw demand [m].
+        demand : the raw demand [m]; a projection (:attr:`projected`) is first brought within
+            :data:`PROJECTION_RATE_SHARE` of the rate limit's step from ``current``.
         current : the demand applied over the period now ending [m].
 
         Returns
@@ -144,9 +160,13 @@ class Shaper:
         lo, hi, max_step = self.position_min, self.position_max, self._max_step
         out = []
         sat = False
+        reach = PROJECTION_RATE_SHARE * self.demand_rate_max * self.dt if self.projected else _INF
         for i, x in enumerate(demand):
             if x != x or x == _INF or x == -_INF:
                 raise DemandFault(Trip.FAULT, int(Status.FAULT), f"non-finite position demand {x} (DOF {i})")
+            if reach != _INF:
+                c = current[i]
+                x = c - reach if x < c - reach else c + reach if x > c + reach else x
             if x < lo or x > hi:
                 x = lo if x < lo else hi
                 sat = True
