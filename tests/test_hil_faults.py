@@ -200,6 +200,39 @@ def test_short_outage_is_held_through(tmp_path):
     s = d.stats()
     assert sum(stale) >= 3 and s["lost"] >= 3, s
     assert session_summary(log)["counters"]["samples_without_command"] >= 3, session_summary(log)
+    # an episode of lost ticks is two events (its first tick, then its sum), not one per tick
+    lost = [msg for _, k, msg in d.events() if k == "hil.lost"]
+    assert any("in a row" in msg for msg in lost) and len(lost) < s["lost"], (lost, s)
+
+
+def test_after_a_gap_the_demand_rejoins_within_the_demand_rate_limit(tmp_path):
+    """A 10 ms outage; after it the host's demand is 5 mm from the target's, five times the target's
+    1 mm step per sample (demand_rate 1 m/s at 1 kHz). The driver slews it in at 0.4 of that step
+    (REJOIN_RATE_SHARE) instead of sending a step the target must trip on; the rejoin is logged."""
+    from rig.hil.udp import REJOIN_RATE_SHARE
+    with emulator(tmp_path, *sets("target.faults.outages=[[0.2, 0.01]]", "target.demand_rate_m_s=1"),
+                  watchdog_ms=200) as (url, proc, log):
+        d = driver(url, max_outage_s=0.1)
+        d.configure()
+        d.activate()
+        cmd = Command(position_demand=np.zeros(1))
+        applied = []
+        for _ in range(700):
+            m = d.read()
+            applied.append(float(d.applied_demand[0]))
+            if d.stats()["lost"]:                       # the outage began: the host's trajectory moves on
+                cmd.position_demand[0] = 5e-3
+            d.write(cmd)
+        assert m.status & Status.ENABLED and not m.status & P.TRIP_FLAGS
+        d.deactivate()
+        d.close()
+        proc.wait(15)
+    s = d.stats()
+    steps = np.abs(np.diff(applied))
+    assert applied[-1] == pytest.approx(5e-3) and steps.max() <= 2 * REJOIN_RATE_SHARE * 1e-3 * (1 + 1e-9), s
+    assert s["rejoin_slewed"] >= 12, s                  # 5 mm at 0.4 mm per command
+    assert "hil.rejoin" in kinds(d.events())
+    assert session_summary(log)["counters"]["commands_received"] > 600
 
 
 def test_outage_longer_than_the_watchdog_brings_the_target_to_its_safe_state(tmp_path):

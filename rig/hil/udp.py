@@ -57,6 +57,13 @@ _RECV_MAX = 2048
 _PUMP_MAX = 100_000      # datagrams handled by one pump call at most (bounds every wait)
 _ENABLED = int(Status.ENABLED)
 _STALE = int(Status.STALE)
+_HELD = int(Status.DEMAND_HELD)
+#: after a gap (samples the host missed, ticks without a new measurement, a sample the target had no
+#: command for) the target has projected or held the demand, not followed the host's trajectory: the
+#: commands that rejoin it step at most this share of the target's demand-rate limit per sample (its
+#: own check then sees at most twice that, with a projection step), for at most twice the gap's samples
+#: plus one; a step the host asks for outside a rejoin reaches the target as it is (and trips it)
+REJOIN_RATE_SHARE = 0.4
 _TRIPS = int(P.TRIP_FLAGS)
 _MEASUREMENT = int(MsgType.MEASUREMENT)
 
@@ -149,7 +156,7 @@ class UdpRigDriver(RigDriver):
         self._rtt = BlockArray(np.int64, 1 << 14)
         self.counters = dict.fromkeys(
             ("rx_measurements", "lost", "late", "superseded", "gaps", "duplicate", "reordered", "seq_jump",
-             "malformed", "foreign", "refused", "tx_commands"), 0)
+             "malformed", "foreign", "refused", "tx_commands", "rejoin_slewed"), 0)
         self._reset_link()
 
     def _reset_link(self) -> None:
@@ -173,7 +180,15 @@ class UdpRigDriver(RigDriver):
         self._version_error: ProtocolError | None = None
         self._refused_recent = False
         self._lost_consec = 0
+        self._late_run = 0                         # measurements late in a row (an episode of hil.late)
+        self._late_worst_ns = 0
         self._target_lost = False
+        self._rejoin = False                       # the target may have projected or held: rejoin slowly
+        self._rejoin_first = False
+        self._rejoin_left = 0                      # commands the rejoin may still slew
+        self._rejoin_slewed = 0                    # commands slewed in this rejoin
+        self._rejoin_step = None                   # largest step per command while rejoining [m], per DOF
+        self._last_sent = np.zeros(1)
         self._fresh = True                         # read() must fetch a new sample (a write happened)
         self._anchor_t = 0
         self._anchor_s = 0
@@ -283,10 +298,18 @@ class UdpRigDriver(RigDriver):
             c["gaps"] += s - self._rx_sample - 1
         if self._enabled_from is not None and self.state is Lifecycle.ACTIVE:
             due = self._anchor_t + (s - self._anchor_s) * self._dt_ns + self._tol_ns
-            if t_rx > due:
+            if t_rx > due:                           # an episode of late ones: its first, then its sum
                 c["late"] += 1
-                self._event("hil.late", f"measurement of sample {s} arrived {(t_rx - due) * 1e-3:.0f} us "
-                                        f"after its deadline")
+                if not self._late_run:
+                    self._event("hil.late", f"measurement of sample {s} arrived {(t_rx - due) * 1e-3:.0f} us "
+                                            f"after its deadline")
+                self._late_run += 1
+                self._late_worst_ns = max(self._late_worst_ns, t_rx - due)
+            elif self._late_run:
+                if self._late_run > 1:
+                    self._event("hil.late", f"{self._late_run} measurements in a row arrived late, up to sample "
+                                            f"{s - 1} (worst {self._late_worst_ns * 1e-3:.0f} us after its deadline)")
+                self._late_run = self._late_worst_ns = 0
         if echo_t_ns and echo_seq != self._last_echo:
             self._last_echo = echo_seq
             rtt = t_rx - echo_t_ns - echo_dwell_ns
@@ -455,6 +478,8 @@ class UdpRigDriver(RigDriver):
         n = self.n_iface
         self._meas = Measurement(position=np.zeros(n), force=np.zeros(n))
         self.applied_demand = np.zeros(n)
+        self._last_sent = np.zeros(n)
+        self._rejoin_step = REJOIN_RATE_SHARE * np.asarray(h.demand_rate_max, dtype=float) * self.dt
         self._read_meas = P.MeasurementReader(n).read
         self._cpack = P.CommandPacker(self.sid, n)
         self._rxm = P.MeasurementMsg(self.sid, 0, 0, -1, 0, 0, 0, 0, 0, 0, 0, np.zeros(n), np.zeros(n), np.zeros(n))
@@ -610,7 +635,15 @@ class UdpRigDriver(RigDriver):
             msg = self._rx
             self._use(msg, stale=False)
             self._anchor_t, self._anchor_s = self._rx_t, msg.sample
-            self._lost_consec = 0
+            lost = self._lost_consec
+            if lost or msg.sample > used + 1 or msg.status & _HELD:     # a gap: the next commands rejoin
+                if lost > 1:
+                    self._event("hil.lost", f"{lost} ticks in a row without a new measurement, ended by sample "
+                                            f"{msg.sample}")
+                gap = msg.sample - used + lost
+                self._rejoin, self._rejoin_first = True, True
+                self._rejoin_left = max(self._rejoin_left, 2 * gap + 1)
+                self._lost_consec = 0
             st = msg.status
             if st & _TRIPS:
                 if not self._trip_reason:            # the target repeats its trip STATUS: wait a little
@@ -627,8 +660,8 @@ class UdpRigDriver(RigDriver):
         m = self._meas
         m.status |= _STALE
         m.t += self.dt
-        self._event("hil.lost", f"no new measurement by the deadline: repeated sample {used} (STALE), "
-                                f"{self._lost_consec} in a row")
+        if self._lost_consec == 1:                  # the first of an episode; the next sample sums it up
+            self._event("hil.lost", f"no new measurement by the deadline: repeated sample {used} (STALE)")
         now = self.clock()
         silent = (now - self._t_last_rx) * 1e-9
         if self._lost_consec >= self.max_lost or silent >= self.max_outage_s:
@@ -653,9 +686,33 @@ class UdpRigDriver(RigDriver):
         d = command.position_demand
         if len(d) != self.n_iface:
             raise ValueError(f"position_demand has {len(d)} entries, the target has n_iface = {self.n_iface}")
+        if self._rejoin:
+            d = self._rejoin_demand(d)
         self._send(self._cpack.pack(self._seq(), self.clock(), self._used_sample, d, command.enable))
+        self._last_sent[:] = d
         self.counters["tx_commands"] += 1
         self._fresh = True
+
+    def _rejoin_demand(self, d: np.ndarray) -> np.ndarray:
+        """``d`` within the step of :data:`REJOIN_RATE_SHARE` from the target's demand (first) or the last sent."""
+        ref = self.applied_demand if self._rejoin_first else self._last_sent
+        self._rejoin_first = False
+        step = self._rejoin_step
+        left = self._rejoin_left
+        if left <= 0 or step is None or bool(np.all(np.abs(d - ref) <= step)):
+            if self._rejoin_slewed:
+                self._event("hil.rejoin", f"the demand rejoined the host's after {self._rejoin_slewed} slewed "
+                                          f"command(s)" + ("" if left > 0 else " (the rejoin's budget is spent)"))
+            self._rejoin, self._rejoin_left, self._rejoin_slewed = False, 0, 0
+            return d
+        if not self._rejoin_slewed:
+            far = float(np.max(np.abs(d - ref)))
+            self._event("hil.rejoin", f"after a gap the host's demand is {far * 1e3:.3g} mm from the target's: "
+                                      f"slewed at {REJOIN_RATE_SHARE:g} x the demand-rate limit until it rejoins")
+        self._rejoin_left = left - 1
+        self._rejoin_slewed += 1
+        self.counters["rejoin_slewed"] += 1
+        return np.clip(d, ref - step, ref + step)
 
     # -- facts and figures -------------------------------------------------------------
     def describe(self) -> dict:
