@@ -133,6 +133,13 @@ class FrameReader:
                 self.buf += data
 
 
+#: the writer offers its core to anything else that is runnable after this many rows (~70 us): a
+#: core taken from a paced loop or a HIL target is given back within that, not at the next scheduler
+#: tick (milliseconds: at SCHED_IDLE a slice runs until the tick)
+YIELD_ROWS = 64
+_yield = getattr(os, "sched_yield", lambda: None)
+
+
 class TickWriter:
     """Tick rows into the tick channel, one message per row.
 
@@ -186,6 +193,8 @@ class TickWriter:
         log = self.channel.log
         for i in range(n):
             log(data[i * s : (i + 1) * s], log_time=times[i])
+            if i % YIELD_ROWS == YIELD_ROWS - 1:
+                _yield()
         self.count += n
         self.seconds += time.perf_counter() - t0
         return n

@@ -51,6 +51,7 @@ Not thread-safe: record, event, message and flush belong to one thread.
 from __future__ import annotations
 
 import atexit
+import collections
 import dataclasses
 import datetime as _dt
 import json
@@ -210,11 +211,23 @@ class McapLogger:
         Wait until the writer runs, so that its errors show in the constructor.
     ready_timeout : float
         How long to wait for it [s].
+    backlog_max_bytes : int
+        When the writer falls behind (the pipe is full), keep up to this many
+        bytes here, in order, and hand them over as the pipe takes them,
+        instead of waiting for the writer; beyond it, wait as with 0.
+        0 (the default): every write waits until the pipe has taken it. A
+        real-time loop sets it: on a machine whose cores the loop and a HIL
+        target keep busy, a writer that yields to them falls behind, and a
+        loop that waited for it would stall for milliseconds. What is held
+        here is lost if this process is killed with SIGKILL (an exception,
+        Ctrl-C or the interpreter's exit hand it over in :meth:`close`).
 
     Attributes
     ----------
     width : int
         float64 values per tick, the sum of the field sizes.
+    backlog_peak_bytes : int
+        The most bytes held back at once (0 when the writer always kept up).
 
     Notes
     -----
@@ -238,6 +251,7 @@ class McapLogger:
         schema_name: str = DEFAULT_SCHEMA_NAME,
         wait_ready: bool = True,
         ready_timeout: float = 30.0,
+        backlog_max_bytes: int = 0,
     ) -> None:
         fields = list(fields)
         if not fields:
@@ -258,6 +272,8 @@ class McapLogger:
             raise ValueError(f"batch * width * 8 must be at most {_MAX_FRAME} bytes")
         if compression not in ("lz4", "zstd", "none"):
             raise ValueError("compression must be 'lz4', 'zstd' or 'none'")
+        if not isinstance(backlog_max_bytes, int) or isinstance(backlog_max_bytes, bool) or backlog_max_bytes < 0:
+            raise ValueError(f"backlog_max_bytes must be an int >= 0, got {backlog_max_bytes!r}")
 
         self._path = Path(path)
         self._fields = tuple(fields)
@@ -268,6 +284,10 @@ class McapLogger:
         self._proc: subprocess.Popen | None = None
         self._json_keys: dict[str, int] = {}
         self._ticks_sent = 0
+        self._backlog_max = backlog_max_bytes
+        self._backlog: collections.deque[memoryview] = collections.deque()  # bytes the pipe did not take yet
+        self._backlog_bytes = 0
+        self.backlog_peak_bytes = 0
 
         # --- hot path state: one float64 array, [frame header][batch rows of width]
         self._batch = batch
@@ -301,6 +321,8 @@ class McapLogger:
             fcntl.fcntl(self._fd, getattr(fcntl, "F_SETPIPE_SZ", 1031), 1 << 20)
         except OSError:
             pass  # best effort: unprivileged limit is /proc/sys/fs/pipe-max-size
+        if backlog_max_bytes:
+            os.set_blocking(self._fd, False)
         _LIVE.add(self)
         atexit.register(self._atexit)
 
@@ -619,7 +641,9 @@ class McapLogger:
         # SIGINT is held during the write so a Ctrl-C cannot cut a frame in two
         old = signal.pthread_sigmask(signal.SIG_BLOCK, _SIGINT_SET) if _BLOCK_SIGINT else None
         try:
-            if len(parts) == 1:
+            if self._backlog_max:
+                self._write_or_hold(parts)
+            elif len(parts) == 1:
                 view = memoryview(parts[0])
                 while view:
                     view = view[os.write(self._fd, view) :]
@@ -639,6 +663,49 @@ class McapLogger:
         finally:
             if old is not None:
                 signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+    def _write_or_hold(self, parts) -> None:
+        """Write what the non-blocking pipe takes now; hold the rest (copied), in order, behind the backlog."""
+        q = self._backlog
+        if q:
+            self._drain_backlog(wait=False)
+        views = [memoryview(p).cast("B") for p in parts if len(p)]
+        if not q:
+            while views:
+                try:
+                    done = os.writev(self._fd, views)
+                except BlockingIOError:
+                    break
+                while views and done >= len(views[0]):
+                    done -= len(views.pop(0))
+                if done:
+                    views[0] = views[0][done:]
+        for v in views:                      # the batch buffer is reused: hold a copy
+            q.append(memoryview(bytes(v)))
+            self._backlog_bytes += len(v)
+        if self._backlog_bytes > self.backlog_peak_bytes:
+            self.backlog_peak_bytes = self._backlog_bytes
+        if self._backlog_bytes > self._backlog_max:
+            self._drain_backlog(wait=True, down_to=self._backlog_max)
+
+    def _drain_backlog(self, wait: bool, down_to: int = 0) -> None:
+        """Hand held bytes to the pipe: what it takes now, or (``wait``) until at most ``down_to`` are held."""
+        import select
+
+        q = self._backlog
+        while q and self._backlog_bytes > down_to:
+            try:
+                n = os.write(self._fd, q[0])
+            except BlockingIOError:
+                if not wait:
+                    return
+                select.select([], [self._fd], [], 1.0)
+                continue
+            self._backlog_bytes -= n
+            if n >= len(q[0]):
+                q.popleft()
+            else:
+                q[0] = q[0][n:]
 
     def _check_open(self) -> None:
         if self._closed:
@@ -666,11 +733,22 @@ class McapLogger:
         try:
             if self._fd >= 0:
                 try:
+                    if self._backlog_max and self._proc is not None:
+                        normal_priority(self._proc.pid)    # held bytes to hand over: let the writer run
                     self._flush_ticks()
                     self._send(
                         K_END,
                         json.dumps({"status": status, "reason": reason, "ticks": self._ticks_sent}).encode(),
                     )
+                    if self._backlog:
+                        old = signal.pthread_sigmask(signal.SIG_BLOCK, _SIGINT_SET) if _BLOCK_SIGINT else None
+                        try:
+                            self._drain_backlog(wait=True)
+                        except BrokenPipeError:
+                            raise McapWriterError(f"the MCAP writer process for {self._path} is gone") from None
+                        finally:
+                            if old is not None:
+                                signal.pthread_sigmask(signal.SIG_SETMASK, old)
                 except McapWriterError:
                     pass  # reported below through the exit code
         finally:

@@ -181,6 +181,7 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
         log_path = out_dir / f"{name}.mcap"
         logger = McapLogger(log_path, tick_fields(layout), config_toml=dump_toml(cfg),
                             attachments=rig.attachments(),
+                            backlog_max_bytes=(cfg.log.backlog_mb << 20) if realtime else 0,
                             metadata={"run": {"name": name, "rig_kind": cfg.rig.kind, "rig_url": cfg.rig.url,
                                               "realtime": str(realtime), "rig": json.dumps(rig.describe()),
                                               "y_amp_m": repr(y_amp),
@@ -272,6 +273,7 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
         if pacer is not None:
             result.stats["pacing"] = pacer.stats()
         if logger:
+            result.stats["log_backlog_peak_bytes"] = logger.backlog_peak_bytes
             if result.stop_reason != "completed":
                 rows.event(result.t_end, result.stop_reason, result.message)
             logger.message("/summary", result.t_end, {"stop_reason": result.stop_reason, "message": result.message,

@@ -501,6 +501,8 @@ class Realtime(Section):
 @dataclass(frozen=True, kw_only=True)
 class Log(Section):
     enabled: bool = param(True, "write the MCAP log")
+    backlog_mb: int = param(256, "in real time: hold up to this much of the log in the loop's process when the "
+                                 "writer falls behind, rather than stall the loop (0: the loop waits)", unit="MiB", ge=0)
 
 
 # --------------------------------------------------------------------------- [target]: rig serve

@@ -557,6 +557,74 @@ def test_never_closed_logger_is_finished_at_exit(tmp_path):
     assert log.metadata["end"]["status"] == "atexit"
 
 
+def test_a_logger_with_a_backlog_never_waits_for_a_stopped_writer_and_loses_nothing(tmp_path):
+    """backlog_max_bytes: with the writer stopped (SIGSTOP: a writer that gets no CPU) 8 MB of rows go
+    in without a wait, past the 1 MiB pipe, held in order; once it runs again close() hands them over
+    and every row is in the file, bit for bit. Without a backlog the same writes would wait for the
+    writer for ever (the alarm turns that into a failure, not a hung suite)."""
+    path = tmp_path / "backlog.mcap"
+    rows = _rows(75_000, seed=5)                       # ~5.4 MB of rows, incompressible
+    lg = McapLogger(path, FIELDS, backlog_max_bytes=64 << 20)
+    os.kill(lg._proc.pid, signal.SIGSTOP)
+    old = signal.signal(signal.SIGALRM, lambda *a: pytest.fail("a write waited for the stopped writer"))
+    signal.alarm(60)
+    try:
+        for i in range(0, len(rows), 500):
+            lg.record_rows(rows[i:i + 500])
+            lg.event(float(rows[i, 0]), "marker", f"block {i // 500}")
+        held = lg.backlog_peak_bytes
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, old)
+        os.kill(lg._proc.pid, signal.SIGCONT)
+    assert held > 4 << 20                              # most of it was held here, not in the pipe
+    lg.close()
+    log = read_log(path)
+    assert log.complete and log.metadata["end"]["status"] == "closed"
+    got = np.column_stack([log.ticks["t"], log.ticks["gap"], log.ticks["mu"], log.ticks["theta"]])
+    np.testing.assert_array_equal(_bits(got), _bits(rows))
+    assert [m["message"] for _, m in log.json["/events"] if m["kind"] == "marker"] == [f"block {i}" for i in range(150)]
+
+
+def test_the_writer_offers_its_core_every_64_rows(monkeypatch):
+    """At SCHED_IDLE a writer that got a core keeps it until the next scheduler tick (milliseconds of
+    a paced loop or a HIL target); it offers it back (sched_yield) after every YIELD_ROWS rows."""
+    import runlog.child as C
+
+    calls = []
+    monkeypatch.setattr(C, "_yield", lambda: calls.append(1))
+    logged = []
+    w = C.TickWriter(type("Ch", (), {"log": lambda self, data, log_time: logged.append(log_time)})(), WIDTH)
+    w.write(_rows(200).tobytes())
+    assert len(logged) == 200 and len(calls) == 200 // C.YIELD_ROWS == 3
+
+
+def test_a_full_backlog_waits_for_the_writer_and_a_logger_without_one_never_holds(tmp_path):
+    """Beyond backlog_max_bytes a write waits until the writer has taken enough (as without a
+    backlog), and backlog 0 keeps the pipe blocking: nothing is ever held in the logging process."""
+    import threading
+
+    rows = _rows(40_000, seed=6)                       # ~2.9 MB
+    lg = McapLogger(tmp_path / "cap.mcap", FIELDS, backlog_max_bytes=512 << 10)
+    os.kill(lg._proc.pid, signal.SIGSTOP)
+    resumed = []
+    t = threading.Timer(0.5, lambda: (resumed.append(time.monotonic()), os.kill(lg._proc.pid, signal.SIGCONT)))
+    t.start()
+    lg.record_rows(rows)                               # more than pipe + cap: waits for the SIGCONT
+    done = time.monotonic()
+    t.join()
+    assert resumed and done >= resumed[0]
+    assert lg.backlog_peak_bytes > 512 << 10           # it held what it could, then waited
+    lg.close()
+    got = read_log(tmp_path / "cap.mcap")
+    np.testing.assert_array_equal(_bits(got.ticks["t"]), _bits(rows[:, 0]))
+    plain = McapLogger(tmp_path / "plain.mcap", FIELDS)
+    assert os.get_blocking(plain._fd) and plain.backlog_peak_bytes == 0
+    plain.record_rows(rows)
+    assert plain.backlog_peak_bytes == 0
+    plain.close()
+
+
 def test_killed_writer_leaves_a_file_read_up_to_its_last_complete_chunk(tmp_path):
     """SIGKILL of the writer process mid-run: no footer; every complete chunk is read."""
     from mcap.exceptions import EndOfFile, RecordLengthLimitExceeded
