@@ -48,6 +48,9 @@ __all__ = ["RunResult", "run_hybrid_test", "BLOCK_TICKS"]
 BLOCK_TICKS = 2048
 #: ... and in real time, where a hand-over must fit in one period's slack
 REALTIME_BLOCK_TICKS = 64
+#: ... and a log chunk small enough that its compression (inside one message of the writer, which
+#: then holds its core) is ~0.1 ms, not the ~1 ms of the headless 1 MiB
+REALTIME_LOG_CHUNK_BYTES = 128 << 10
 
 
 @dataclass
@@ -182,6 +185,7 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
         logger = McapLogger(log_path, tick_fields(layout), config_toml=dump_toml(cfg),
                             attachments=rig.attachments(),
                             backlog_max_bytes=(cfg.log.backlog_mb << 20) if realtime else 0,
+                            chunk_size=REALTIME_LOG_CHUNK_BYTES if realtime else 1 << 20,
                             metadata={"run": {"name": name, "rig_kind": cfg.rig.kind, "rig_url": cfg.rig.url,
                                               "realtime": str(realtime), "rig": json.dumps(rig.describe()),
                                               "y_amp_m": repr(y_amp),
@@ -204,7 +208,6 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
             rig.configure()
             if abs(rig.dt - dt) > 1e-12 * dt:
                 raise DriverError(f"the rig runs at dt = {rig.dt} s, the configuration asks run.dt = {dt} s")
-            rig.activate()
             cmd = Command(position_demand=np.zeros(controller.n_iface))
             rows.event(0.0, "start", f"run '{name}' on {rig.describe().get('driver')}")
             phases = []
@@ -214,6 +217,7 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
                 phases.append((IDENTIFICATION, n_id))
             if not identify_only:
                 phases.append((ADAPTATION, int(round(cfg.run.duration_s / dt))))
+            rig.activate()            # the drive on when the loop is ready to command it (a HIL watchdog runs)
             total = sum(n for _, n in phases)
             done = 0
             for phase, n_ticks in phases:

@@ -96,8 +96,9 @@ def test_supervised_10hz_validation_over_hil_synchronizes_like_the_embedded_run(
     validation's final-gap criterion (docs/validation.md): final gap <= 5 % of y_amp^VIR, and the
     adaptation still on (mu > 0). Embedded the supervisor must also have acted (mu < mu_init);
     over the link it need not: the violations of the start-up vary from run to run (3 to over 1000
-    measured at mu_init = 60/s), and in some runs the glitch holds take all of the few there are. Over the link the target extrapolates the demand through a missing
-    command and the adaptation holds for 10 ms after each glitch (adaptation.hold_after_glitch_s).
+    measured at mu_init = 60/s). Over the link the target extrapolates the demand through a missing
+    command (never by more than half its demand-rate limit per sample) and the host rejoins its
+    trajectory after a gap; the adaptation does not hold after glitches (configs/validation.toml).
 
     The claim is about the algorithm over a working link, so two outcomes of the machine, not of
     the algorithm, are printed and the HIL run is repeated (three runs at most): a run that a stall

@@ -55,6 +55,8 @@ __all__ = ["UdpRigDriver", "parse_url"]
 
 _RECV_MAX = 2048
 _PUMP_MAX = 100_000      # datagrams handled by one pump call at most (bounds every wait)
+_BACKLOG_MAX = 1024      # datagrams read past the deadline before a pump gives up (a power of 2; more
+                         # than a socket's default receive buffer holds)
 _ENABLED = int(Status.ENABLED)
 _STALE = int(Status.STALE)
 _HELD = int(Status.DEMAND_HELD)
@@ -393,7 +395,10 @@ class UdpRigDriver(RigDriver):
             if not (read_fast and fast(buf, m, t_rx)):
                 handle(bytes(view[:m]), t_rx)
             n_handled += 1
-            if n_handled & 31 == 0 and clock() > deadline_ns:    # a flood must not hold the tick
+            # a flood must not hold the tick; a backlog (the host was descheduled) is read to its end, so
+            # that the tick uses the newest sample and the target's current demand: at 32 a 20 ms stall
+            # left the host 170 samples behind, rejoining from a demand the target had long left
+            if n_handled & (_BACKLOG_MAX - 1) == 0 and clock() > deadline_ns:
                 return done is not None and done()
         return done is not None and done()
 
@@ -504,6 +509,8 @@ class UdpRigDriver(RigDriver):
         else:
             self._anchor_t, self._anchor_s = self.clock(), ack.sample - 1
         self._lost_consec = 0
+        self._last_sent[:] = self._meas.position        # ENABLE: demand := measured position (what a repeat sends)
+        self._rejoin, self._rejoin_left, self._rejoin_slewed = False, 0, 0
         self._fresh = True
         self._event("hil.enable", f"drive enabled from sample {ack.sample}")
 
@@ -662,6 +669,7 @@ class UdpRigDriver(RigDriver):
         m.t += self.dt
         if self._lost_consec == 1:                  # the first of an episode; the next sample sums it up
             self._event("hil.lost", f"no new measurement by the deadline: repeated sample {used} (STALE)")
+
         now = self.clock()
         silent = (now - self._t_last_rx) * 1e-9
         if self._lost_consec >= self.max_lost or silent >= self.max_outage_s:
@@ -680,13 +688,21 @@ class UdpRigDriver(RigDriver):
                 + (f" ({why})" if why else "") + f" at t = {self._meas.t:.4f} s")
 
     def write(self, command: Command) -> None:
-        """Send the COMMAND answering the current tick's sample (applied at the next one)."""
+        """Send the COMMAND answering the current tick's sample (applied at the next one).
+
+        In a tick without a new measurement (lost: :meth:`read` returned it STALE) the last command
+        goes again as it was, whatever ``command`` says: it answers the same sample, and the target
+        takes it for a repeat, no new demand (docs/hil-protocol.md R3). After a gap the demand
+        rejoins the host's within the target's demand-rate limit (:data:`REJOIN_RATE_SHARE`).
+        """
         if self.state is not Lifecycle.ACTIVE:
             raise LifecycleError(f"UdpRigDriver.write() needs state 'active', it is '{self.state.value}'")
         d = command.position_demand
         if len(d) != self.n_iface:
             raise ValueError(f"position_demand has {len(d)} entries, the target has n_iface = {self.n_iface}")
-        if self._rejoin:
+        if self._lost_consec:        # no new measurement: the last command again, as it was (a repeat; R3)
+            d = self._last_sent
+        elif self._rejoin:
             d = self._rejoin_demand(d)
         self._send(self._cpack.pack(self._seq(), self.clock(), self._used_sample, d, command.enable))
         self._last_sent[:] = d
