@@ -1502,6 +1502,44 @@ def _command_late(ctx: Context) -> str:
     return "counted late, applied as it is at the next sample"
 
 
+def _slope_then(ctx: Context, p: Probe, base: list, step: float, H: int, after) -> tuple[int, list]:
+    """Six commands on a slope of ``step`` per sample from ``base``, the last on time and one before it
+    taken; ``after(i, m, j1, d1)`` answers the samples that follow (i >= 6) until i = 6 + H + 8. Five
+    attempts, each from the demand the last left. Returns (j1, d1): the slope's last command."""
+    for attempt in range(5):
+        box = {"i": 0, "seqs": {}}
+
+        def answer(m):
+            i = box["i"]
+            box["i"] += 1
+            if i < 6:
+                box["j1"], box["d1"] = m.sample, [x + step * i for x in base]
+                box["seqs"][m.sample] = p.command(m.sample, box["d1"])
+            else:
+                after(i, m, box["j1"], box["d1"])
+        p.pump(ctx.opt.timeout_s + (H + 12) * ctx.dt * 3, lambda: box["i"] >= 6 + H + 8, answer)
+        j1, d1 = box["j1"], box["d1"]
+        # the last slope command on time, and one before it taken (the slope is the same per sample
+        # between any two of them)
+        r1, r0 = p.by_sample(j1 + 1), p.by_sample(j1)
+        if (r1 is not None and r1.echo_seq == box["seqs"][j1] and r0 is not None
+                and r0.echo_seq in box["seqs"].values()):
+            return j1, d1
+        base = list(p.last().demand)
+    raise CheckFailed("the slope's last command did not come on time in 5 attempts (host too slow?)")
+
+
+def _off_the_projection(p: Probe, j1: int, d1: list, step: float, n: int, H: int) -> list[str]:
+    """The MEASUREMENTs j1 + 2 .. j1 + 1 + n whose demand is not the slope's projection, held after H."""
+    bad = []
+    for i in range(n):
+        r = p.by_sample(j1 + 2 + i)
+        want = [x + step * min(i, H) for x in d1]
+        if r is None or any(abs(a - b) > 1e-12 for a, b in zip(r.demand, want)):
+            bad.append(f"MEASUREMENT j1 + {2 + i}: {list(r.demand) if r else '-'}, want {want}")
+    return bad
+
+
 def _command_repeat(ctx: Context) -> str:
     H = int(math.floor(ctx.opt.extrapolate_s / ctx.dt + 1e-9))
     R = min(4, H - 1)
@@ -1509,35 +1547,14 @@ def _command_repeat(ctx: Context) -> str:
         return f"horizon {H} samples: a repeat within it cannot be told from a projection"
     p, ack, m0 = ctx.enabled()
     step = 0.1 * ctx.step()
-    base = list(m0.demand)
-    for attempt in range(5):                       # the slope's last command must come on time
-        box = {"i": 0, "seqs": {}}
 
-        def answer(m):
-            i = box["i"]
-            box["i"] += 1
-            if i < 6:                              # a slope
-                box["j1"], box["d1"] = m.sample, [x + step * i for x in base]
-                box["seqs"][m.sample] = p.command(m.sample, box["d1"])
-            elif i < 6 + R:                        # no new measurement at the host: it repeats its last
-                p.command(box["j1"], box["d1"])
-            elif i >= 6 + H + 2:
-                p.command(m.sample, box["d1"])
-        p.pump(ctx.opt.timeout_s + (H + 12) * ctx.dt * 3, lambda: box["i"] >= 6 + H + 8, answer)
-        j1, d1 = box["j1"], box["d1"]
-        r1, r0 = p.by_sample(j1 + 1), p.by_sample(j1)
-        if (r1 is not None and r1.echo_seq == box["seqs"][j1] and r0 is not None
-                and r0.echo_seq in box["seqs"].values()):
-            break
-        base = list(p.last().demand)
-    else:
-        raise CheckFailed("the slope's last command did not come on time in 5 attempts (host too slow?)")
-    bad = []
-    for i in range(0, R + 2):
-        r = p.by_sample(j1 + 2 + i)
-        want = [x + step * i for x in d1]
-        if r is None or any(abs(a - b) > 1e-12 for a, b in zip(r.demand, want)):
-            bad.append(f"MEASUREMENT j1 + {2 + i}: {list(r.demand) if r else '-'}, want {want}")
+    def after(i, m, j1, d1):
+        if i < 6 + R:                              # no new measurement at the host: it repeats its last
+            p.command(j1, d1)
+        elif i >= 6 + H + 2:
+            p.command(m.sample, d1)
+    j1, d1 = _slope_then(ctx, p, list(m0.demand), step, H, after)
+    bad = _off_the_projection(p, j1, d1, step, R + 2, H)
     expect(not bad, lambda: f"{R} repeats of the command answering j1 = {j1}: " + "; ".join(bad[:2])
            + " (R3: a repeat is no new command, the projection goes on)")
     p.bye()
@@ -1640,36 +1657,12 @@ def _projection(ctx: Context) -> str:
         return f"horizon {H} samples >= watchdog {w}: cannot be seen without a trip"
     p, ack, m0 = ctx.enabled()
     step = 0.1 * ctx.step()
-    base = list(m0.demand)
-    for attempt in range(5):                       # the last slope command must come on time
-        box = {"i": 0, "seqs": {}}
 
-        def answer(m):
-            i = box["i"]
-            box["i"] += 1
-            if i < 6:
-                box["j1"], box["d1"] = m.sample, [x + step * i for x in base]
-                box["seqs"][m.sample] = p.command(m.sample, box["d1"])
-            elif i >= 6 + H + 2:
-                p.command(m.sample, box["d1"])
-        p.pump(ctx.opt.timeout_s + (H + 12) * ctx.dt * 3, lambda: box["i"] >= 6 + H + 8, answer)
-        j1, d1 = box["j1"], box["d1"]
-        # the last slope command on time, and one before it taken (the slope is the same per sample
-        # between any two of them)
-        r1, r0 = p.by_sample(j1 + 1), p.by_sample(j1)
-        on_time = (r1 is not None and r1.echo_seq == box["seqs"][j1] and r0 is not None
-                   and r0.echo_seq in box["seqs"].values())
-        if on_time:
-            break
-        base = list(p.last().demand)
-    else:
-        raise CheckFailed("the slope's last command did not come on time in 5 attempts (host too slow?)")
-    bad = []
-    for i in range(0, H + 2):
-        r = p.by_sample(j1 + 2 + i)
-        want = [x + step * min(i, H) for x in d1]
-        if r is None or any(abs(a - b) > 1e-12 for a, b in zip(r.demand, want)):
-            bad.append(f"MEASUREMENT j1 + {2 + i}: {list(r.demand) if r else '-'}, want {want}")
+    def after(i, m, j1, d1):
+        if i >= 6 + H + 2:
+            p.command(m.sample, d1)
+    j1, d1 = _slope_then(ctx, p, list(m0.demand), step, H, after)
+    bad = _off_the_projection(p, j1, d1, step, H + 2, H)
     expect(not bad, lambda: f"horizon H = {H} samples: " + "; ".join(bad[:2]) + " (R4)")
     p.bye()
     return f"projected along the slope for H = {H} samples, then held"
