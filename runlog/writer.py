@@ -57,6 +57,7 @@ import datetime as _dt
 import json
 import math
 import os
+import select
 import signal
 import struct
 import subprocess
@@ -339,8 +340,6 @@ class McapLogger:
             raise
 
     def _wait_ready(self, timeout: float) -> None:
-        import select
-
         out = self._proc.stdout  # type: ignore[union-attr]
         try:
             r, _, _ = select.select([out], [], [], timeout)
@@ -631,11 +630,14 @@ class McapLogger:
         self._ticks_sent += nbytes // self._row_bytes
         self._write(self._mv[: self._first + nbytes])
 
-    def _send(self, kind: int, payload: bytes) -> None:
-        self._write(FRAME.pack(kind, len(payload)) + payload)
+    def _send(self, kind: int, payload: bytes, last: bool = False) -> None:
+        self._write(FRAME.pack(kind, len(payload)) + payload, last=last)
 
-    def _write(self, *parts: bytes | memoryview) -> None:
-        """Write ``parts`` to the pipe in one system call (more if the pipe takes less)."""
+    def _write(self, *parts: bytes | memoryview, last: bool = False) -> None:
+        """Write ``parts`` to the pipe in one system call (more if the pipe takes less).
+
+        With a backlog, what the pipe does not take is held; ``last`` (the end of the stream) waits
+        until everything held is handed over."""
         if self._fd < 0:
             raise McapWriterError(f"MCAP logger for {self._path} is closed")
         # SIGINT is held during the write so a Ctrl-C cannot cut a frame in two
@@ -643,6 +645,8 @@ class McapLogger:
         try:
             if self._backlog_max:
                 self._write_or_hold(parts)
+                if last:
+                    self._drain_backlog(wait=True)
             elif len(parts) == 1:
                 view = memoryview(parts[0])
                 while view:
@@ -690,8 +694,6 @@ class McapLogger:
 
     def _drain_backlog(self, wait: bool, down_to: int = 0) -> None:
         """Hand held bytes to the pipe: what it takes now, or (``wait``) until at most ``down_to`` are held."""
-        import select
-
         q = self._backlog
         while q and self._backlog_bytes > down_to:
             try:
@@ -739,16 +741,8 @@ class McapLogger:
                     self._send(
                         K_END,
                         json.dumps({"status": status, "reason": reason, "ticks": self._ticks_sent}).encode(),
+                        last=True,
                     )
-                    if self._backlog:
-                        old = signal.pthread_sigmask(signal.SIG_BLOCK, _SIGINT_SET) if _BLOCK_SIGINT else None
-                        try:
-                            self._drain_backlog(wait=True)
-                        except BrokenPipeError:
-                            raise McapWriterError(f"the MCAP writer process for {self._path} is gone") from None
-                        finally:
-                            if old is not None:
-                                signal.pthread_sigmask(signal.SIG_SETMASK, old)
                 except McapWriterError:
                     pass  # reported below through the exit code
         finally:
