@@ -189,7 +189,7 @@ class UdpRigDriver(RigDriver):
         self._rejoin_first = False
         self._rejoin_left = 0                      # commands the rejoin may still slew
         self._rejoin_slewed = 0                    # commands slewed in this rejoin
-        self._rejoin_step = None                   # largest step per command while rejoining [m], per DOF
+        self._rejoin_step = np.zeros(1)            # largest step per command while rejoining [m], per DOF
         self._last_sent = np.zeros(1)
         self._fresh = True                         # read() must fetch a new sample (a write happened)
         self._anchor_t = 0
@@ -669,7 +669,6 @@ class UdpRigDriver(RigDriver):
         m.t += self.dt
         if self._lost_consec == 1:                  # the first of an episode; the next sample sums it up
             self._event("hil.lost", f"no new measurement by the deadline: repeated sample {used} (STALE)")
-
         now = self.clock()
         silent = (now - self._t_last_rx) * 1e-9
         if self._lost_consec >= self.max_lost or silent >= self.max_outage_s:
@@ -715,7 +714,7 @@ class UdpRigDriver(RigDriver):
         self._rejoin_first = False
         step = self._rejoin_step
         left = self._rejoin_left
-        if left <= 0 or step is None or bool(np.all(np.abs(d - ref) <= step)):
+        if left <= 0 or bool(np.all(np.abs(d - ref) <= step)):
             if self._rejoin_slewed:
                 self._event("hil.rejoin", f"the demand rejoined the host's after {self._rejoin_slewed} slewed "
                                           f"command(s)" + ("" if left > 0 else " (the rejoin's budget is spent)"))

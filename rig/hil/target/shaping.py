@@ -62,7 +62,7 @@ class Shaper:
     """
 
     __slots__ = ("dt", "position_min", "position_max", "demand_rate_max", "horizon", "_max_step",
-                 "pending", "projected", "_sample", "_enable", "_demand", "_hist")
+                 "_reach", "pending", "projected", "_sample", "_enable", "_demand", "_hist")
 
     def __init__(self, dt: float, position_min: float, position_max: float, demand_rate_max: float,
                  extrapolate_s: float = 0.0):
@@ -73,6 +73,7 @@ class Shaper:
         self.demand_rate_max = float(demand_rate_max)
         self.horizon = int(math.floor(extrapolate_s / self.dt + 1e-9))   # [samples]
         self._max_step = self.demand_rate_max * self.dt * (1 + 1e-9)     # [m] per sample
+        self._reach = PROJECTION_RATE_SHARE * self.demand_rate_max * self.dt  # [m] per projected sample
         self.reset()
 
     def reset(self) -> None:
@@ -160,7 +161,7 @@ class Shaper:
         lo, hi, max_step = self.position_min, self.position_max, self._max_step
         out = []
         sat = False
-        reach = PROJECTION_RATE_SHARE * self.demand_rate_max * self.dt if self.projected else _INF
+        reach = self._reach if self.projected else _INF
         for i, x in enumerate(demand):
             if x != x or x == _INF or x == -_INF:
                 raise DemandFault(Trip.FAULT, int(Status.FAULT), f"non-finite position demand {x} (DOF {i})")
