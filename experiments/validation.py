@@ -55,16 +55,8 @@ CASES = (
 TABLE4_DA_MU_DOWN = 0.001
 #: the control period the CASES' Delta_down a_mu are tuned for [s]. Algorithm 1 steps a_mu once per
 #: violating tick, so at another run.dt the case's step is scaled by run.dt / CASES_DT to act
-#: alike per second (the HIL emulator runs at 2 kHz); an explicit --set supervisor.da_mu_down wins
+#: alike per second; an explicit --set supervisor.da_mu_down wins
 CASES_DT = 1e-4
-#: case values at other control periods [s -> {Hz: {key: value}}], in the CASES' units (so
-#: da_mu_down is per CASES_DT and case_overrides scales it). At 2 kHz, the HIL emulator's rate, the
-#: loop carries one or two samples of delay (embedded / over the link) instead of 0.1 ms, and the
-#: 10 kHz values diverge before the supervisor can act (docs/validation.md, "Over the HIL link").
-#: At 10 Hz the step is 0.002 per 2 kHz tick: with 0.01 the violations of the start-up over the link
-#: drove mu to 0 in one run of five
-CASES_AT_DT = {5e-4: {10.0: {"mu_init": 30.0, "da_mu_down": 0.0004},
-                      20.0: {"mu_init": 60.0}, 30.0: {"mu_init": 100.0}}}
 #: the sensitivity sweep: every Delta_down a_mu x every multiple of the case's mu_init
 SWEEP = {"da_mu_down": (0.001, 0.002, 0.005), "mu_scale": (0.4, 1.0, 2.5)}
 SWEEP_S = 6.0
@@ -84,12 +76,6 @@ QUICK_UNSUP_SWEEP_MU = (0.1,)
 
 
 # --------------------------------------------------------------------------- configuration
-def cases_for(dt: float) -> list[dict]:
-    """The CASES with the values of :data:`CASES_AT_DT` at control period ``dt`` [s], if it has any."""
-    table = next((v for k, v in CASES_AT_DT.items() if abs(k - dt) <= 1e-9 * k), {})
-    return [{**c, **table.get(c["frequency_hz"], {})} for c in CASES]
-
-
 def case_overrides(case: dict, dt: float = CASES_DT) -> list[str]:
     """``--set`` strings of one case (frequency, amplitude, mu_init, Delta_down a_mu at ``dt``)."""
     da = min(1.0, case["da_mu_down"] * dt / CASES_DT)
@@ -499,7 +485,7 @@ def main(argv=None) -> int:
     sweep_s = QUICK_SWEEP_S if args.quick else SWEEP_S
     unsup_mu = () if skip else (QUICK_UNSUP_SWEEP_MU if args.quick else UNSUP_SWEEP_MU)
     n_jobs = n_jobs_for(args)
-    cases = cases_for(cfg0.run.dt)
+    cases = list(CASES)
     n_sweep = len(cases) * (len(sweep["da_mu_down"]) * len(sweep["mu_scale"]) + len(unsup_mu))
     progress = Progress(2 * len(cases) + len(cases) + 1 + n_sweep)
 

@@ -194,6 +194,18 @@ class Pacer:
         self._reset_counters()
         self._t0 = self._clock()
 
+    def rebase(self) -> None:
+        """Go on with the schedule from now: the next deadline is now, the counters are kept.
+
+        For a loop that left the schedule for a while (a stepped HIL target takes its samples when
+        the host answers, then paces again): without it the next :meth:`wait` would skip the deadlines
+        of the time spent off the schedule, or wait for those it ran ahead of.
+        """
+        if self._t0 is None:
+            self.start()
+            return
+        self._t0 = self._clock() - int(round(self._k_next * self._period_ns))
+
     @property
     def started(self) -> bool:
         return self._t0 is not None

@@ -39,6 +39,9 @@ def _add_arguments(p: argparse.ArgumentParser) -> None:
                    help="stop serving after this long (default 0: no limit)")
     p.add_argument("--seed", type=int, default=None, help="seed of the rig (default: run.seed)")
     p.add_argument("--quiet", action="store_true", help="no diagnostic log on stderr")
+    p.add_argument("--stepped", action="store_true",
+                   help="stepped timing (docs/hil-protocol.md R35): while enabled, take each sample once the "
+                        "host has answered the last one; the same as --set target.timing=\"stepped\"")
 
 
 def register(subparsers) -> argparse.ArgumentParser:
@@ -56,7 +59,7 @@ def run(args) -> int:
     from testconfig import load_config
 
     try:
-        cfg = load_config(args.config, args.overrides)
+        cfg = load_config(args.config, [*args.overrides, *(['target.timing="stepped"'] if args.stepped else [])])
         emu = build_emulator(cfg, host=args.host, port=args.port, once=args.once, max_seconds=args.max_seconds,
                              seed=args.seed, quiet=args.quiet)
     except Exception as e:      # noqa: BLE001 - one line, no traceback

@@ -547,6 +547,10 @@ class Target(Section):
                                      unit="s", gt=0)
     extrapolate_s: float = param(0.005, "project a late or missing command along the slope of the last two "
                                         "for at most this long (0: never)", unit="s", ge=0)
+    timing: Literal["realtime", "stepped"] = param(
+        "realtime", "'realtime': sample every dt on the target's clock (the clock master); 'stepped': while "
+                    "enabled, take each sample once the host has answered the last one, within the watchdog "
+                    "(docs/hil-protocol.md R35: the link and its delay without the machine's timing)")
     spin_s: float = param(200e-6, "pacer spin before each deadline", unit="s", ge=0)
     max_consecutive_overruns: int = param(100, "trip after this many late samples in a row", ge=1)
     position_m: float = param(0.05, "|position| limit", unit="m", gt=0, inf_ok=True)

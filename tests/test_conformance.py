@@ -123,6 +123,15 @@ def test_no_target_is_one_failed_row():
     assert [(r.id, r.passed) for r in rows] == [("reach", False)] and "no HELLO_ACK" in rows[0].detail
 
 
+def test_a_stepped_target_is_one_failed_row_that_says_why():
+    """The checks time a target's samples against its dt: a target in stepped timing (R35) is not run
+    through them; the one row says what to do."""
+    with rig_serve('target.timing="stepped"', max_seconds=60) as url:
+        rows = C.run(url, C.Options(timeout_s=TIMEOUT_S))
+    assert [(r.id, r.rules, r.passed) for r in rows] == [("timing", "R35", False)]
+    assert "announces timing 1 (stepped)" in rows[0].detail and "real-time timing" in rows[0].detail
+
+
 # -- deliberately broken targets: one rule off each ----------------------------------------------
 class _Window(P.SeqWindow):
     """A sequence window with one rule off (``mode``)."""

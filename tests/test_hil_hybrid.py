@@ -24,6 +24,13 @@ pytestmark = pytest.mark.slow
 #: the algorithm (see the validation test)
 LINK_MAX_HELD = 0.05
 
+#: the 10 Hz validation case for the real-time run at 2 kHz, the rate at which two processes on this
+#: project's 2-vCPU VM hold real time reliably (at 10 kHz 3-5 % of the samples miss their command):
+#: the 10 kHz values (experiments/validation.py CASES) do not carry over to 2 kHz, where the loop has
+#: a sample of 0.5 ms more delay (embedded with it the case ends at 22 % with mu = 0; docs/validation.md,
+#: "Over the HIL link"). da_mu_down is per 1e-4 s tick, as in CASES: 0.002 per 2 kHz tick
+REALTIME_2KHZ = {"frequency_hz": 10.0, "amplitude_n": 10.0, "mu_init": 30.0, "da_mu_down": 0.0004}
+
 NUMERICAL_1KHZ = ["run.dt=1e-3", "identification.settle_s=3", "identification.record_s=2",
                   "run.duration_s=8", "adaptation.mu_init=1"]
 
@@ -88,10 +95,50 @@ def test_numerical_case_over_hil_matches_the_embedded_plant_and_stays_bounded(nu
     assert "start" in kinds
 
 
-def test_supervised_10hz_validation_over_hil_synchronizes_like_the_embedded_run(tmp_path):
-    """The validation's supervised 10 Hz case, embedded and against `rig serve`, at the HIL rate.
+def test_supervised_10hz_validation_over_a_stepped_link_at_10khz_synchronizes_like_the_embedded_run(tmp_path):
+    """The validation's supervised 10 Hz case at the paper's 10 kHz with the embedded case values
+    (experiments/validation.py CASES), embedded and over the link to `rig serve --stepped`.
 
-    Both at 2 kHz with the case values for that rate (experiments/validation.py CASES_AT_DT), the same
+    Stepped timing (docs/hil-protocol.md R35): the target takes each sample once the host has answered
+    the last one, so the run has the link's protocol, its target and its one more sample of delay, but
+    not this machine's stalls (which no test on a shared CI machine can hold at 10 kHz; the real-time
+    run at 10 kHz is the two-shell command of the README, and the real-time test below runs at 2 kHz).
+    Both runs identify their own P_gu and must meet the validation's criterion: completed, final gap
+    <= 5 % of y_amp^VIR, the adaptation still on (mu > 0) and the supervisor having acted (mu <
+    mu_init). Over the link no tick may go without a new measurement.
+    """
+    from experiments import validation as val
+    from tests.test_claims_rig import _cfg
+
+    dt = 1e-4
+    case = next(c for c in val.CASES if c["frequency_hz"] == 10.0)
+    emb = run_hybrid_test(_cfg(case, "run.name=embedded", dt=dt), tmp_path)
+    assert emb.stop_reason == "completed", emb.message
+    with emulator(tmp_path, "--config", str(val.BASE_CONFIG), "--set", f"run.dt={dt}", "--stepped",
+                  watchdog_ms=200, max_seconds=120) as (url, proc, log):
+        cfg = _cfg(case, "run.name=hil", 'rig.kind="udp"', f'rig.url="{url}?max_outage_ms=1000"', dt=dt)
+        preflight(cfg)
+        hil = run_hybrid_test(cfg, tmp_path)
+        proc.wait(15)
+    target = session_summary(log)
+    me, mh = emb.metrics, hil.metrics
+    got = {"embedded": (me["final_gap_rel"], me["final_mu"]), "hil": (mh["final_gap_rel"], mh["final_mu"]),
+           "hil_stop": (hil.stop_reason, hil.message), "hil_stats": hil.stats, "target": target}
+    print(f"final gap embedded {me['final_gap_rel']:.4f}, stepped link {mh['final_gap_rel']:.4f} y_amp^VIR; "
+          f"final mu {me['final_mu']:.3g} and {mh['final_mu']:.3g} /s; the target took "
+          f"{target['stepped_samples']} of {target['samples']} samples stepped")
+    assert hil.stop_reason == "completed", got
+    for m in (me, mh):
+        assert m["final_gap_rel"] <= 0.05, got
+        assert 0.0 < m["final_mu"] < case["mu_init"], got
+    assert target["timing"] == "stepped" and target["stepped_samples"] >= hil.stats["loop_ticks"] - 10, got
+    assert hil.stats["stale_ticks"] == 0, got                  # every tick had the next sample
+
+
+def test_supervised_10hz_validation_over_hil_synchronizes_like_the_embedded_run(tmp_path):
+    """The validation's supervised 10 Hz case, embedded and against `rig serve`, in real time at 2 kHz.
+
+    Both at 2 kHz with the case values for that rate (REALTIME_2KHZ below), the same
     configuration (configs/validation.toml), each identifying its own P_gu. Both must meet the
     validation's final-gap criterion (docs/validation.md): final gap <= 5 % of y_amp^VIR, and the
     adaptation still on (mu > 0). Embedded the supervisor must also have acted (mu < mu_init);
@@ -112,8 +159,7 @@ def test_supervised_10hz_validation_over_hil_synchronizes_like_the_embedded_run(
     from tests.test_claims_rig import _cfg
 
     dt = 5e-4
-    case = next(c for c in val.cases_for(dt) if c["frequency_hz"] == 10.0)
-    assert case["mu_init"] < next(c for c in val.CASES if c["frequency_hz"] == 10.0)["mu_init"]
+    case = REALTIME_2KHZ
     emb = run_hybrid_test(_cfg(case, "run.name=embedded", dt=dt), tmp_path)
     assert emb.stop_reason == "completed", emb.message
     results = []

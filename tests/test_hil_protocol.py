@@ -108,6 +108,12 @@ def test_layout_matches_the_documented_offsets():
     h = all_packets(1)[MsgType.HELLO_ACK]
     assert len(h) == 140 and struct.unpack_from("<H", h, 56)[0] == 1 and h[64:72] == b"SimRig:x"
     assert struct.unpack_from("<5d", h, 96) == (-1.0, 1.0, 2.0, 100.0, 5.0)
+    assert h[59] == P.TIMING_REALTIME == 0 and P.unpack(h).timing == 0        # timing (R35): real time
+    a = np.ones(1)
+    hs = P.pack_hello_ack(SID, 0, 12, dt_ns=1_000_000, watchdog_ns=2_000_000, ramp_ns=1, session_timeout_ns=1,
+                          n_iface=1, state=1, name="x", position_min=-a, position_max=a, velocity_max=a,
+                          force_max=a, demand_rate_max=a, timing=P.TIMING_STEPPED)
+    assert hs[59] == 1 and hs[60:64] == b"\0" * 4 and P.unpack(hs).timing == P.TIMING_STEPPED
 
 
 def test_document_states_the_same_sizes_and_values():
@@ -761,3 +767,41 @@ def test_demand_saturated_is_on_the_measurement_that_reports_the_clipped_demand(
     assert m.demand[0] == 0.05 and m.status & Status.DEMAND_SATURATED
     enable, m, _ = tick(s, (k + 3) * MS)
     assert m.demand[0] == 0.04 and not m.status & Status.DEMAND_SATURATED
+
+
+def test_a_stepped_session_awaits_the_answer_to_each_sample_once_the_host_commands():
+    """Stepped timing (R35): announced in HELLO_ACK; the next sample waits for a new command answering
+    the last one, but only while ENABLED and once a command was taken since ENABLE; a host that leaves
+    a sample unanswered for the watchdog time trips WATCHDOG and the drive ramps down."""
+    s, h = opened(timing=P.TIMING_STEPPED)
+    s.datagram(h.hello(0, dt_ns=MS, n_iface=1), HOST, 1)           # the HELLO_ACK says so
+    (ack, _, _), = take(s)
+    assert ack.msg_type == MsgType.HELLO_ACK and ack.timing == P.TIMING_STEPPED
+    for k in range(2):
+        tick(s, k * MS)
+        assert not s.awaits_answer                                  # drive off: samples go on at dt
+    s.datagram(h.enable(0), HOST, 2 * MS - 10)
+    take(s)
+    tick(s, 2 * MS)                                                 # the ENABLE's sample
+    tick(s, 3 * MS)
+    assert not s.awaits_answer                                      # no command since ENABLE yet
+    s.datagram(h.command(0, 3, [1e-4]), HOST, 3 * MS + 10)
+    assert not s.awaits_answer                                      # (its answer is pending)
+    tick(s, 4 * MS)
+    assert s.awaits_answer and s.demand == [1e-4]                   # sample 4 sent, not answered
+    s.datagram(h.command(0, 4, [2e-4]), HOST, 4 * MS + 10)
+    assert not s.awaits_answer
+    _, m, _ = tick(s, 5 * MS)
+    assert s.demand == [2e-4] and not m.status & Status.DEMAND_HELD and s.counters["commands_late"] == 0
+    s.stepped_watchdog(20 * MS, 25 * MS)
+    assert s.trip_code == Trip.WATCHDOG and s.state == TargetState.RAMPING and not s.awaits_answer
+    (st, _, _), = take(s)
+    assert st.msg_type == MsgType.STATUS and "no answer to sample 5" in st.reason and "stepped" in st.reason
+    r, hr = opened()                                                # real time: never awaits
+    r.datagram(hr.enable(0), HOST, 0)
+    take(r)
+    for k in range(3):
+        tick(r, k * MS)
+        r.datagram(hr.command(0, k, [0.0]), HOST, k * MS + 10)
+    tick(r, 3 * MS)
+    assert not r.awaits_answer

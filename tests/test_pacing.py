@@ -209,3 +209,27 @@ def test_real_clock_smoke():
         p.mark_done()
     assert p.ticks + p.skipped_total == p.timing.k + 1
     assert p.stats()["ticks"] == 20
+
+
+def test_rebase_goes_on_from_now_without_skips_and_keeps_the_counters():
+    """A loop that left the schedule (a stepped HIL target) rebases: no skip for the time off it, no
+    wait for deadlines it ran ahead of, and what was counted before stays."""
+    fc, p = make(1000.0)
+    p.start()
+    for _ in range(3):
+        p.wait()
+    fc.advance(0.0025)                               # late by 1.5 periods: one overrun, skips
+    p.wait()
+    before = (p.ticks, p.overruns, p.skipped_total)
+    assert before[2] > 0
+    fc.advance(0.050)                                # 50 ms off the schedule
+    p.rebase()
+    t = fc.now
+    tm = p.wait()
+    assert fc.now == t and tm.skipped == 0 and not tm.late       # the next deadline is now
+    assert (p.ticks, p.overruns, p.skipped_total) == (before[0] + 1, before[1], before[2])
+    p.wait()
+    assert fc.now == t + 1_000_000                   # and the schedule goes on from it
+    fc2, q = make(1000.0)
+    q.rebase()                                       # before start: it starts
+    assert q.started and q.wait().k == 0

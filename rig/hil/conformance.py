@@ -515,8 +515,8 @@ def _wire_sizes(ctx: Context) -> str:
         if t not in P.TARGET_TYPES:
             bad.append(f"the target sent a {t.name}")
         # R10: reserved bytes and undefined flag bits are 0
-        if t == MsgType.HELLO_ACK and data[59:64] != b"\0" * 5:
-            bad.append(f"HELLO_ACK reserved bytes 59..63 = {data[59:64].hex()}")
+        if t == MsgType.HELLO_ACK and (data[60:64] != b"\0" * 4 or data[59] not in P.TIMINGS.values()):
+            bad.append(f"HELLO_ACK timing (byte 59) = {data[59]}, reserved bytes 60..63 = {data[60:64].hex()}")
         if t == MsgType.MEASUREMENT and (data[67] or msg.status & ~_TARGET_BITS):
             bad.append(f"MEASUREMENT {msg.sample}: reserved byte 67 = {data[67]}, status 0x{msg.status:x}")
         if t == MsgType.STATUS and (data[36:40] != b"\0" * 4 or msg.status & ~_TARGET_BITS):
@@ -1925,7 +1925,8 @@ def run(url_or_addr, options: Options | None = None, only: list[str] | None = No
 
     Returns
     -------
-    One :class:`Row` per check run. A target that answers no HELLO gives one failed row, ``reach``.
+    One :class:`Row` per check run. A target that answers no HELLO gives one failed row, ``reach``; one
+    that announces stepped timing (R35), one failed row, ``timing``.
 
     Raises
     ------
@@ -1962,6 +1963,15 @@ def run(url_or_addr, options: Options | None = None, only: list[str] | None = No
         return [row]
     finally:
         probe.close()
+    if ctx.info.timing != P.TIMING_REALTIME:      # the checks time the target's samples against its dt
+        row = Row("timing", "R35", "1", "the target samples in real-time timing", False,
+                  f"the target announces timing {ctx.info.timing} ("
+                  + ("stepped" if ctx.info.timing == P.TIMING_STEPPED else "unknown")
+                  + "): these checks are of a target that samples every dt on its own clock; serve it with "
+                    "real-time timing to check it", time.perf_counter() - t0)
+        if progress:
+            progress(row)
+        return [row]
     stall_limit = max(10_000_000, ctx.info.watchdog_ns // 2)
     for check in todo:
         t = time.perf_counter()

@@ -37,6 +37,7 @@ __all__ = [
     "pack_hello", "pack_hello_ack", "pack_enable", "pack_disable", "pack_estop", "pack_reset",
     "pack_bye", "pack_command", "pack_measurement", "pack_status", "unpack", "peek_header",
     "pack_reply", "seq_newer", "seq_diff", "packet_size", "SeqWindow", "MAX_SIZE", "MAX_SEQ_JUMP",
+    "TIMING_REALTIME", "TIMING_STEPPED", "TIMINGS",
 ]
 
 MAGIC = b"RHIL"
@@ -149,7 +150,8 @@ class ProtocolError(ValueError):
 
 # -- payload layouts (offsets are from the start of the packet) --------------
 HELLO_P = struct.Struct("<QQHHI")          # dt_ns, watchdog_ns, n_iface, flags, reserved
-HELLO_ACK_P = struct.Struct("<QQQQHBBI32s")  # dt_ns, watchdog_ns, ramp_ns, session_timeout_ns, n, state, res, res, name
+HELLO_ACK_P = struct.Struct("<QQQQHBBI32s")  # dt_ns, watchdog_ns, ramp_ns, session_timeout_ns, n, state, timing,
+#                                              reserved, name
 DISABLE_P = struct.Struct("<Q")            # ramp_ns
 COMMAND_P = struct.Struct("<QHHI")         # sample, flags, n, reserved ; then demand[n] f64
 MEAS_P = struct.Struct("<QQQQIIHBBI")      # sample, t_sample_ns, echo_t_ns, echo_dwell_ns, echo_seq,
@@ -158,6 +160,12 @@ STATUS_P = struct.Struct(f"<BBBBIIIQ{N_COUNTERS}I64s")  # ack_type, result, stat
 #                                            reserved, sample, counters[8], reason
 
 COMMAND_FLAG_ENABLE = 0x0001
+
+#: HELLO_ACK ``timing`` (docs/hil-protocol.md R35): the target samples at ``dt`` on its own clock (the
+#: clock master), or, STEPPED, takes each sample while ENABLED once the host has answered the last one
+TIMING_REALTIME, TIMING_STEPPED = 0, 1
+#: the names of the timings (``[target] timing``)
+TIMINGS = {"realtime": TIMING_REALTIME, "stepped": TIMING_STEPPED}
 NAME_SIZE = 32
 REASON_SIZE = 64
 
@@ -224,6 +232,7 @@ class HelloAckMsg:
     velocity_max: np.ndarray
     force_max: np.ndarray
     demand_rate_max: np.ndarray
+    timing: int = TIMING_REALTIME     # TIMING_REALTIME or TIMING_STEPPED (R35)
     msg_type = MsgType.HELLO_ACK
 
 
@@ -416,7 +425,8 @@ def _f64(a, n: int, what: str) -> np.ndarray:
 
 def pack_hello_ack(session: int, seq: int, t_send_ns: int, *, dt_ns: int, watchdog_ns: int, ramp_ns: int,
                    session_timeout_ns: int, n_iface: int, state: int, name: str,
-                   position_min, position_max, velocity_max, force_max, demand_rate_max) -> bytes:
+                   position_min, position_max, velocity_max, force_max, demand_rate_max,
+                   timing: int = TIMING_REALTIME) -> bytes:
     _check_session(session)
     if not 1 <= n_iface <= MAX_IFACE:
         raise ValueError(f"n_iface must be in 1..{MAX_IFACE}, got {n_iface}")
@@ -426,7 +436,7 @@ def pack_hello_ack(session: int, seq: int, t_send_ns: int, *, dt_ns: int, watchd
         (position_min, "position_min"), (position_max, "position_max"), (velocity_max, "velocity_max"),
         (force_max, "force_max"), (demand_rate_max, "demand_rate_max")))
     return _finish(_header(MsgType.HELLO_ACK, size, session, seq, t_send_ns)
-                   + HELLO_ACK_P.pack(dt_ns, watchdog_ns, ramp_ns, session_timeout_ns, n_iface, state, 0, 0,
+                   + HELLO_ACK_P.pack(dt_ns, watchdog_ns, ramp_ns, session_timeout_ns, n_iface, state, timing, 0,
                                       raw_name) + arrays)
 
 
@@ -621,7 +631,7 @@ def unpack(data, session: int | None = None):
     if t == MsgType.HELLO_ACK:
         if n_bytes < off + HELLO_ACK_P.size + CRC_SIZE:
             raise ProtocolError("length", f"HELLO_ACK of {n_bytes} bytes is too short", msg_type=t)
-        dt_ns, wd_ns, ramp_ns, st_ns, n, state, _r1, _r2, name = HELLO_ACK_P.unpack_from(data, off)
+        dt_ns, wd_ns, ramp_ns, st_ns, n, state, timing, _r, name = HELLO_ACK_P.unpack_from(data, off)
         _count(n, "HELLO_ACK", t)
         want = packet_size(t, n)
         if n_bytes != want:
@@ -629,7 +639,7 @@ def unpack(data, session: int | None = None):
                                 msg_type=t)
         arr = np.frombuffer(data, "<f8", count=5 * n, offset=off + HELLO_ACK_P.size).copy()
         return HelloAckMsg(h.session, h.seq, h.t_send_ns, dt_ns, wd_ns, ramp_ns, st_ns, n, state, _str(name),
-                           arr[:n], arr[n:2 * n], arr[2 * n:3 * n], arr[3 * n:4 * n], arr[4 * n:])
+                           arr[:n], arr[n:2 * n], arr[2 * n:3 * n], arr[3 * n:4 * n], arr[4 * n:], timing)
     if t == MsgType.STATUS:
         vals = STATUS_P.unpack_from(data, off)
         ack_type, result, state, trip, ack_seq, status, _r, sample = vals[:8]

@@ -33,6 +33,11 @@ Policy on the hot path (each case is counted in :meth:`stats` and reported in
 * a measurement with a trip flag (watchdog, limit, e-stop, fault), or a
   target that disables the drive on its own, raises :class:`SafetyStop`
   with the target's reason.
+
+A target that announces **stepped** timing in HELLO_ACK (docs/hil-protocol.md
+R35: it takes each sample once this host has answered the last one) sets no
+deadline: :meth:`read` waits for the next sample up to ``max_outage_s``, so
+no tick is lost or late; the outage limit still stops the test.
 """
 from __future__ import annotations
 
@@ -145,6 +150,8 @@ class UdpRigDriver(RigDriver):
         self._spin_ns = int(round(spin_s * 1e9))
         self._rbuf = bytearray(_RECV_MAX)          # every datagram is read into this buffer
         self._rview = memoryview(self._rbuf)
+        self.stepped = False                       # the target's timing is stepped (R35; known after HELLO_ACK)
+        self._outage_ns = int(round(self.max_outage_s * 1e9))
         if self.max_lost < 1 or not self.max_outage_s > 0 or not self.handshake_timeout_s > 0:
             raise ValueError("max_lost must be >= 1, max_outage_s and handshake_timeout_s > 0")
         self.clock = time.perf_counter_ns
@@ -298,7 +305,7 @@ class UdpRigDriver(RigDriver):
         c["rx_measurements"] += 1
         if self._rx_sample >= 0 and s > self._rx_sample + 1:
             c["gaps"] += s - self._rx_sample - 1
-        if self._enabled_from is not None and self.state is Lifecycle.ACTIVE:
+        if self._enabled_from is not None and self.state is Lifecycle.ACTIVE and not self.stepped:
             due = self._anchor_t + (s - self._anchor_s) * self._dt_ns + self._tol_ns
             if t_rx > due:                           # an episode of late ones: its first, then its sum
                 c["late"] += 1
@@ -473,6 +480,11 @@ class UdpRigDriver(RigDriver):
             raise DriverError(f"HIL target {self.url}: no answer to HELLO after {self.handshake_attempts} "
                               f"attempts ({self.handshake_attempts * self.handshake_timeout_s:g} s){why}")
         h = self.target = self._hello
+        if h.timing not in P.TIMINGS.values():
+            raise DriverError(f"HIL target {self.url} announces timing {h.timing} in HELLO_ACK; this host knows "
+                              + ", ".join(f"{v} ({k})" for k, v in P.TIMINGS.items()))
+        self.stepped = h.timing == P.TIMING_STEPPED
+        self._outage_ns = int(round(self.max_outage_s * 1e9))
         self.dt = h.dt_ns * 1e-9
         self.n_iface = int(h.n_iface)
         self._dt_ns = int(h.dt_ns)
@@ -630,10 +642,13 @@ class UdpRigDriver(RigDriver):
         return self._meas
 
     def _next_tick(self) -> None:
-        # the tick's deadline: one period after the last sample used (plus one per lost tick) + tolerance
-        due = self._anchor_t + (1 + self._lost_consec) * self._dt_ns
         used = self._used_sample
-        self._pump(due + self._tol_ns, lambda: self._rx_sample > used, due)
+        if self.stepped:     # the target waits for this host's answer (R35): no deadline but the outage limit
+            due = self.clock()
+            self._pump(due + self._outage_ns, lambda: self._rx_sample > used, due)
+        else:                # one period after the last sample used (plus one per lost tick) + tolerance
+            due = self._anchor_t + (1 + self._lost_consec) * self._dt_ns
+            self._pump(due + self._tol_ns, lambda: self._rx_sample > used, due)
         c = self.counters
         if self._rx_sample > used:
             if self._new_since_tick > 1:
@@ -739,6 +754,7 @@ class UdpRigDriver(RigDriver):
                       "limits": {"position_min_m": h.position_min.tolist(), "position_max_m": h.position_max.tolist(),
                                  "velocity_m_s": h.velocity_max.tolist(), "force_n": h.force_max.tolist(),
                                  "demand_rate_m_s": h.demand_rate_max.tolist()},
+                      "timing": next(k for k, v in P.TIMINGS.items() if v == h.timing),
                       "late_tolerance_s": self._tol_ns * 1e-9, "max_lost": self.max_lost,
                       "max_outage_s": self.max_outage_s})
         return d

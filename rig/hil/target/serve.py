@@ -17,6 +17,11 @@ responsibility:
   limits the tighter of ``[target]`` and the rig's own ``[rig.limits]``
   (:func:`target_limits`).
 
+With ``[target] timing = "stepped"`` (docs/hil-protocol.md R35) the target
+takes each sample while ENABLED once the host has answered the last one (or
+trips its watchdog), and paces at ``dt`` otherwise: the link, its protocol and
+its one sample of delay without the timing of the machine it runs on.
+
 Each sample: drain the link, read the rig, the session's step (watchdog,
 limits, MEASUREMENT out, the demand), send, write the rig. Between samples
 the pacer sleeps on the socket, then spins to the deadline reading it, so
@@ -138,6 +143,10 @@ class Emulator:
         self.sessions = 0
         self.last_summary: dict | None = None
         self._deadline_ns: int | None = None
+        self._stepped = settings.timing == "stepped"
+        self._off_schedule = False                     # stepped samples were taken since the pacer's last
+        self.stepped_samples = 0                       # samples of the session taken stepped (R35)
+        self._spin_ns = int(round(settings.spin_s * 1e9))
 
     # -- logging ---------------------------------------------------------------
     def log_line(self, text: str) -> None:
@@ -189,7 +198,8 @@ class Emulator:
             SessionParams(dt=self.dt, n_iface=n, name=self.name, limits=self.limits,
                           watchdog_ns=int(round(s.watchdog_s * 1e9)), ramp_ns=int(round(s.ramp_s * 1e9)),
                           session_timeout_ns=int(round(s.session_timeout_s * 1e9)),
-                          extrapolate_s=s.extrapolate_s, ramp_max_ns=int(round(s.ramp_max_s * 1e9))),
+                          extrapolate_s=s.extrapolate_s, ramp_max_ns=int(round(s.ramp_max_s * 1e9)),
+                          timing=P.TIMINGS[s.timing]),
             log=self.log_line)
 
     def close(self) -> None:
@@ -231,10 +241,41 @@ class Emulator:
             self._drain()
 
     # -- the session loop -------------------------------------------------------------
+    def _await_answer(self) -> None:
+        """Stepped timing (R35): handle datagrams until the host has answered the last sample, the
+        session leaves ENABLED, or the watchdog time passed (a trip)."""
+        s, clock = self.session, self.clock
+        self._drain()
+        if not s.awaits_answer:
+            return
+        t0 = clock()
+        spin_to, end = t0 + self._spin_ns, t0 + s.watchdog_ns
+        link = self.link
+        for _ in range(1 << 62):
+            now = clock()
+            if now >= end:
+                s.stepped_watchdog(now - t0, now)
+                self._send_out()
+                return
+            if now < spin_to or link.wait(min(end - now, 1_000_000) * 1e-9):   # spin, then sleep on the socket
+                self._drain()
+            if not s.awaits_answer:
+                return
+
     def _tick(self, pacer: Pacer) -> None:
-        """One sample: drain the link, read the rig, the session's step, send, write the rig."""
+        """One sample: wait for it (the pacer's deadline, or in stepped timing the host's answer), drain
+        the link, read the rig, the session's step, send, write the rig."""
         s = self.session
-        pacer.wait()
+        stepped = self._stepped and s.awaits_answer
+        if stepped:
+            self._await_answer()
+            self._off_schedule = True
+            self.stepped_samples += 1
+        else:
+            if self._off_schedule:                   # back from stepping: the schedule starts now
+                pacer.rebase()
+                self._off_schedule = False
+            pacer.wait()
         self._drain()
         clock, link = self.clock, self.link
         now = clock()
@@ -267,7 +308,8 @@ class Emulator:
                 s.rig_event(text, now)
         if s.outbox:
             self._send_out()
-        pacer.mark_done()
+        if not stepped:
+            pacer.mark_done()
 
     def _session(self) -> None:
         s = self.session
@@ -275,6 +317,8 @@ class Emulator:
         pacer = Pacer(1.0 / self.dt, spin_s=st.spin_s, max_consecutive_overruns=st.max_consecutive_overruns,
                       clock=self.clock, sleep=self._poll_sleep, poll=self._drain)
         check_every = max(1, int(0.01 / self.dt))
+        self.stepped_samples = 0
+        self._off_schedule = False
         end = "?"
         gc.collect()
         gc.freeze()                          # what exists now is never scanned again
@@ -307,6 +351,8 @@ class Emulator:
             summary = s.close(end, self.clock())
             self._send_out()
             summary["pacing"] = pacer.stats()
+            summary["timing"] = self.settings.timing
+            summary["stepped_samples"] = self.stepped_samples
             self.last_summary = summary
             self.log_line("session over: " + json.dumps(summary))
             self.link.reset()

@@ -91,6 +91,8 @@ class SessionParams:
     session_timeout_ns : no packet from the host for this long, drive off: the session ends [ns].
     extrapolate_s : horizon of the projection of late and missing commands [s] (0: never).
     ramp_max_ns : the longest ramp a DISABLE may ask for; a longer one is cut to this [ns].
+    timing : :data:`rig.hil.protocol.TIMING_REALTIME` or ``TIMING_STEPPED``, announced in HELLO_ACK (R35);
+        the loop that drives the session keeps it (:meth:`Session.awaits_answer`).
     """
 
     dt: float
@@ -102,6 +104,7 @@ class SessionParams:
     session_timeout_ns: int = 5_000_000_000
     extrapolate_s: float = 0.005
     ramp_max_ns: int = 1_000_000_000
+    timing: int = P.TIMING_REALTIME
 
     @property
     def dt_ns(self) -> int:
@@ -196,6 +199,24 @@ class Session:
         return self.bye and self.state not in ENABLED_STATES
 
     @property
+    def awaits_answer(self) -> bool:
+        """Stepped timing (R35): the next sample waits for a new command answering the last one.
+
+        True while ENABLED with stepped timing once a command has been taken since ENABLE (before it
+        the samples go on at ``dt``, so that a host joins the sample stream), and no new command is
+        pending yet.
+        """
+        return (self.params.timing == P.TIMING_STEPPED and self.state == TargetState.ENABLED
+                and self.last_cmd_k > self.enable_k and not self.shaper.pending)
+
+    def stepped_watchdog(self, waited_ns: int, now_ns: int) -> None:
+        """Stepped timing: the host left sample :attr:`k_sent` unanswered for ``waited_ns`` [ns], the
+        watchdog time: trip ``WATCHDOG`` (R35; the ramp then runs at ``dt``)."""
+        self.trip(Trip.WATCHDOG, int(Status.WATCHDOG),
+                  f"watchdog: no answer to sample {self.k_sent} for {waited_ns * 1e-6:.1f} ms (stepped timing, "
+                  f"limit {self.watchdog_ns * 1e-6:g} ms)", now_ns)
+
+    @property
     def watchdog_ns(self) -> int:
         """The watchdog in force [ns]: :attr:`wd_samples` whole periods."""
         return self.wd_samples * self.dt_ns
@@ -250,7 +271,7 @@ class Session:
                                     state=self.state, name=p.name,
                                     position_min=[L.position_min] * n, position_max=[L.position_max] * n,
                                     velocity_max=[L.velocity_max] * n, force_max=[L.force_max] * n,
-                                    demand_rate_max=[L.demand_rate_max] * n))
+                                    demand_rate_max=[L.demand_rate_max] * n, timing=p.timing))
 
     # -- packets in ----------------------------------------------------------------
     def datagram(self, data, addr, now_ns: int) -> None:
