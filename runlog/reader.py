@@ -10,9 +10,11 @@ How
 A complete file (footer, summary) is read through its summary
 (``mcap.reader.make_reader(f).get_summary()``): schemas and channels, and the
 chunk indexes. For every chunk that holds a wanted channel, the chunk record
-(``mcap.records.Chunk``) and that channel's ``MessageIndex`` are read with
-``mcap.stream_reader.StreamReader`` at the offsets the chunk index gives; the
-chunk is decompressed as mcap does it (``lz4.frame``, ``zstandard``). The
+(``mcap.records.Chunk``) is read with ``mcap.stream_reader.StreamReader`` and
+that channel's ``MessageIndex`` with numpy (its layout in the MCAP
+specification; mcap's parser costs ~1 us per message), at the offsets the
+chunk index gives; the chunk is decompressed as mcap does it (``lz4.frame``,
+``zstandard``). The
 tick messages, all of one size, are then gathered with numpy from the offsets
 of their message index in one vectorized step per chunk (their header fields
 checked on the way); the few JSON messages are parsed one by one by
@@ -325,12 +327,26 @@ class _Reader:
         return next(StreamReader(f, skip_magic=True, emit_chunks=True).records)
 
     def _message_index(self, f: BinaryIO, offset: int, cid: int) -> np.ndarray:
-        from mcap.records import MessageIndex
+        """The message offsets of the ``MessageIndex`` record at ``offset``, read in one numpy step.
 
-        mi = self._record_at(f, offset)
-        if not isinstance(mi, MessageIndex) or mi.channel_id != cid:
+        The record as the MCAP specification lays it out: opcode (u8), record length (u64), then
+        ``channel_id`` (u16) and the records' byte length (u32) followed by ``(log_time, offset)``
+        u64 pairs. (mcap's own ``MessageIndex.read`` takes ~1 us per message in Python: a second of
+        a 10 kHz run's 400 000 ticks.)
+        """
+        f.seek(offset)
+        head = f.read(9 + 6)
+        if len(head) < 15 or head[0] != Opcode.MESSAGE_INDEX:
             raise NotMcapError(f"{self.path}: the chunk index does not point at the message index of channel {cid}")
-        return _offsets(mi.records)
+        length = int.from_bytes(head[1:9], "little")
+        channel = int.from_bytes(head[9:11], "little")
+        n_bytes = int.from_bytes(head[11:15], "little")
+        if channel != cid or n_bytes % 16 or 6 + n_bytes > length:
+            raise NotMcapError(f"{self.path}: the chunk index does not point at the message index of channel {cid}")
+        body = f.read(n_bytes)
+        if len(body) != n_bytes:
+            raise NotMcapError(f"{self.path}: the message index of channel {cid} is cut short")
+        return np.frombuffer(body, "<u8").reshape(-1, 2)[:, 1].astype(np.int64)
 
     # -- unfinished file: from the start
     def _read_stream(self, f: BinaryIO) -> bool:

@@ -346,6 +346,42 @@ def test_public_api_writer_records_decode_and_its_indexes_agree(tmp_path):
 
 
 # ---------------------------------------------------------------------------- robustness
+def test_the_reader_parses_message_indexes_as_mcap_does_and_rejects_one_that_does_not_fit(tmp_path):
+    """The reader parses a MessageIndex record with numpy (mcap's parser costs ~1 us per message): the
+    offsets are mcap's, and an index offset that points elsewhere, or at another channel's index, is a
+    damaged file."""
+    from mcap.reader import make_reader
+    from mcap.records import MessageIndex
+    from mcap.stream_reader import StreamReader
+
+    from runlog.reader import NotMcapError, _Reader
+
+    path = tmp_path / "index.mcap"
+    with McapLogger(path, FIELDS, batch=97, chunk_size=64 * 1024, wait_ready=False) as lg:
+        for i, r in enumerate(_rows(3000, seed=7).tolist()):
+            lg.record(*r)
+            if i % 700 == 0:
+                lg.event(r[0], "tick", f"at {i}")
+    rd = _Reader(path, "/hybrid/tick", ticks=True)
+    with open(path, "rb") as f:
+        summary = make_reader(f).get_summary()
+        n = 0
+        for ci in summary.chunk_indexes:
+            for cid, off in ci.message_index_offsets.items():
+                f.seek(off)
+                mi = next(StreamReader(f, skip_magic=True).records)
+                assert isinstance(mi, MessageIndex)
+                got = rd._message_index(f, off, cid)
+                assert got.dtype == np.int64 and got.tolist() == [o for _, o in mi.records]
+                n += len(got)
+                other = next(c for c in summary.channels if c != cid)
+                with pytest.raises(NotMcapError, match=f"message index of channel {other}"):
+                    rd._message_index(f, off, other)
+            with pytest.raises(NotMcapError, match="does not point at the message index"):
+                rd._message_index(f, ci.chunk_start_offset, cid)          # a chunk, not an index
+        assert n == summary.statistics.message_count == 3000 + 5
+
+
 def test_exception_inside_with_leaves_a_readable_file(tmp_path):
     path = tmp_path / "exc.mcap"
     rows = _rows(1234, seed=7)
