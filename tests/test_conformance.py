@@ -660,7 +660,7 @@ def test_the_documents_tables_are_the_codecs():
     # the rules: each defined once, in order; table 14.1 cites each with checks the suite has
     text = DOC.read_text()
     defined = [int(x) for x in re.findall(r"\*\*R(\d+) — ", text)]
-    assert defined == list(range(1, len(defined) + 1)) and len(defined) == 34
+    assert defined == list(range(1, len(defined) + 1)) and len(defined) == 35
     rules = _table("Table 14.1")
     assert [int(r["rule"][1:]) for r in rules] == defined
     ids = set(C.check_ids())

@@ -1964,7 +1964,7 @@ def run(url_or_addr, options: Options | None = None, only: list[str] | None = No
     finally:
         probe.close()
     if ctx.info.timing != P.TIMING_REALTIME:      # the checks time the target's samples against its dt
-        row = Row("timing", "R35", "1", "the target samples in real-time timing", False,
+        row = Row("timing", "R35", "15", "the target samples in real-time timing", False,
                   f"the target announces timing {ctx.info.timing} ("
                   + ("stepped" if ctx.info.timing == P.TIMING_STEPPED else "unknown")
                   + "): these checks are of a target that samples every dt on its own clock; serve it with "
