@@ -484,7 +484,6 @@ class UdpRigDriver(RigDriver):
             raise DriverError(f"HIL target {self.url} announces timing {h.timing} in HELLO_ACK; this host knows "
                               + ", ".join(f"{v} ({k})" for k, v in P.TIMINGS.items()))
         self.stepped = h.timing == P.TIMING_STEPPED
-        self._outage_ns = int(round(self.max_outage_s * 1e9))
         self.dt = h.dt_ns * 1e-9
         self.n_iface = int(h.n_iface)
         self._dt_ns = int(h.dt_ns)
