@@ -1585,14 +1585,14 @@ def _projection_reach(ctx: Context) -> str:
                 box["flat"] = p.command(m.sample, base)
             elif i == 6:                           # nothing for j0 + 1 .. j0 + 3; now the answer to j0 + 1
                 box["late"] = p.command(box["j0"] + 1, [x + s for x in base])
-            elif i > 6:
+            elif i > 6 and (box.get("seen") or m.echo_seq == box["late"]):
+                box["seen"] = True                 # (after the late one is echoed: never in its period)
                 p.command(m.sample, [x + s for x in base])
         p.pump(ctx.opt.timeout_s, lambda: "late" in box and (f := _first_echo(p, box["late"])) is not None
                and p.last().sample >= f + 3, answer)
         f = _first_echo(p, box.get("late", -1))
         f_flat = _first_echo(p, box.get("flat", -1))
-        expect(f is not None, lambda: "the late COMMAND was not echoed")
-        if f_flat is None or f - 1 - (box["j0"] + 1) < 3 or f_flat > box["j0"] + 1:
+        if f is None or f_flat is None or f - 1 - (box["j0"] + 1) < 3 or f_flat > box["j0"] + 1:
             p.bye()                                # the flat commands or the late one came off time: again
             continue
         ahead = f - 1 - (box["j0"] + 1)
@@ -1608,7 +1608,8 @@ def _projection_reach(ctx: Context) -> str:
         p.request("disable")
         p.bye()
         return f"a late step projected {ahead} samples ahead moved the demand by half the limit's step"
-    raise CheckFailed("the commands did not come at the times the check needs in 5 attempts (host too slow?)")
+    raise CheckFailed("the commands did not come at the times the check needs in 5 attempts, or the late "
+                      "COMMAND was never echoed (host too slow?)")
 
 
 def _command_no_enable(ctx: Context) -> str:
@@ -1620,15 +1621,19 @@ def _command_no_enable(ctx: Context) -> str:
         want = [x + step * 9 for x in base]
 
         def answer(m):
+            # the last slope command, the one without the flag and the next each go out only once a
+            # MEASUREMENT echoes the one before (the target read it before that sample): each is
+            # then read in a period of its own, however late this host is (a loaded CI machine)
             i = box["i"]
-            box["i"] += 1
             if i < 6:                              # a slope
                 box["last"] = p.command(m.sample, [x + step * i for x in base])
-            elif i == 6:                           # no ENABLE flag: held, the history cleared
+            elif i == 6 and m.echo_seq == box["last"]:     # no ENABLE flag: held, the history cleared
                 box["off"] = p.command(m.sample, [x - 5 * step for x in base], enable=False)
-            elif i == 7:                           # one command with the flag: applied as it is
+            elif i == 7 and m.echo_seq == box["off"]:      # one command with the flag: applied as it is
                 box["one"] = p.command(m.sample, want)
-            # then none: with one command in the history the demand is held, not projected
+            else:
+                return                             # then none: with one command in the history, held
+            box["i"] = i + 1
         p.pump(ctx.opt.timeout_s, lambda: "one" in box and (f := _first_echo(p, box["one"])) is not None
                and p.last().sample >= f + 2, answer)
         f_off, f_one = _first_echo(p, box.get("off", -1)), _first_echo(p, box.get("one", -1))
