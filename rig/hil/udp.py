@@ -644,10 +644,11 @@ class UdpRigDriver(RigDriver):
         used = self._used_sample
         if self.stepped:     # the target waits for this host's answer (R35): no deadline but the outage limit
             due = self.clock()
-            self._pump(due + self._outage_ns, lambda: self._rx_sample > used, due)
+            deadline = due + self._outage_ns
         else:                # one period after the last sample used (plus one per lost tick) + tolerance
             due = self._anchor_t + (1 + self._lost_consec) * self._dt_ns
-            self._pump(due + self._tol_ns, lambda: self._rx_sample > used, due)
+            deadline = due + self._tol_ns
+        self._pump(deadline, lambda: self._rx_sample > used, due)
         c = self.counters
         if self._rx_sample > used:
             if self._new_since_tick > 1:
