@@ -515,7 +515,7 @@ def _wire_sizes(ctx: Context) -> str:
         if t not in P.TARGET_TYPES:
             bad.append(f"the target sent a {t.name}")
         # R10: reserved bytes and undefined flag bits are 0
-        if t == MsgType.HELLO_ACK and (data[60:64] != b"\0" * 4 or data[59] not in P.TIMINGS.values()):
+        if t == MsgType.HELLO_ACK and (data[60:64] != b"\0" * 4 or data[59] not in P.TIMING_NAMES):
             bad.append(f"HELLO_ACK timing (byte 59) = {data[59]}, reserved bytes 60..63 = {data[60:64].hex()}")
         if t == MsgType.MEASUREMENT and (data[67] or msg.status & ~_TARGET_BITS):
             bad.append(f"MEASUREMENT {msg.sample}: reserved byte 67 = {data[67]}, status 0x{msg.status:x}")
@@ -1969,11 +1969,11 @@ def run(url_or_addr, options: Options | None = None, only: list[str] | None = No
     finally:
         probe.close()
     if ctx.info.timing != P.TIMING_REALTIME:      # the checks time the target's samples against its dt
+        name = P.TIMING_NAMES.get(ctx.info.timing, "unknown")
         row = Row("timing", "R35", "15", "the target samples in real-time timing", False,
-                  f"the target announces timing {ctx.info.timing} ("
-                  + ("stepped" if ctx.info.timing == P.TIMING_STEPPED else "unknown")
-                  + "): these checks are of a target that samples every dt on its own clock; serve it with "
-                    "real-time timing to check it", time.perf_counter() - t0)
+                  f"the target announces timing {ctx.info.timing} ({name}): these checks are of a target that "
+                  "samples every dt on its own clock; serve it with real-time timing to check it",
+                  time.perf_counter() - t0)
         if progress:
             progress(row)
         return [row]

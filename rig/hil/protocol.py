@@ -37,7 +37,7 @@ __all__ = [
     "pack_hello", "pack_hello_ack", "pack_enable", "pack_disable", "pack_estop", "pack_reset",
     "pack_bye", "pack_command", "pack_measurement", "pack_status", "unpack", "peek_header",
     "pack_reply", "seq_newer", "seq_diff", "packet_size", "SeqWindow", "MAX_SIZE", "MAX_SEQ_JUMP",
-    "TIMING_REALTIME", "TIMING_STEPPED", "TIMINGS",
+    "TIMING_REALTIME", "TIMING_STEPPED", "TIMINGS", "TIMING_NAMES",
 ]
 
 MAGIC = b"RHIL"
@@ -164,8 +164,9 @@ COMMAND_FLAG_ENABLE = 0x0001
 #: HELLO_ACK ``timing`` (docs/hil-protocol.md R35): the target samples at ``dt`` on its own clock (the
 #: clock master), or, STEPPED, takes each sample while ENABLED once the host has answered the last one
 TIMING_REALTIME, TIMING_STEPPED = 0, 1
-#: the names of the timings (``[target] timing``)
+#: the names of the timings (``[target] timing``), and the timing of each value
 TIMINGS = {"realtime": TIMING_REALTIME, "stepped": TIMING_STEPPED}
+TIMING_NAMES = {v: k for k, v in TIMINGS.items()}
 NAME_SIZE = 32
 REASON_SIZE = 64
 

@@ -480,7 +480,7 @@ class UdpRigDriver(RigDriver):
             raise DriverError(f"HIL target {self.url}: no answer to HELLO after {self.handshake_attempts} "
                               f"attempts ({self.handshake_attempts * self.handshake_timeout_s:g} s){why}")
         h = self.target = self._hello
-        if h.timing not in P.TIMINGS.values():
+        if h.timing not in P.TIMING_NAMES:
             raise DriverError(f"HIL target {self.url} announces timing {h.timing} in HELLO_ACK; this host knows "
                               + ", ".join(f"{v} ({k})" for k, v in P.TIMINGS.items()))
         self.stepped = h.timing == P.TIMING_STEPPED
@@ -754,7 +754,7 @@ class UdpRigDriver(RigDriver):
                       "limits": {"position_min_m": h.position_min.tolist(), "position_max_m": h.position_max.tolist(),
                                  "velocity_m_s": h.velocity_max.tolist(), "force_n": h.force_max.tolist(),
                                  "demand_rate_m_s": h.demand_rate_max.tolist()},
-                      "timing": next(k for k, v in P.TIMINGS.items() if v == h.timing),
+                      "timing": P.TIMING_NAMES[h.timing],
                       "late_tolerance_s": self._tol_ns * 1e-9, "max_lost": self.max_lost,
                       "max_outage_s": self.max_outage_s})
         return d
