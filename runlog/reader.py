@@ -366,9 +366,9 @@ class _Reader:
                 rec = next(records)
             except StopIteration:
                 break
-            except RecordLengthLimitExceeded:
+            except (RecordLengthLimitExceeded, OverflowError):
                 footer = False
-                break  # a chunk its writer had not finished: its length is not written yet
+                break  # a chunk its writer had not finished: a length of it not written yet (all ones)
             except Exception:
                 if f.tell() >= size:
                     footer = False

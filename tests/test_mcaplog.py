@@ -686,8 +686,8 @@ def test_killed_writer_leaves_a_file_read_up_to_its_last_complete_chunk(tmp_path
         while True:
             try:
                 rec = next(records)
-            except (EndOfFile, struct.error, RecordLengthLimitExceeded):  # the cut record (a chunk the writer
-                break                                                     # had not finished has no length yet)
+            except (EndOfFile, struct.error, RecordLengthLimitExceeded, OverflowError):  # the cut record (a
+                break                 # chunk the writer had not finished has a length still all ones)
             if isinstance(rec, Channel) and rec.topic == "/hybrid/tick":
                 tick = rec.id
             elif isinstance(rec, Message) and rec.channel_id == tick:
@@ -767,3 +767,26 @@ def test_fields_table_in_docs_matches_the_code():
     assert by["f_ext"] == 3 and by["gap"] == 2 and by["theta"] == 16 and by["t"] == 1
     assert [x.name for x in f][0] == "t"
     assert re.match(r"^float64 t\b", schema_text(f).splitlines()[1])
+
+
+def test_a_chunk_whose_data_length_is_not_written_yet_ends_the_read(tmp_path, full_log):
+    """A writer killed between writing a chunk's header and patching its lengths leaves a length of all
+    ones (mcap's parser then raises OverflowError, not RecordLengthLimitExceeded): the file is read up
+    to the chunk before it."""
+    from mcap.reader import make_reader
+
+    src, rows = full_log
+    data = bytearray(src.read_bytes())
+    with open(src, "rb") as f:
+        ci = sorted(make_reader(f).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)[1]
+    o = ci.chunk_start_offset
+    comp_len = int.from_bytes(data[o + 1 + 8 + 28:o + 1 + 8 + 32], "little")
+    records_len_at = o + 1 + 8 + 32 + comp_len                   # after times, size, crc, compression
+    data[records_len_at:records_len_at + 8] = b"\xff" * 8
+    cut = tmp_path / "unpatched.mcap"
+    cut.write_bytes(bytes(data[:records_len_at + 8 + 100]))
+    log = read_log(cut)
+    assert not log.complete
+    n = len(log.ticks["t"])
+    assert 0 < n < len(rows)
+    np.testing.assert_array_equal(_bits(log.ticks["mu"]), _bits(rows[:n, 4]))
