@@ -158,8 +158,8 @@ def test_interface_force_enters_through_g_transpose():
 def test_reset_and_x_identity():
     vs = VirtualSubstructure(M1, D1, K1, 1.0, 1e-4, x0=[1e-3, 0.0])
     x = vs.x
-    vs.step(1.0, 0.0)
-    assert vs.x is x and x[1] != 0.0
+    vs.step(2.0, 0.0)       # 2 N against the spring's 1 N at x0: 1 N net, v = dt * 1 N / m after one step
+    assert vs.x is x and x[1] == pytest.approx(1e-4 / 0.1, rel=1e-3)
     vs.reset()
     np.testing.assert_array_equal(vs.x, [1e-3, 0.0])
     vs.x = [2.0, 3.0]
