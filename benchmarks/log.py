@@ -10,12 +10,12 @@ Phases, each of ``--ticks`` ticks of ``t`` + ``width - 1`` random-walk doubles:
    ``record()`` cost on a warm buffer (median of 40 windows of ``batch - 1``
    calls, no pipe write inside), the mean cost with the pipe writes, and the
    end-to-end throughput (first record to complete file); the file size per
-   tick; the writer process's own rate (ticks it wrote per second spent in
-   ``Writer.add_message``, from its ``end`` record); ``read_log`` of the file.
+   tick; the writer process's own rate (ticks it wrote per second spent
+   writing them, from its ``end`` record); ``read_log`` of the file.
 2. ``record_rows``: the same ticks handed over ``batch`` rows per call.
-3. the writer alone, in this process: rows through ``runlog.child.TickWriter``
-   into the public ``mcap.writer.Writer.add_message``, no pipe, normal
-   priority: messages per second, the writer's limit.
+3. the writer alone, in this process: rows through ``runlog.child.McapFile``
+   (built, compressed, written), no pipe, normal priority: messages per
+   second, the writer's limit.
 4. worst block: every ``record()`` call timed (and the final ``flush()``),
    optionally paced at ``--rate`` Hz, split into calls that only pack and
    calls that also write a batch to the pipe, with a histogram by decade.
@@ -43,7 +43,7 @@ sys.path.insert(0, str(ROOT))
 import numpy as np  # noqa: E402
 
 from runlog import Field, McapLogger, read_log, read_metadata  # noqa: E402
-from runlog.child import TickWriter, compression_type  # noqa: E402
+from runlog.child import McapFile  # noqa: E402
 
 _DECADES = ["<1us", "<10us", "<100us", "<1ms", "<10ms", "<100ms", "<1s", ">=1s"]
 
@@ -119,24 +119,23 @@ def rows_handover(a, fields, walk, out: str) -> dict:
 
 
 def writer_alone(a, fields, walk, out: str) -> dict:
-    """Phase 3: the child's writing code in this process, straight into ``Writer.add_message``."""
-    from mcap.writer import Writer
-
+    """Phase 3: the writer process's file writer (``runlog.child.McapFile``) in this process."""
     from runlog.fields import schema_text
 
     n = a.ticks - a.ticks % a.batch
-    with open(out, "wb") as f:
-        w = Writer(f, chunk_size=1 << 20, compression=compression_type(a.compression))
-        w.start()
-        sid = w.register_schema("bench", "ros2msg", schema_text(fields).encode())
-        tw = TickWriter(w, w.register_channel("/hybrid/tick", "cdr", sid), a.width)
+    fd = os.open(out, os.O_WRONLY | os.O_CREAT | os.O_TRUNC)
+    try:
+        f = McapFile(fd, a.compression, chunk_size=1 << 20)
+        cid = f.add_channel("/hybrid/tick", "cdr", f.add_schema("bench", "ros2msg", schema_text(fields).encode()))
         block = np.empty((a.batch, a.width))
         for j in range(0, n, a.batch):
             block[:, 0] = np.arange(j, j + a.batch) * 1e-4
             block[:, 1:] = walk[(np.arange(j, j + a.batch) & 4095)]
-            tw.write(block.tobytes())
-        w.finish()
-    return {"writer_alone_msgs_per_s": tw.count / tw.seconds, "writer_alone_us_per_msg": 1e6 * tw.seconds / tw.count}
+            f.add_ticks(cid, block)
+        f.finish()
+    finally:
+        os.close(fd)
+    return {"writer_alone_msgs_per_s": n / f.seconds, "writer_alone_us_per_msg": 1e6 * f.seconds / n}
 
 
 def worst_block(a, fields, walk, out: str) -> dict:

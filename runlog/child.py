@@ -5,19 +5,21 @@
     python -c BOOT .../runlog/child.py --writer-child OUT_FD
 
 (``BOOT`` runs it with :func:`runpy.run_path`), so the process imports this
-file, numpy and foxglove-sdk and nothing else: no package ``__init__`` of this
-project. It reads the frames that the logger writes into its standard input,
-writes the file with the public API of foxglove-sdk's MCAP writer
-(``foxglove.open_mcap``, ``Channel.log``, ``MCAPWriter.attach``,
-``write_metadata``, ``close``) and finishes the file when the pipe reaches end
-of file, whatever ended the logging process.
+file, numpy, the ``mcap`` package's record classes and the chunk codec (lz4
+or zstandard) and nothing else: no package ``__init__`` of this project. It
+reads the frames that the logger writes into its standard input, writes the
+file (:class:`McapFile`) and finishes it when the pipe reaches end of file,
+whatever ended the logging process.
 
-Why foxglove-sdk's writer and not the pure-Python ``mcap`` writer: the compiled
-loop makes a tick in about 2 us, and the pure-Python writer adds one message
-in about 5 us (190k messages/s), so logging would set the loop's pace; the
-Rust writer adds one in about 1 us (over 1M/s), on the other core. The file is
-the same standard MCAP (``runlog.reader`` reads it with ``mcap.reader``);
-message ``sequence`` numbers count from 1, as the SDK numbers them.
+Why its own writer: the compiled loop makes a tick in 2-3 us and logs every
+tick. The pure-Python ``mcap`` writer adds one message in about 5 us, and
+foxglove-sdk's Rust writer in about 2.3 us from Python (``Channel.log``, one
+call per message; measured), so either writer set the pace of a headless
+loop with logging on. :class:`McapFile` builds a block of tick rows as MCAP
+Message records with numpy and compresses the chunk as a stream: ~0.7 us a
+row with lz4, ~0.1 us uncompressed. The file is standard MCAP
+(``runlog.reader`` and ``mcap.reader`` read it); message ``sequence``
+numbers count from 1.
 
 Wire format
 -----------
@@ -38,8 +40,7 @@ The process
 * reads the pipe non-blocking and sleeps 5 ms when it is empty
   (:class:`FrameReader`): a reader blocked in ``read`` is woken by every
   write, which cost the parent 15-100 us per ``os.write`` on a VM;
-* writes the ``software`` metadata itself (the parent only reserves its
-  place) and, last, the ``end`` metadata: how the log ended (``closed``,
+* writes, last, the ``end`` metadata: how the log ended (``closed``,
   ``exception``, ``atexit``, ``interrupted``, or ``eof`` when the pipe closed
   without a goodbye), ``ticks_written``, ``writer_seconds`` (life time of the
   process) and ``write_seconds`` (time spent logging ticks, chunk
@@ -53,6 +54,7 @@ import signal
 import struct
 import sys
 import time
+import zlib
 from typing import Any
 
 import numpy as np
@@ -60,7 +62,7 @@ import numpy as np
 __all__ = [
     "FRAME", "JSON_HEAD", "CDR_HEADER",
     "K_CONFIG", "K_TICKS", "K_CHANNEL", "K_JSON", "K_ATTACH", "K_META", "K_END",
-    "FrameReader", "TickWriter", "compression_type", "lower_priority", "software_metadata", "child_main",
+    "FrameReader", "McapFile", "compressor", "lower_priority", "software_metadata", "child_main",
 ]
 
 # --------------------------------------------------------------------------- wire format
@@ -133,71 +135,336 @@ class FrameReader:
                 self.buf += data
 
 
-#: the writer offers its core to anything else that is runnable after this many rows (~70 us): a
-#: core taken from a paced loop or a HIL target is given back within that, not at the next scheduler
-#: tick (milliseconds: at SCHED_IDLE a slice runs until the tick)
-YIELD_ROWS = 64
+#: the writer builds and compresses at most this many tick rows between two offers of its core to
+#: anything else that is runnable (sched_yield; ~0.1 ms of work): a core taken from a paced loop or a
+#: HIL target is given back within that, not at the next scheduler tick (milliseconds: at SCHED_IDLE
+#: a slice runs until the tick)
+YIELD_ROWS = 128
 _yield = getattr(os, "sched_yield", lambda: None)
 
+MAGIC = b"\x89MCAP0\r\n"
+_MSG_HEAD = struct.Struct("<BQHIQQ")   # opcode 0x05, record length, channel id, sequence, log_time, publish_time
+_CHUNK_HEAD = struct.Struct("<BQQQQI")  # opcode 0x06, record length, message start/end time, uncompressed size, crc
+_INDEX_HEAD = struct.Struct("<BQHI")    # opcode 0x07, record length, channel id, byte length of the entries
+_U32, _U64 = struct.Struct("<I"), struct.Struct("<Q")
 
-class TickWriter:
-    """Tick rows into the tick channel, one message per row.
+
+def _record(rec: Any) -> bytes:
+    """The bytes of one ``mcap.records`` record (the low-rate ones: header, schema, summary...)."""
+    from mcap.data_stream import RecordBuilder
+
+    b = RecordBuilder()
+    rec.write(b)
+    return b.end()
+
+
+def compressor(name: str) -> tuple[str, Any]:
+    """The chunk compression as the file names it and a factory of streaming compressors.
+
+    ``"lz4"`` (LZ4 frame) and ``"zstd"`` (Zstandard frame) are what MCAP readers decompress;
+    ``"none"`` is written ``""``. A codec that is not importable falls back to ``""``.
+
+    Returns
+    -------
+    tuple of (str, callable or None)
+        The ``compression`` field of the chunks, and a function returning ``(c, head)``: an object
+        with ``compress(bytes) -> bytes`` and ``flush() -> bytes``, and the bytes that start its
+        frame (None: uncompressed).
+    """
+    if name == "lz4":
+        try:
+            import lz4.frame
+        except ImportError:
+            return "", None
+
+        def make_lz4():
+            c = lz4.frame.LZ4FrameCompressor()
+            return c, c.begin()
+
+        return "lz4", make_lz4
+    if name == "zstd":
+        try:
+            import zstandard
+        except ImportError:
+            return "", None
+        z = zstandard.ZstdCompressor()
+        return "zstd", lambda: (z.compressobj(), b"")
+    if name == "none":
+        return "", None
+    raise ValueError(f"unknown compression {name!r}")
+
+
+class McapFile:
+    """An MCAP file written to a file descriptor: chunked, indexed, with a summary.
+
+    The tick rows are built as MCAP Message records with numpy, a block of rows at a time, and
+    compressed as they come (a streaming LZ4 or Zstandard frame per chunk), so a row costs well
+    under a microsecond; foxglove-sdk's ``Channel.log`` took ~2.3 us per message from Python, and the
+    writer process then set the pace of a headless loop that logs every tick. The records follow the
+    MCAP specification (https://mcap.dev/spec); the low-rate ones (header, schemas, channels,
+    attachments, metadata, the summary) are serialized by the ``mcap`` package's
+    :mod:`mcap.records`. Each chunk is written with its message indexes in one system call, so a file
+    cut short (the writer killed) ends after its last whole chunk, attachment or metadata record.
 
     Parameters
     ----------
-    channel : foxglove.Channel
-        The tick channel (CDR messages), on the writer's context.
-    width : int
-        float64 values per row.
+    fd : int
+        File descriptor, open for writing at offset 0.
+    compression : {"lz4", "zstd", "none"}
+        Chunk compression.
+    chunk_size : int
+        Uncompressed size at which a chunk is closed [bytes].
+    library : str
+        The header's ``library`` field.
 
     Notes
     -----
-    ``log_time = publish_time = round(t * 1e9)`` ns with ``t`` the first
-    value of the row (0 for a non-finite or non-positive ``t``);
-    ``sequence`` is the tick index + 1 (mod 2**32).
+    Schema and channel ids count from 1, and so does each channel's message ``sequence``
+    (mod 2**32). Schema and Channel records go into the chunk that holds the first message after
+    them and are repeated in the summary, as the ``mcap`` package's writer does.
     """
 
-    def __init__(self, channel: Any, width: int) -> None:
-        self.channel = channel
-        self.width = width
-        self.count = 0  # ticks written
-        self.seconds = 0.0  # time spent in write() [s]
+    def __init__(self, fd: int, compression: str = "lz4", chunk_size: int = 1 << 20,
+                 library: str = "rtht-rig runlog") -> None:
+        from mcap.records import Header
 
-    def write(self, body: bytes | memoryview) -> int:
-        """Write the rows of one :data:`K_TICKS` payload.
+        self.fd = fd
+        self.pos = 0  # bytes written [bytes]
+        self.compression, self._compressor = compressor(compression)
+        self.chunk_size = max(1, int(chunk_size))
+        self._schemas: list[Any] = []
+        self._channels: list[Any] = []
+        self._seq: dict[int, int] = {}
+        self.channel_message_counts: dict[int, int] = {}
+        self._chunk_indexes: list[Any] = []
+        self._attachment_indexes: list[Any] = []
+        self._metadata_indexes: list[Any] = []
+        self.message_count = 0
+        self._t_min, self._t_max = -1, 0  # log times of the file's messages [ns] (-1: none yet)
+        self._tick_blocks: dict[int, np.ndarray] = {}
+        self.seconds = 0.0  # time spent adding tick rows, compression and file writes included [s]
+        self._new_chunk()
+        self._write(MAGIC, _record(Header(profile="", library=library)))
+
+    # -- the file --------------------------------------------------------------
+    def _write(self, *parts: bytes) -> None:
+        views = [memoryview(p).cast("B") for p in parts if len(p)]
+        while views:
+            done = os.writev(self.fd, views)
+            self.pos += done
+            while views and done >= len(views[0]):
+                done -= len(views.pop(0))
+            if done:
+                views[0] = views[0][done:]
+
+    # -- the open chunk --------------------------------------------------------
+    def _new_chunk(self) -> None:
+        self._c_out: list[bytes] = []
+        self._c_size = 0
+        self._c_crc = 0
+        self._c_t0, self._c_t1 = -1, 0
+        self._c_index: dict[int, list[np.ndarray]] = {}
+        self._c_comp = None
+        if self._compressor is not None:
+            self._c_comp, head = self._compressor()
+            self._c_out.append(head)
+
+    def _append(self, data: bytes) -> None:
+        self._c_crc = zlib.crc32(data, self._c_crc)
+        self._c_size += len(data)
+        if self._c_comp is None:
+            self._c_out.append(data)
+        else:
+            out = self._c_comp.compress(data)
+            if out:
+                self._c_out.append(out)
+
+    def _times(self, t0: int, t1: int) -> None:
+        if self._c_t0 < 0 or t0 < self._c_t0:
+            self._c_t0 = t0
+        if t1 > self._c_t1:
+            self._c_t1 = t1
+
+    def _close_chunk(self) -> None:
+        """Write the open chunk and its message indexes (one system call); start a new chunk."""
+        from mcap.records import ChunkIndex
+
+        if self._c_size == 0:
+            return
+        if self._c_comp is not None:
+            self._c_out.append(self._c_comp.flush())
+        data = b"".join(self._c_out)
+        name = self.compression.encode()
+        t0, t1 = max(self._c_t0, 0), self._c_t1
+        length = 8 + 8 + 8 + 4 + 4 + len(name) + 8 + len(data)
+        head = (_CHUNK_HEAD.pack(0x06, length, t0, t1, self._c_size, self._c_crc)
+                + _U32.pack(len(name)) + name + _U64.pack(len(data)))
+        start = self.pos
+        chunk_length = len(head) + len(data)
+        parts, offsets, at = [head, data], {}, start + chunk_length
+        for cid in sorted(self._c_index):
+            entries = np.concatenate(self._c_index[cid]).astype("<u8", copy=False)
+            rec = _INDEX_HEAD.pack(0x07, 2 + 4 + entries.nbytes, cid, entries.nbytes) + entries.tobytes()
+            offsets[cid] = at
+            at += len(rec)
+            parts.append(rec)
+        self._write(*parts)
+        self._chunk_indexes.append(ChunkIndex(
+            message_start_time=t0, message_end_time=t1, chunk_start_offset=start, chunk_length=chunk_length,
+            message_index_offsets=offsets, message_index_length=at - start - chunk_length,
+            compression=self.compression, compressed_size=len(data), uncompressed_size=self._c_size))
+        self._new_chunk()
+
+    def _counted(self, cid: int, n: int, t0: int, t1: int) -> int:
+        """Count ``n`` messages of channel ``cid`` between log times ``t0`` and ``t1``; the first sequence."""
+        seq = self._seq[cid]
+        self._seq[cid] = seq + n
+        self.channel_message_counts[cid] += n
+        self.message_count += n
+        self._times(t0, t1)
+        if self._t_min < 0 or t0 < self._t_min:
+            self._t_min = t0
+        if t1 > self._t_max:
+            self._t_max = t1
+        return seq + 1
+
+    # -- records ---------------------------------------------------------------
+    def add_schema(self, name: str, encoding: str, data: bytes) -> int:
+        """Register a schema; its id."""
+        from mcap.records import Schema
+
+        s = Schema(id=len(self._schemas) + 1, name=name, encoding=encoding, data=data)
+        self._schemas.append(s)
+        self._append(_record(s))
+        return s.id
+
+    def add_channel(self, topic: str, message_encoding: str, schema_id: int) -> int:
+        """Register a channel; its id."""
+        from mcap.records import Channel
+
+        c = Channel(id=len(self._channels) + 1, schema_id=schema_id, topic=topic,
+                    message_encoding=message_encoding, metadata={})
+        self._channels.append(c)
+        self._seq[c.id] = 0
+        self.channel_message_counts[c.id] = 0
+        self._append(_record(c))
+        return c.id
+
+    def add_message(self, cid: int, log_time: int, data: bytes) -> None:
+        """One message of channel ``cid`` (``publish_time = log_time`` [ns])."""
+        seq = self._counted(cid, 1, log_time, log_time) & 0xFFFFFFFF
+        off = self._c_size
+        self._append(_MSG_HEAD.pack(0x05, 2 + 4 + 8 + 8 + len(data), cid, seq, log_time, log_time) + data)
+        self._c_index.setdefault(cid, []).append(np.array([[log_time, off]], np.uint64))
+        if self._c_size >= self.chunk_size:
+            self._close_chunk()
+
+    def _tick_block(self, cid: int, width: int) -> np.ndarray:
+        block = self._tick_blocks.get(cid)
+        if block is None or block.dtype["v"].shape != (width,):
+            dt = np.dtype([("op", "u1"), ("len", "<u8"), ("ch", "<u2"), ("seq", "<u4"), ("lt", "<u8"), ("pt", "<u8"),
+                           ("cdr", "u1", (len(CDR_HEADER),)), ("v", "<f8", (width,))])   # packed: no padding
+            block = np.zeros(YIELD_ROWS, dt)
+            block["op"], block["len"], block["ch"] = 0x05, dt.itemsize - 9, cid
+            block["cdr"] = np.frombuffer(CDR_HEADER, np.uint8)
+            self._tick_blocks[cid] = block
+        return block
+
+    def add_ticks(self, cid: int, rows: np.ndarray) -> int:
+        """Tick rows as CDR messages of channel ``cid``, one per row; the number of rows.
 
         Parameters
         ----------
-        body : bytes-like
-            ``n * width`` little-endian float64.
-
-        Returns
-        -------
-        int
-            ``n``, the number of messages added.
+        cid : int
+            The tick channel.
+        rows : numpy.ndarray
+            ``(n, width)`` float64. ``log_time = publish_time = round(t * 1e9)`` ns with ``t`` the
+            first value of the row (0 for a non-finite or non-positive ``t``).
         """
-        t0 = time.perf_counter()
-        w = self.width
-        vals = np.frombuffer(body, dtype="<f8")
-        n = len(vals) // w
-        vals = vals[: n * w].reshape(n, w)
-        t = vals[:, 0]
+        c0 = time.perf_counter()
+        n = rows.shape[0]
+        block = self._tick_block(cid, rows.shape[1])
+        size = block.dtype.itemsize
+        t = rows[:, 0]
         with np.errstate(invalid="ignore", over="ignore"):
             lt = np.where(np.isfinite(t) & (t > 0), np.rint(t * 1e9), 0.0)
-        times = np.minimum(lt, 1.8e19).astype(np.uint64).tolist()
-        s = len(CDR_HEADER) + 8 * w
-        msgs = np.empty((n, s), np.uint8)
-        msgs[:, : len(CDR_HEADER)] = np.frombuffer(CDR_HEADER, np.uint8)
-        msgs[:, len(CDR_HEADER) :] = vals.view(np.uint8).reshape(n, 8 * w)
-        data = msgs.tobytes()
-        log = self.channel.log
-        for i in range(n):
-            log(data[i * s : (i + 1) * s], log_time=times[i])
-            if i % YIELD_ROWS == YIELD_ROWS - 1:
-                _yield()
-        self.count += n
-        self.seconds += time.perf_counter() - t0
+        lt = np.minimum(lt, 1.8e19).astype(np.uint64)
+        seq1 = self._seq[cid] + 1
+        i = 0
+        while i < n:
+            room = self.chunk_size - self._c_size
+            k = min(YIELD_ROWS, n - i, max(1, -(-room // size)))
+            b = block[:k]
+            times = lt[i : i + k]
+            b["seq"] = (np.arange(seq1 + i, seq1 + i + k, dtype=np.uint64) & 0xFFFFFFFF)
+            b["lt"] = times
+            b["pt"] = times
+            b["v"] = rows[i : i + k]
+            index = np.empty((k, 2), np.uint64)
+            index[:, 0] = times
+            index[:, 1] = np.arange(self._c_size, self._c_size + k * size, size, dtype=np.uint64)
+            self._c_index.setdefault(cid, []).append(index)
+            self._counted(cid, k, int(times.min()), int(times.max()))
+            self._append(b.tobytes())
+            i += k
+            if self._c_size >= self.chunk_size:
+                self._close_chunk()
+            _yield()
+        self.seconds += time.perf_counter() - c0
         return n
+
+    def add_attachment(self, name: str, media_type: str, data: bytes, log_time: int = 0, create_time: int = 0) -> None:
+        """An attachment record, written at once (outside the chunks)."""
+        from mcap.records import Attachment, AttachmentIndex
+
+        rec = _record(Attachment(create_time=create_time, log_time=log_time, name=name, media_type=media_type,
+                                 data=data))
+        self._attachment_indexes.append(AttachmentIndex(
+            offset=self.pos, length=len(rec), log_time=log_time, create_time=create_time, data_size=len(data),
+            name=name, media_type=media_type))
+        self._write(rec)
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        """A metadata record, written at once (outside the chunks)."""
+        from mcap.records import Metadata, MetadataIndex
+
+        rec = _record(Metadata(name=name, metadata={str(k): str(v) for k, v in data.items()}))
+        self._metadata_indexes.append(MetadataIndex(offset=self.pos, length=len(rec), name=name))
+        self._write(rec)
+
+    def finish(self) -> None:
+        """The last chunk, the data end, the summary (with its offsets and CRC), the footer, the magic."""
+        from mcap.opcode import Opcode
+        from mcap.records import DataEnd, Footer, Statistics, SummaryOffset
+
+        self._close_chunk()
+        self._write(_record(DataEnd(data_section_crc=0)))
+        start = self.pos
+        groups: list[tuple[int, list[bytes]]] = [
+            (Opcode.SCHEMA, [_record(s) for s in self._schemas]),
+            (Opcode.CHANNEL, [_record(c) for c in self._channels]),
+            (Opcode.STATISTICS, [_record(Statistics(
+                message_count=self.message_count, schema_count=len(self._schemas),
+                channel_count=len(self._channels), attachment_count=len(self._attachment_indexes),
+                metadata_count=len(self._metadata_indexes), chunk_count=len(self._chunk_indexes),
+                message_start_time=max(self._t_min, 0), message_end_time=self._t_max,
+                channel_message_counts=dict(self.channel_message_counts)))]),
+            (Opcode.CHUNK_INDEX, [_record(c) for c in self._chunk_indexes]),
+            (Opcode.ATTACHMENT_INDEX, [_record(a) for a in self._attachment_indexes]),
+            (Opcode.METADATA_INDEX, [_record(m) for m in self._metadata_indexes]),
+        ]
+        summary, offsets, at = [], [], start
+        for opcode, recs in groups:
+            n = sum(len(r) for r in recs)
+            if n:
+                offsets.append(_record(SummaryOffset(group_opcode=opcode, group_start=at, group_length=n)))
+                summary += recs
+                at += n
+        offset_start = at
+        body = b"".join(summary + offsets)
+        crc = zlib.crc32(struct.pack("<BQQQ", Opcode.FOOTER, 8 + 8 + 4, start, offset_start), zlib.crc32(body))
+        self._write(body, _record(Footer(summary_start=start, summary_offset_start=offset_start, summary_crc=crc)),
+                    MAGIC)
 
 
 def lower_priority() -> None:
@@ -265,19 +532,6 @@ def software_metadata() -> dict[str, str]:
     }
 
 
-def compression_type(name: str) -> Any:
-    """foxglove-sdk's ``MCAPCompression`` for ``lz4``/``zstd``, None for ``none``."""
-    from foxglove.mcap import MCAPCompression
-
-    if name == "lz4":
-        return MCAPCompression.Lz4
-    if name == "zstd":
-        return MCAPCompression.Zstd
-    if name == "none":
-        return None
-    raise ValueError(f"unknown compression {name!r}")
-
-
 def child_main(out_fd: int, inp_fd: int = 0) -> int:
     """Run the writer: frames from ``inp_fd`` into an MCAP file on ``out_fd``.
 
@@ -298,12 +552,10 @@ def child_main(out_fd: int, inp_fd: int = 0) -> int:
     lower_priority()
     if hasattr(signal, "SIGTSTP"):
         signal.signal(signal.SIGTSTP, signal.SIG_IGN)
-    import foxglove
-    from foxglove.mcap import MCAPWriteOptions
 
     inp = FrameReader(inp_fd)
-    writer = None
-    ticks: TickWriter | None = None
+    out: McapFile | None = None
+    tick_cid, width = 0, 0
     end: dict[str, Any] | None = None
     error = ""
     t0_ns = time.time_ns()
@@ -315,20 +567,17 @@ def child_main(out_fd: int, inp_fd: int = 0) -> int:
         if kind != K_CONFIG:
             raise ValueError("protocol error: the first frame is not the configuration")
         cfg = json.loads(body)
-        ctx = foxglove.Context()          # this writer's own: nothing else logs into it
-        options = MCAPWriteOptions(compression=compression_type(cfg["compression"]), chunk_size=int(cfg["chunk_size"]),
-                                   profile="", compression_threads=0)
-        # the parent opened (and truncated) the file, so that path errors surface there; the writer opens it again
-        writer = foxglove.open_mcap(f"/dev/fd/{out_fd}", allow_overwrite=True, context=ctx, writer_options=options)
-        ticks = TickWriter(foxglove.Channel(cfg["topic"], message_encoding="cdr", context=ctx,
-                                            schema=foxglove.Schema(name=cfg["schema_name"], encoding="ros2msg",
-                                                                   data=cfg["schema"].encode())), int(cfg["width"]))
+        # the parent opened (and truncated) the file, so that path errors surface there
+        out = McapFile(out_fd, cfg["compression"], int(cfg["chunk_size"]))
+        width = int(cfg["width"])
+        tick_cid = out.add_channel(cfg["topic"], "cdr",
+                                   out.add_schema(cfg["schema_name"], "ros2msg", cfg["schema"].encode()))
         try:
             os.write(1, b"R")  # ready: the parent may stop waiting
         except OSError:
             pass  # the parent did not wait
         os.dup2(os.open(os.devnull, os.O_WRONLY), 1)
-        json_cids: dict[int, Any] = {}
+        json_cids: dict[int, int] = {}
 
         while True:
             frame = inp.next()
@@ -336,24 +585,25 @@ def child_main(out_fd: int, inp_fd: int = 0) -> int:
                 break  # end of file; a partial last frame (parent died mid-write) is dropped
             kind, body = frame
             if kind == K_TICKS:
-                ticks.write(body)
+                rows = np.frombuffer(body, dtype="<f8")
+                n = len(rows) // width
+                out.add_ticks(tick_cid, rows[: n * width].reshape(n, width))
             elif kind == K_JSON:
                 key, lt = JSON_HEAD.unpack_from(body)
-                json_cids[key].log(bytes(body[JSON_HEAD.size :]), log_time=lt)
+                out.add_message(json_cids[key], lt, bytes(body[JSON_HEAD.size :]))
             elif kind == K_CHANNEL:
                 c = json.loads(body)
-                json_cids[c["key"]] = foxglove.Channel(
-                    c["topic"], message_encoding="json", context=ctx,
-                    schema=foxglove.Schema(name=str(c["schema"].get("title", c["topic"])), encoding="jsonschema",
-                                           data=json.dumps(c["schema"]).encode()))
+                sid = out.add_schema(str(c["schema"].get("title", c["topic"])), "jsonschema",
+                                     json.dumps(c["schema"]).encode())
+                json_cids[c["key"]] = out.add_channel(c["topic"], "json", sid)
             elif kind == K_ATTACH:
                 (hl,) = struct.unpack_from("<I", body)
                 h = json.loads(body[4 : 4 + hl])
-                writer.attach(log_time=0, create_time=h["create_time"], name=h["name"], media_type=h["media_type"],
-                              data=bytes(body[4 + hl :]))
+                out.add_attachment(h["name"], h["media_type"], bytes(body[4 + hl :]), log_time=0,
+                                   create_time=h["create_time"])
             elif kind == K_META:
                 m = json.loads(body)
-                writer.write_metadata(m["name"], software_metadata() if m["data"] is None else m["data"])
+                out.add_metadata(m["name"], m["data"])
             elif kind == K_END:
                 end = json.loads(body)
             else:
@@ -364,19 +614,19 @@ def child_main(out_fd: int, inp_fd: int = 0) -> int:
         traceback.print_exc()
         error = f"{type(e).__name__}: {e}"
     finally:
-        if writer is not None:
+        if out is not None:
             if end is None:
                 end = {"status": "eof", "reason": error or "pipe closed without close(): the logging process ended"}
             end = {k: str(v) for k, v in end.items()}
-            end["ticks_written"] = str(ticks.count if ticks is not None else 0)
+            end["ticks_written"] = str(out.channel_message_counts.get(tick_cid, 0))
             end["writer_seconds"] = f"{(time.time_ns() - t0_ns) * 1e-9:.3f}"
-            end["write_seconds"] = f"{ticks.seconds if ticks is not None else 0.0:.3f}"
+            end["write_seconds"] = f"{out.seconds:.3f}"
             if error:
                 end["writer_error"] = error
             try:
-                writer.write_metadata("end", end)
+                out.add_metadata("end", end)
             finally:
-                writer.close()
+                out.finish()
         os.close(out_fd)
     return 1 if error else 0
 

@@ -26,7 +26,7 @@ Framing (parent -> child)
 Frames are ``<kind u32><length u32>`` + payload; the layout constants live
 in :mod:`runlog.child` (the only module the writer process loads). In order:
 ``K_CONFIG`` (JSON: topic, schema, width, compression, chunk size),
-``K_META`` for ``software`` (filled in by the child), ``fields`` and
+``K_META`` for ``software`` (looked up once per process), ``fields`` and
 ``logger`` and the caller's records, ``K_ATTACH`` for the attachments, then
 ``K_TICKS`` batches, ``K_CHANNEL`` + ``K_JSON`` for low-rate JSON messages
 (the pending ticks go first, so the file stays in time order) and ``K_END``
@@ -54,6 +54,7 @@ import atexit
 import collections
 import dataclasses
 import datetime as _dt
+import functools
 import json
 import math
 import os
@@ -70,12 +71,16 @@ from typing import Any
 
 import numpy as np
 
-from runlog.child import FRAME, JSON_HEAD, K_ATTACH, K_CHANNEL, K_CONFIG, K_END, K_JSON, K_META, K_TICKS, normal_priority
+from runlog.child import (FRAME, JSON_HEAD, K_ATTACH, K_CHANNEL, K_CONFIG, K_END, K_JSON, K_META, K_TICKS, normal_priority,
+                          software_metadata)
 from runlog.fields import DEFAULT_SCHEMA_NAME, DEFAULT_TOPIC, Field, schema_text
 
 __all__ = ["McapLogger", "McapWriterError"]
 
 _CHILD = Path(__file__).resolve().with_name("child.py")
+#: the ``software`` metadata, looked up once per process: it takes 30-100 ms (importlib.metadata), which
+#: the writer process once spent while the loop's first ticks filled the pipe, and the loop waited
+_software = functools.cache(software_metadata)
 _MAX_FRAME = 1 << 24  # bytes of tick rows in one frame of record_rows()
 assert FRAME.size == 8  # the frame header takes the place of one float64 before row 0
 
@@ -374,7 +379,7 @@ class McapLogger:
             ).encode(),
         )
         now = time.time_ns()
-        self._send_meta("software", None)  # filled in by the child (keeps the parent fast)
+        self._send_meta("software", _software())
         self._send_meta(
             "fields",
             {

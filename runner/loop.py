@@ -48,8 +48,8 @@ __all__ = ["RunResult", "run_hybrid_test", "BLOCK_TICKS"]
 BLOCK_TICKS = 2048
 #: ... and in real time, where a hand-over must fit in one period's slack
 REALTIME_BLOCK_TICKS = 64
-#: ... and a log chunk small enough that its compression (inside one message of the writer, which
-#: then holds its core) is ~0.1 ms, not the ~1 ms of the headless 1 MiB
+#: ... and a log chunk small enough that its end (the last compressed block, the chunk's write) costs
+#: the writer little, and a writer killed in a long run loses at most 128 KiB of ticks
 REALTIME_LOG_CHUNK_BYTES = 128 << 10
 
 

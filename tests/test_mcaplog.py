@@ -225,7 +225,7 @@ def test_standard_reader_decodes_ticks_by_field_name(full_log):
             assert schema.encoding == "ros2msg" and channel.message_encoding == "cdr"
             assert message.data[:4] == CDR_HEADER and len(message.data) == 4 + 8 * WIDTH
             assert message.log_time == message.publish_time == round(rows[i, 0] * 1e9)
-            assert message.sequence == i + 1          # the writer (foxglove-sdk) numbers from 1
+            assert message.sequence == i + 1          # the writer numbers from 1
             got.append([tick.t, *tick.gap, tick.mu, *tick.theta])
     np.testing.assert_array_equal(_bits(np.array(got)), _bits(rows))
 
@@ -285,7 +285,7 @@ def test_attachments_and_metadata(full_log):
 
 
 def test_public_api_writer_records_decode_and_its_indexes_agree(tmp_path):
-    """The one writer path (foxglove-sdk's public MCAP writer): mcap_ros2 decodes the rows, the summary fits."""
+    """The one writer path (the writer process's McapFile): mcap_ros2 decodes the rows, the summary fits."""
     import lz4.frame
     from mcap.reader import make_reader
     from mcap.records import Chunk, Message, MessageIndex
@@ -622,17 +622,70 @@ def test_a_logger_with_a_backlog_never_waits_for_a_stopped_writer_and_loses_noth
     assert [m["message"] for _, m in log.json["/events"] if m["kind"] == "marker"] == [f"block {i}" for i in range(150)]
 
 
-def test_the_writer_offers_its_core_every_64_rows(monkeypatch):
+def test_the_writer_offers_its_core_every_yield_rows(monkeypatch, tmp_path):
     """At SCHED_IDLE a writer that got a core keeps it until the next scheduler tick (milliseconds of
-    a paced loop or a HIL target); it offers it back (sched_yield) after every YIELD_ROWS rows."""
+    a paced loop or a HIL target); it offers it back (sched_yield) after every YIELD_ROWS rows it built
+    and compressed, and after a chunk's end (a block stops there)."""
     import runlog.child as C
 
     calls = []
     monkeypatch.setattr(C, "_yield", lambda: calls.append(1))
-    logged = []
-    w = C.TickWriter(type("Ch", (), {"log": lambda self, data, log_time: logged.append(log_time)})(), WIDTH)
-    w.write(_rows(200).tobytes())
-    assert len(logged) == 200 and len(calls) == 200 // C.YIELD_ROWS == 3
+    fd = os.open(tmp_path / "y.mcap", os.O_WRONLY | os.O_CREAT)
+    f = C.McapFile(fd, "lz4", chunk_size=1 << 30)
+    cid = f.add_channel("/t", "cdr", f.add_schema("s", "ros2msg", b"float64 t"))
+    assert f.add_ticks(cid, _rows(1000)) == 1000
+    assert len(calls) == -(-1000 // C.YIELD_ROWS) == 8
+    f.finish()
+    os.close(fd)
+
+
+@pytest.mark.parametrize("compression", ["lz4", "zstd", "none"])
+def test_the_file_writer_makes_standard_mcap_with_crcs_and_chunks_cut_at_their_size(tmp_path, compression):
+    """McapFile directly: mcap's reader, validating every CRC, reads back every row bit for bit and the
+    JSON message between them; chunks close at chunk_size, each with its message indexes; ids and
+    sequences count from 1."""
+    from mcap.reader import make_reader
+    from mcap.stream_reader import StreamReader
+
+    import runlog.child as C
+
+    rows = _rows(5000, seed=9)
+    path = tmp_path / f"f_{compression}.mcap"
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT)
+    f = C.McapFile(fd, compression, chunk_size=64 * 1024)
+    tick = f.add_channel("/hybrid/tick", "cdr", f.add_schema("tick", "ros2msg", b"float64 t"))
+    ev = f.add_channel("/events", "json", f.add_schema("events", "jsonschema", b"{}"))
+    f.add_attachment("a.txt", "text/plain", b"hello", create_time=5)
+    f.add_ticks(tick, rows[:2000])
+    f.add_message(ev, round(rows[1999, 0] * 1e9), b'{"kind": "x"}')
+    f.add_ticks(tick, rows[2000:])
+    f.add_metadata("end", {"status": "closed"})
+    f.finish()
+    os.close(fd)
+    assert (tick, ev) == (1, 2)
+    size = 2 + 4 + 8 + 8 + 4 + 8 * WIDTH + 9           # one tick record [bytes]
+    with open(path, "rb") as fh:
+        reader = make_reader(fh, validate_crcs=True)
+        summary = reader.get_summary()
+        msgs = [(c.topic, m) for _, c, m in reader.iter_messages(log_time_order=False)]
+        assert [a.data for a in reader.iter_attachments()] == [b"hello"]
+        assert {m.name: m.metadata for m in reader.iter_metadata()} == {"end": {"status": "closed"}}
+    ticks = [m for t, m in msgs if t == "/hybrid/tick"]
+    assert [m.sequence for m in ticks] == list(range(1, 5001))
+    assert [m.data for t, m in msgs if t == "/events"] == [b'{"kind": "x"}']
+    np.testing.assert_array_equal(
+        _bits(np.array([np.frombuffer(m.data[4:], "<f8") for m in ticks])), _bits(rows))
+    st = summary.statistics
+    assert st.message_count == 5001 and dict(st.channel_message_counts) == {1: 5000, 2: 1}
+    assert (st.message_start_time, st.message_end_time) == (0, round(rows[-1, 0] * 1e9))
+    assert st.chunk_count == len(summary.chunk_indexes) == -(-(5000 * size + 13 + 31) // (64 * 1024))
+    for ci in summary.chunk_indexes[:-1]:                # every chunk but the last ends within a row of the size
+        assert 64 * 1024 <= ci.uncompressed_size < 64 * 1024 + size
+        assert ci.compression == ("" if compression == "none" else compression)
+    with open(path, "rb") as fh:                        # read record by record (as of an unfinished file)
+        kinds = [type(r).__name__ for r in StreamReader(fh, emit_chunks=True).records]
+    assert kinds[0] == "Header" and kinds[-1] == "Footer" and kinds.count("Chunk") == st.chunk_count
+    assert kinds.count("MessageIndex") == st.chunk_count + 1   # the chunk with the event indexes both channels
 
 
 def test_a_full_backlog_waits_for_the_writer_and_a_logger_without_one_never_holds(tmp_path):
