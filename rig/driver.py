@@ -29,6 +29,10 @@ __all__ = [
     "DriverError",
     "LifecycleError",
     "SafetyStop",
+    "Episode",
+    "episode_samples",
+    "EPISODE_QUIET_S",
+    "EPISODE_SPAN_S",
 ]
 
 
@@ -203,3 +207,66 @@ class RigDriver(ABC):
                 f"{type(self).__name__}.{what}() needs state '{state.value}', "
                 f"it is '{self.state.value}'"
             )
+
+
+#: an episode of occurrences (late or lost measurements, skipped samples) ends once this long passed
+#: without one [s] ...
+EPISODE_QUIET_S = 0.01
+#: ... or, sustained, is summed up once it has lasted this long [s]
+EPISODE_SPAN_S = 1.0
+
+
+class Episode:
+    """Occurrences of a per-sample irregularity summed up in episodes, to log two events each.
+
+    An episode starts with an occurrence (its event is logged at once by the caller) and is over
+    once ``quiet`` samples passed without one, or once it spans ``span`` samples; the caller then
+    logs its sum (:meth:`take`). Every occurrence still counts in the caller's counters. Why: an
+    event costs a real-time loop ~22 us (a JSON message through the log's pipe, measured), and a
+    link that delivered every third measurement late at 10 kHz made ~950 events a second when each
+    run of late ones was an episode of its own: a load on the host that made the link worse.
+
+    Use: ``if ep.hit(k, size): log the first``; each sample ``if ep.n and ep.over(k, quiet, span):
+    log ep.take()``; at the end ``log ep.take()`` if ``ep.n``.
+    """
+
+    __slots__ = ("n", "first", "last", "worst", "total", "runs", "run", "longest")
+
+    def __init__(self) -> None:
+        self.n = 0
+
+    def hit(self, sample: int, size: float = 0) -> bool:
+        """An occurrence at ``sample`` of ``size`` (e.g. lateness [ns], samples missed); True when it starts an episode."""
+        start = self.n == 0
+        if start:
+            self.first, self.worst, self.total, self.runs, self.run, self.longest = sample, size, 0, 0, 0, 0
+        elif sample > self.last + 1:
+            self.run = 0
+        if self.run == 0:
+            self.runs += 1
+        self.run += 1
+        if self.run > self.longest:
+            self.longest = self.run
+        self.n += 1
+        self.last = sample
+        self.total += size
+        if size > self.worst:
+            self.worst = size
+        return start
+
+    def over(self, sample: int, quiet: int, span: int) -> bool:
+        """Whether the episode is over at ``sample``: ``quiet`` samples without an occurrence, or ``span`` long."""
+        return self.n > 0 and (sample - self.last >= quiet or sample - self.first >= span)
+
+    def take(self) -> tuple:
+        """``(n, first, last, worst, total, runs, longest)`` of the episode, which ends (all 0: none open)."""
+        if self.n == 0:
+            return 0, 0, 0, 0, 0, 0, 0
+        out = (self.n, self.first, self.last, self.worst, self.total, self.runs, self.longest)
+        self.n = 0
+        return out
+
+
+def episode_samples(dt: float) -> tuple[int, int]:
+    """``(quiet, span)`` of :class:`Episode` in samples of ``dt`` [s]."""
+    return max(1, int(round(EPISODE_QUIET_S / dt))), max(1, int(round(EPISODE_SPAN_S / dt)))

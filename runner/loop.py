@@ -36,7 +36,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from controller.record import ADAPTATION, IDENTIFICATION, STOPPED
-from rig.driver import Command, DriverError, RigDriver, SafetyStop, Status
+from rig.driver import Command, DriverError, Episode, RigDriver, SafetyStop, Status, episode_samples
 from rig.limits import FORCE, POSITION, VELOCITY, limit_flags
 from runner.build import build_controller, make_rig, p_gu_of, tick_fields, with_identification_error
 from runner.metrics import metrics_for, y_amp_vir
@@ -446,6 +446,8 @@ def _run_phase_python(rig, cmd, ctrl, rows: _Rows, pacer, n_ticks, stats, cfg: T
     stale_flag = int(Status.STALE)
     held_flag = int(Status.DEMAND_HELD)
     n_stale = n_held_demand = 0
+    skips = Episode()                          # rig samples missed: an event at the first, one per episode
+    quiet, span = episode_samples(dt)
     try:
         while ctrl.k < n_ticks:                # ticks of the rig's clock, missed ones included
             i += 1
@@ -466,10 +468,13 @@ def _run_phase_python(rig, cmd, ctrl, rows: _Rows, pacer, n_ticks, stats, cfg: T
                 missed = int(round((m.t - t_prev) / dt)) - 1
                 ctrl.skip(min(missed, n_ticks - 1 - ctrl.k), m.force)
                 held = ctrl.hold_ticks if ctrl.phase == ADAPTATION else 0
-                rows.event(m.t, "skip", f"{missed} rig sample(s) without a measurement: virtual "
-                           "substructure advanced with the last force held"
-                           + (f"; adaptation held for {held} tick(s)" if held else ""),
-                           missed=missed, hold_ticks=held)
+                if skips.hit(ctrl.k, missed):
+                    rows.event(m.t, "skip", f"{missed} rig sample(s) without a measurement: virtual "
+                               "substructure advanced with the last force held"
+                               + (f"; adaptation held for {held} tick(s)" if held else ""),
+                               missed=missed, hold_ticks=held)
+            elif skips.n and skips.over(ctrl.k, quiet, span):
+                _sum_skips(skips, rows, m.t, dt)
             t_prev = m.t
             if m.status & held_flag:           # the rig held its demand (our command was late)
                 ctrl.hold_adaptation()
@@ -499,9 +504,23 @@ def _run_phase_python(rig, cmd, ctrl, rows: _Rows, pacer, n_ticks, stats, cfg: T
                     progress((done + i) / total, f"t = {m.t:7.2f} s")
     finally:
         stats["loop_s"] += perf() - t_phase
+        if skips.n:                            # the open episode on record; a broken log must not mask
+            try:                               # what ended the phase
+                _sum_skips(skips, rows, t_prev if math.isfinite(t_prev) else 0.0, dt)
+            except Exception:                  # noqa: BLE001
+                pass
         stats["loop_ticks"] += i + 1
         stats["stale_ticks"] += n_stale
         stats["demand_held_ticks"] += n_held_demand
+
+
+def _sum_skips(skips: Episode, rows: _Rows, t: float, dt: float) -> None:
+    """The sum of an episode of skipped rig samples, after its first (logged as it happened)."""
+    n, a, b, worst, total, _, _ = skips.take()
+    if n > 1:
+        rows.event(t, "skip", f"{n} skips between ticks {a} and {b} of the phase: {total} rig sample(s) without "
+                   f"a measurement in all, at most {worst} at once; virtual substructure advanced with the last "
+                   "force held each time", skips=n, missed=total, worst=worst, from_tick=a, to_tick=b)
 
 
 def _service(ctrl, rows: _Rows, t: float) -> None:

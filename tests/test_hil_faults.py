@@ -283,6 +283,68 @@ def test_killed_emulator_raises_safety_stop_within_the_timeout(tmp_path):
     assert d.state is Lifecycle.FINALIZED
 
 
+def test_an_episode_sums_up_scattered_occurrences_until_it_has_been_quiet():
+    """Episode: the first occurrence starts an episode; it is over after `quiet` samples without
+    one or at `span` samples; its sum counts every occurrence, its runs and the longest run."""
+    from rig.driver import Episode
+
+    e = Episode()
+    starts = [e.hit(k, size=k) for k in (10, 11, 14, 15, 18)]   # every third pair, as a poor link does
+    assert starts == [True, False, False, False, False]
+    assert not any(e.over(k, quiet=5, span=1000) for k in range(19, 23))
+    assert e.over(23, quiet=5, span=1000)
+    assert e.take() == (5, 10, 18, 18, 68, 3, 2)           # n, first, last, worst, total, runs, longest
+    assert e.take() == (0, 0, 0, 0, 0, 0, 0) and not e.over(100, 5, 1000)    # ended: nothing open
+    for k in range(50):                                                       # sustained: cut at span
+        e.hit(k)
+    assert e.over(20, quiet=5, span=20) and e.take()[:3] == (50, 0, 49)
+
+
+def test_scattered_late_measurements_are_few_events_that_count_every_one(tmp_path):
+    """A link that delays some 20-30 % of the measurements past the host's tolerance: the driver
+    counts each late one, and logs an episode as two events (its first at once, then its sum once
+    10 ms passed without one, or after 1 s), not two per run of late ones (~22 us of the loop each):
+    episodes start at least 10 ms after the last one ended, and their sums account for every late
+    measurement."""
+    import re
+
+    from rig.driver import EPISODE_QUIET_S
+
+    faults = sets("target.faults.late=0.3", "target.faults.late_s=0.0008", "target.faults.seed=4")
+    with emulator(tmp_path, *faults) as (url, proc, log):
+        d = driver(url)
+        d.configure()
+        d.activate()
+        tick(d, 2000)                                       # 2 s at 1 kHz
+        d.deactivate()                                      # an open episode is summed up here
+        d.close()
+        s = d.stats()
+        proc.wait(15)
+    quiet = round(EPISODE_QUIET_S / DT)
+    late = [msg for _, k, msg in d.events() if k == "hil.late"]
+    assert s["late"] > 200, s
+    episodes, open_ = [], None                              # [first, last, n] per episode, from the events
+    for msg in late:
+        m = re.match(r"measurement of sample (\d+) arrived", msg)
+        if m:
+            assert open_ is None or open_[2] == 1, (open_, msg)
+            if open_ is not None:
+                episodes.append(open_)
+            open_ = [int(m.group(1)), int(m.group(1)), 1]
+            continue
+        m = re.match(r"(\d+) measurements arrived late between samples (\d+) and (\d+) ", msg)
+        assert m and open_ is not None and int(m.group(2)) == open_[0], (open_, msg)
+        open_[1:] = [int(m.group(3)), int(m.group(1))]
+        episodes.append(open_)
+        open_ = None
+    if open_ is not None:
+        episodes.append(open_)
+    assert sum(n for _, _, n in episodes) == s["late"], (episodes, s)       # every late one, once
+    for (_, last, _), (first, _, _) in zip(episodes, episodes[1:]):
+        assert first - last >= quiet, (last, first)
+    assert len(late) <= 2 * len(episodes) < s["late"], (len(late), len(episodes), s["late"])
+
+
 # -- hostile traffic -----------------------------------------------------------------------
 def test_garbage_duplicates_reordering_and_foreign_packets_are_dropped(tmp_path):
     # late_s 0.8 ms: past the host's tolerance (half a period), before the next sample, so a delayed

@@ -178,6 +178,39 @@ def test_interrupt_leaves_a_readable_log(numerical_cfg, numerical_p_gu, tmp_path
     assert "interrupted" in kinds
 
 
+def test_skipped_rig_samples_are_logged_as_episodes_that_count_every_one(numerical_cfg, numerical_p_gu, tmp_path):
+    """A rig that takes an extra sample without a command every 7th write (as a target does while
+    a poor link's command is missing): the loop advances the virtual model over each skip, and logs
+    an episode of them as its first skip and one sum (an event costs a real-time loop ~22 us; one per
+    skip was up to ~1000 a second over a poor 10 kHz link), the sums counting every missed sample."""
+    from rig.driver import EPISODE_QUIET_S, EPISODE_SPAN_S
+    from rig.sim.rig import make_sim_rig
+    from runlog import read_json_channel
+
+    cfg = numerical_cfg("run.duration_s=2.5", "run.name=skips")
+    rig = make_sim_rig(cfg)
+    real_write, calls = rig.write, {"n": 0, "extra": 0}
+
+    def write(cmd):
+        calls["n"] += 1
+        real_write(cmd)
+        if calls["n"] % 7 == 0:
+            real_write(cmd)                            # one rig sample more: the loop never saw it
+            calls["extra"] += 1
+    rig.write = write
+    res = run_hybrid_test(cfg, tmp_path, p_gu=numerical_p_gu, rig=rig)
+    assert res.stop_reason == "completed", res.message
+    skips = [m for _, m in read_json_channel(res.log_path, "/events") if m["kind"] == "skip"]
+    firsts = [m for m in skips if "skips" not in m["data"]]
+    sums = [m for m in skips if "skips" in m["data"]]
+    assert all(m["data"]["missed"] == 1 for m in firsts), firsts
+    missed = len(firsts) + sum(m["data"]["missed"] - 1 for m in sums)   # a sum counts its first too
+    assert calls["extra"] - 1 <= missed <= calls["extra"], (missed, calls)   # (the last write's: never read)
+    assert sum(m["data"]["skips"] for m in sums) + len(firsts) - len(sums) == missed
+    assert 2 <= len(skips) <= 2 * (math.ceil(cfg.run.duration_s / EPISODE_SPAN_S) + 2) < calls["extra"], skips
+    assert EPISODE_QUIET_S * 7 < 1                        # (the quiet period never ends an episode here)
+
+
 def test_divergence_is_stopped_and_logged(numerical_cfg, numerical_p_gu, tmp_path):
     from runlog import read_json_channel
     cfg = numerical_cfg("supervisor.enabled=false", "run.duration_s=10", "run.divergence_gap_m=0.005")

@@ -49,8 +49,8 @@ import time
 
 import numpy as np
 
-from rig.driver import (Command, DriverError, Lifecycle, LifecycleError, Measurement, RigDriver,
-                            SafetyStop, Status)
+from rig.driver import (Command, DriverError, Episode, Lifecycle, LifecycleError, Measurement, RigDriver,
+                            SafetyStop, Status, episode_samples)
 from rig.hil import protocol as P
 from rig.hil.protocol import MsgType, ProtocolError, Result, TargetState, Trip
 from rig.pacing import BlockArray
@@ -189,8 +189,9 @@ class UdpRigDriver(RigDriver):
         self._version_error: ProtocolError | None = None
         self._refused_recent = False
         self._lost_consec = 0
-        self._late_run = 0                         # measurements late in a row (an episode of hil.late)
-        self._late_worst_ns = 0
+        self._late = Episode()                    # late measurements (hil.late)
+        self._episode_quiet = self._episode_span = 1   # [samples] (set by the handshake from dt)
+        self._lost = Episode()                    # ticks without a new measurement (hil.lost)
         self._target_lost = False
         self._rejoin = False                       # the target may have projected or held: rejoin slowly
         self._rejoin_first = False
@@ -309,16 +310,11 @@ class UdpRigDriver(RigDriver):
             due = self._anchor_t + (s - self._anchor_s) * self._dt_ns + self._tol_ns
             if t_rx > due:                           # an episode of late ones: its first, then its sum
                 c["late"] += 1
-                if not self._late_run:
+                if self._late.hit(s, t_rx - due):
                     self._event("hil.late", f"measurement of sample {s} arrived {(t_rx - due) * 1e-3:.0f} us "
                                             f"after its deadline")
-                self._late_run += 1
-                self._late_worst_ns = max(self._late_worst_ns, t_rx - due)
-            elif self._late_run:
-                if self._late_run > 1:
-                    self._event("hil.late", f"{self._late_run} measurements in a row arrived late, up to sample "
-                                            f"{s - 1} (worst {self._late_worst_ns * 1e-3:.0f} us after its deadline)")
-                self._late_run = self._late_worst_ns = 0
+            if self._late.n and self._late.over(s, self._episode_quiet, self._episode_span):
+                self._sum_late()
         if echo_t_ns and echo_seq != self._last_echo:
             self._last_echo = echo_seq
             rtt = t_rx - echo_t_ns - echo_dwell_ns
@@ -485,6 +481,7 @@ class UdpRigDriver(RigDriver):
                               + ", ".join(f"{v} ({k})" for k, v in P.TIMINGS.items()))
         self.stepped = h.timing == P.TIMING_STEPPED
         self.dt = h.dt_ns * 1e-9
+        self._episode_quiet, self._episode_span = episode_samples(self.dt)   # [samples]
         self.n_iface = int(h.n_iface)
         self._dt_ns = int(h.dt_ns)
         if not self._max_lost_given:     # the outage limit in ticks: 50 ticks are only 5 ms at 10 kHz
@@ -525,7 +522,21 @@ class UdpRigDriver(RigDriver):
         self._fresh = True
         self._event("hil.enable", f"drive enabled from sample {ack.sample}")
 
+    def _sum_late(self) -> None:
+        n, a, b, worst, _, runs, longest = self._late.take()
+        if n > 1:
+            self._event("hil.late", f"{n} measurements arrived late between samples {a} and {b} ({runs} run(s), "
+                                    f"the longest {longest} in a row; worst {worst * 1e-3:.0f} us after its deadline)")
+
+    def _sum_lost(self) -> None:
+        n, a, b, _, _, runs, longest = self._lost.take()
+        if n > 1:
+            self._event("hil.lost", f"{n} ticks without a new measurement between samples {a} and {b} "
+                                    f"({runs} run(s), the longest {longest} in a row)")
+
     def _on_deactivate(self) -> None:
+        self._sum_late()                                # open episodes go on record now
+        self._sum_lost()
         self._enabled_from = None
         if self.sock is None:
             return
@@ -658,10 +669,9 @@ class UdpRigDriver(RigDriver):
             self._use(msg, stale=False)
             self._anchor_t, self._anchor_s = self._rx_t, msg.sample
             lost = self._lost_consec
+            if self._lost.n and self._lost.over(msg.sample, self._episode_quiet, self._episode_span):
+                self._sum_lost()
             if lost or msg.sample > used + 1 or msg.status & _HELD:     # a gap: the next commands rejoin
-                if lost > 1:
-                    self._event("hil.lost", f"{lost} ticks in a row without a new measurement, ended by sample "
-                                            f"{msg.sample}")
                 gap = msg.sample - used + lost
                 self._rejoin, self._rejoin_first = True, True
                 self._rejoin_left = max(self._rejoin_left, 2 * gap + 1)
@@ -682,7 +692,7 @@ class UdpRigDriver(RigDriver):
         m = self._meas
         m.status |= _STALE
         m.t += self.dt
-        if self._lost_consec == 1:                  # the first of an episode; the next sample sums it up
+        if self._lost.hit(used + self._lost_consec):   # the first of an episode; its end sums it up
             self._event("hil.lost", f"no new measurement by the deadline: repeated sample {used} (STALE)")
         now = self.clock()
         silent = (now - self._t_last_rx) * 1e-9
