@@ -349,7 +349,7 @@ def test_scattered_late_measurements_are_few_events_that_count_every_one(tmp_pat
 def test_garbage_duplicates_reordering_and_foreign_packets_are_dropped(tmp_path):
     # late_s 0.8 ms: past the host's tolerance (half a period), before the next sample, so a delayed
     # measurement is counted late (delayed by 3 ms it came after newer ones: reordered, and the late
-    # count rested on the machine's jitter; 0 in 2 of 12 runs on a noisy VM)
+    # count rested on the machine's jitter; 0 in 3 of 12 runs on a noisy VM)
     faults = sets("target.faults.garbage=0.05", "target.faults.foreign=0.05", "target.faults.dup=0.05",
                   "target.faults.reorder=0.05", "target.faults.late=0.02", "target.faults.late_s=0.0008",
                   "target.faults.seed=3")
