@@ -60,7 +60,7 @@ from typing import Any
 import numpy as np
 
 __all__ = [
-    "FRAME", "JSON_HEAD", "CDR_HEADER",
+    "FRAME", "JSON_HEAD", "CDR_HEADER", "CDR_LE", "MAGIC", "MESSAGE_HEAD", "tick_record",
     "K_CONFIG", "K_TICKS", "K_CHANNEL", "K_JSON", "K_ATTACH", "K_META", "K_END",
     "FrameReader", "McapFile", "compressor", "lower_priority", "software_metadata", "child_main",
 ]
@@ -143,7 +143,18 @@ YIELD_ROWS = 128
 _yield = getattr(os, "sched_yield", lambda: None)
 
 MAGIC = b"\x89MCAP0\r\n"
-_MSG_HEAD = struct.Struct("<BQHIQQ")   # opcode 0x05, record length, channel id, sequence, log_time, publish_time
+#: the head of a Message record (MCAP specification: opcode 0x05, record length, channel_id, sequence,
+#: log_time, publish_time), then the message data; packed, 31 bytes (the reader parses the same layout)
+MESSAGE_HEAD = [("op", "u1"), ("len", "<u8"), ("ch", "<u2"), ("seq", "<u4"), ("lt", "<u8"), ("pt", "<u8")]
+_MESSAGE_HEAD = np.dtype(MESSAGE_HEAD)
+CDR_LE = int.from_bytes(CDR_HEADER, "little")  # the CDR header read as one little-endian u32
+
+
+def tick_record(width: int) -> np.dtype:
+    """A Message record whose data is a CDR tick of ``width`` float64 (packed: no padding)."""
+    return np.dtype(MESSAGE_HEAD + [("cdr", "<u4"), ("v", "<f8", (width,))])
+
+
 _CHUNK_HEAD = struct.Struct("<BQQQQI")  # opcode 0x06, record length, message start/end time, uncompressed size, crc
 _INDEX_HEAD = struct.Struct("<BQHI")    # opcode 0x07, record length, channel id, byte length of the entries
 _U32, _U64 = struct.Struct("<I"), struct.Struct("<Q")
@@ -354,7 +365,8 @@ class McapFile:
         """One message of channel ``cid`` (``publish_time = log_time`` [ns])."""
         seq = self._counted(cid, 1, log_time, log_time) & 0xFFFFFFFF
         off = self._c_size
-        self._append(_MSG_HEAD.pack(0x05, 2 + 4 + 8 + 8 + len(data), cid, seq, log_time, log_time) + data)
+        head = np.array((0x05, _MESSAGE_HEAD.itemsize - 9 + len(data), cid, seq, log_time, log_time), _MESSAGE_HEAD)
+        self._append(head.tobytes() + data)
         self._c_index.setdefault(cid, []).append(np.array([[log_time, off]], np.uint64))
         if self._c_size >= self.chunk_size:
             self._close_chunk()
@@ -362,11 +374,9 @@ class McapFile:
     def _tick_block(self, cid: int, width: int) -> np.ndarray:
         block = self._tick_blocks.get(cid)
         if block is None or block.dtype["v"].shape != (width,):
-            dt = np.dtype([("op", "u1"), ("len", "<u8"), ("ch", "<u2"), ("seq", "<u4"), ("lt", "<u8"), ("pt", "<u8"),
-                           ("cdr", "u1", (len(CDR_HEADER),)), ("v", "<f8", (width,))])   # packed: no padding
+            dt = tick_record(width)
             block = np.zeros(YIELD_ROWS, dt)
-            block["op"], block["len"], block["ch"] = 0x05, dt.itemsize - 9, cid
-            block["cdr"] = np.frombuffer(CDR_HEADER, np.uint8)
+            block["op"], block["len"], block["ch"], block["cdr"] = 0x05, dt.itemsize - 9, cid, CDR_LE
             self._tick_blocks[cid] = block
         return block
 

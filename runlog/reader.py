@@ -44,6 +44,7 @@ import numpy as np
 from mcap.opcode import Opcode
 from numpy.lib.stride_tricks import sliding_window_view
 
+from runlog.child import CDR_HEADER, CDR_LE, MAGIC, MESSAGE_HEAD, tick_record
 from runlog.fields import DEFAULT_TOPIC, Field, parse_schema
 
 __all__ = [
@@ -57,8 +58,6 @@ __all__ = [
     "read_metadata",
 ]
 
-MCAP_MAGIC = b"\x89MCAP0\r\n"
-CDR_HEADER = b"\x00\x01\x00\x00"  # CDR_LE encapsulation, options 0
 
 
 class NotMcapError(ValueError):
@@ -123,18 +122,11 @@ class LogContents:
         return next((c for c in self.channels.values() if c.topic == name), None)
 
 
-# The head of a Message record (MCAP specification: opcode, record length,
-# channel_id, sequence, log_time, publish_time), then the message data.
+# The head of any record (opcode, record length), and of a Message record (the writer's layout,
+# runlog.child.MESSAGE_HEAD), then the message data.
 _HEAD = np.dtype([("op", "u1"), ("len", "<u8")])
-_MESSAGE_HEAD = [("op", "u1"), ("len", "<u8"), ("ch", "<u2"), ("seq", "<u4"), ("lt", "<u8"), ("pt", "<u8")]
-_MESSAGE_HEAD_SIZE = np.dtype(_MESSAGE_HEAD).itemsize  # 31 bytes
+_MESSAGE_HEAD_SIZE = np.dtype(MESSAGE_HEAD).itemsize  # 31 bytes
 _OP_MESSAGE = int(Opcode.MESSAGE)
-_CDR_LE = int(np.frombuffer(CDR_HEADER, "<u4")[0])
-
-
-def _tick_record(width: int) -> np.dtype:
-    """A Message record whose data is a CDR tick of ``width`` float64."""
-    return np.dtype(_MESSAGE_HEAD + [("cdr", "<u4"), ("v", "<f8", (width,))])
 
 
 def read_log(path: str | os.PathLike, topic: str = DEFAULT_TOPIC, *, ticks: bool = True) -> LogContents:
@@ -244,7 +236,7 @@ class _Reader:
 
     def read(self) -> LogContents:
         with open(self.path, "rb") as f:
-            if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+            if f.read(len(MAGIC)) != MAGIC:
                 raise NotMcapError(f"{self.path} is not an MCAP file (bad magic)")
             try:
                 reader = self._indexed_reader(f)
@@ -264,8 +256,8 @@ class _Reader:
         """A ``SeekingReader`` of a finished file whose summary indexes its messages, else None."""
         from mcap.reader import make_reader
 
-        f.seek(-len(MCAP_MAGIC), io.SEEK_END)
-        if f.tell() < len(MCAP_MAGIC) or f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+        f.seek(-len(MAGIC), io.SEEK_END)
+        if f.tell() < len(MAGIC) or f.read(len(MAGIC)) != MAGIC:
             return None  # no closing magic: the writer did not finish
         f.seek(0)
         try:
@@ -417,7 +409,7 @@ class _Reader:
         if ch.topic == self.topic and self.tick_cid is None and senc == "ros2msg" and ch.message_encoding == "cdr":
             self.tick_cid = ch.id
             self.width = sum(f.size for f in parse_schema(sdata.decode()))
-            self.tick_dtype = _tick_record(self.width)
+            self.tick_dtype = tick_record(self.width)
 
     def _on_message(self, msg: Any) -> None:
         """One message parsed by mcap (outside chunks, or not covered by a message index)."""
@@ -538,7 +530,7 @@ class _Reader:
         rec = sliding_window_view(u8, dt.itemsize)[o].view(dt)[:, 0]
         if np.any(rec["ch"] != self.tick_cid):
             raise NotMcapError(f"{self.path}: the tick message index points at another channel")
-        if np.any(rec["cdr"] != _CDR_LE):
+        if np.any(rec["cdr"] != CDR_LE):
             raise NotMcapError(f"{self.path}: tick payload is not little-endian CDR")
         self.tick_blocks.append(np.ascontiguousarray(rec["v"].T))  # transposed while the chunk is in cache
 
