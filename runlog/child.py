@@ -245,13 +245,11 @@ class McapFile:
         self.chunk_size = max(1, int(chunk_size))
         self._schemas: list[Any] = []
         self._channels: list[Any] = []
-        self._seq: dict[int, int] = {}
-        self.channel_message_counts: dict[int, int] = {}
+        self.channel_message_counts: dict[int, int] = {}   # also each channel's last sequence number
         self._chunk_indexes: list[Any] = []
         self._attachment_indexes: list[Any] = []
         self._metadata_indexes: list[Any] = []
-        self.message_count = 0
-        self._t_min, self._t_max = -1, 0  # log times of the file's messages [ns] (-1: none yet)
+        self._t_min, self._t_max = -1, 0  # log times of the file's messages [ns] (-1: none yet), chunk by chunk
         self._tick_blocks: dict[int, np.ndarray] = {}
         self.seconds = 0.0  # time spent adding tick rows, compression and file writes included [s]
         self._new_chunk()
@@ -290,12 +288,6 @@ class McapFile:
             if out:
                 self._c_out.append(out)
 
-    def _times(self, t0: int, t1: int) -> None:
-        if self._c_t0 < 0 or t0 < self._c_t0:
-            self._c_t0 = t0
-        if t1 > self._c_t1:
-            self._c_t1 = t1
-
     def _close_chunk(self) -> None:
         """Write the open chunk and its message indexes (one system call); start a new chunk."""
         from mcap.records import ChunkIndex
@@ -306,6 +298,10 @@ class McapFile:
             self._c_out.append(self._c_comp.flush())
         data = b"".join(self._c_out)
         name = self.compression.encode()
+        if self._c_t0 >= 0:                    # the chunk holds messages
+            if self._t_min < 0 or self._c_t0 < self._t_min:
+                self._t_min = self._c_t0
+            self._t_max = max(self._t_max, self._c_t1)
         t0, t1 = max(self._c_t0, 0), self._c_t1
         length = 8 + 8 + 8 + 4 + 4 + len(name) + 8 + len(data)
         head = (_CHUNK_HEAD.pack(0x06, length, t0, t1, self._c_size, self._c_crc)
@@ -328,15 +324,12 @@ class McapFile:
 
     def _counted(self, cid: int, n: int, t0: int, t1: int) -> int:
         """Count ``n`` messages of channel ``cid`` between log times ``t0`` and ``t1``; the first sequence."""
-        seq = self._seq[cid]
-        self._seq[cid] = seq + n
-        self.channel_message_counts[cid] += n
-        self.message_count += n
-        self._times(t0, t1)
-        if self._t_min < 0 or t0 < self._t_min:
-            self._t_min = t0
-        if t1 > self._t_max:
-            self._t_max = t1
+        seq = self.channel_message_counts[cid]
+        self.channel_message_counts[cid] = seq + n
+        if self._c_t0 < 0 or t0 < self._c_t0:
+            self._c_t0 = t0
+        if t1 > self._c_t1:
+            self._c_t1 = t1
         return seq + 1
 
     # -- records ---------------------------------------------------------------
@@ -356,7 +349,6 @@ class McapFile:
         c = Channel(id=len(self._channels) + 1, schema_id=schema_id, topic=topic,
                     message_encoding=message_encoding, metadata={})
         self._channels.append(c)
-        self._seq[c.id] = 0
         self.channel_message_counts[c.id] = 0
         self._append(_record(c))
         return c.id
@@ -399,14 +391,14 @@ class McapFile:
         with np.errstate(invalid="ignore", over="ignore"):
             lt = np.where(np.isfinite(t) & (t > 0), np.rint(t * 1e9), 0.0)
         lt = np.minimum(lt, 1.8e19).astype(np.uint64)
-        seq1 = self._seq[cid] + 1
         i = 0
         while i < n:
             room = self.chunk_size - self._c_size
             k = min(YIELD_ROWS, n - i, max(1, -(-room // size)))
             b = block[:k]
             times = lt[i : i + k]
-            b["seq"] = (np.arange(seq1 + i, seq1 + i + k, dtype=np.uint64) & 0xFFFFFFFF)
+            seq = self._counted(cid, k, int(times.min()), int(times.max()))
+            b["seq"] = np.arange(seq, seq + k, dtype=np.uint64) & 0xFFFFFFFF
             b["lt"] = times
             b["pt"] = times
             b["v"] = rows[i : i + k]
@@ -414,7 +406,6 @@ class McapFile:
             index[:, 0] = times
             index[:, 1] = np.arange(self._c_size, self._c_size + k * size, size, dtype=np.uint64)
             self._c_index.setdefault(cid, []).append(index)
-            self._counted(cid, k, int(times.min()), int(times.max()))
             self._append(b.tobytes())
             i += k
             if self._c_size >= self.chunk_size:
@@ -454,7 +445,7 @@ class McapFile:
             (Opcode.SCHEMA, [_record(s) for s in self._schemas]),
             (Opcode.CHANNEL, [_record(c) for c in self._channels]),
             (Opcode.STATISTICS, [_record(Statistics(
-                message_count=self.message_count, schema_count=len(self._schemas),
+                message_count=sum(self.channel_message_counts.values()), schema_count=len(self._schemas),
                 channel_count=len(self._channels), attachment_count=len(self._attachment_indexes),
                 metadata_count=len(self._metadata_indexes), chunk_count=len(self._chunk_indexes),
                 message_start_time=max(self._t_min, 0), message_end_time=self._t_max,
