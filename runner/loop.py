@@ -474,7 +474,7 @@ def _run_phase_python(rig, cmd, ctrl, rows: _Rows, pacer, n_ticks, stats, cfg: T
                                + (f"; adaptation held for {held} tick(s)" if held else ""),
                                missed=missed, hold_ticks=held)
             elif skips.n and skips.over(ctrl.k, quiet, span):
-                _sum_skips(skips, rows, m.t, dt)
+                _sum_skips(skips, rows, m.t)
             t_prev = m.t
             if m.status & held_flag:           # the rig held its demand (our command was late)
                 ctrl.hold_adaptation()
@@ -506,7 +506,7 @@ def _run_phase_python(rig, cmd, ctrl, rows: _Rows, pacer, n_ticks, stats, cfg: T
         stats["loop_s"] += perf() - t_phase
         if skips.n:                            # the open episode on record; a broken log must not mask
             try:                               # what ended the phase
-                _sum_skips(skips, rows, t_prev if math.isfinite(t_prev) else 0.0, dt)
+                _sum_skips(skips, rows, t_prev if math.isfinite(t_prev) else 0.0)
             except Exception:                  # noqa: BLE001
                 pass
         stats["loop_ticks"] += i + 1
@@ -514,7 +514,7 @@ def _run_phase_python(rig, cmd, ctrl, rows: _Rows, pacer, n_ticks, stats, cfg: T
         stats["demand_held_ticks"] += n_held_demand
 
 
-def _sum_skips(skips: Episode, rows: _Rows, t: float, dt: float) -> None:
+def _sum_skips(skips: Episode, rows: _Rows, t: float) -> None:
     """The sum of an episode of skipped rig samples, after its first (logged as it happened)."""
     n, a, b, worst, total, _, _ = skips.take()
     if n > 1:
