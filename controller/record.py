@@ -71,7 +71,7 @@ TICK_FIELDS: tuple[TickField, ...] = (
               when="passivity"),
     TickField("status", "1", "-", "rig status flags (rig.driver.Status)"),
     TickField("lateness", "1", "s", "tick start minus its deadline (real time only)"),
-    TickField("compute_time", "1", "s", "time from tick start to command written"),
+    TickField("compute_time", "1", "s", "time from the tick's measurement in hand to its command written"),
 )
 
 

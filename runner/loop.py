@@ -458,8 +458,8 @@ def _run_phase_python(rig, cmd, ctrl, rows: _Rows, pacer, n_ticks, stats, cfg: T
                     rows.event(rig.read().t, "overrun", f"tick {lateness * 1e6:.0f} us late: "
                                f"{timing.skipped} deadline(s) skipped, no catch-up burst",
                                skipped=timing.skipped, lateness_s=lateness)
-            t0 = perf()
-            m = read()
+            m = read()                         # a HIL target's sample: waits for it (the clock master)
+            t0 = perf()                        # the tick's compute starts with its measurement in hand
             if m.status & stale_flag:          # no new sample in time: hold the demand
                 write(cmd)
                 n_stale += 1

@@ -211,6 +211,38 @@ def test_skipped_rig_samples_are_logged_as_episodes_that_count_every_one(numeric
     assert EPISODE_QUIET_S * 7 < 1                        # (the quiet period never ends an episode here)
 
 
+def test_compute_time_leaves_out_the_wait_for_the_rigs_sample(numerical_cfg, numerical_p_gu, tmp_path):
+    """A rig whose read() waits for its next sample (as a HIL driver waits 1 ms for the target, its
+    clock master): the logged compute_time is the tick's own work, from its measurement in hand to
+    the command written, not the wait (with the wait in it every tick would log over 1 ms)."""
+    import time
+    from rig.sim.rig import make_sim_rig
+    from runlog import read_ticks
+
+    cfg = numerical_cfg("run.duration_s=0.2", "run.name=waits")
+    rig = make_sim_rig(cfg)
+    real_read, real_write = rig.read, rig.write
+    fresh = {"after_write": False}
+
+    def read():
+        if fresh["after_write"]:
+            fresh["after_write"] = False
+            time.sleep(1e-3)                         # the next sample comes
+        return real_read()
+
+    def write(cmd):
+        real_write(cmd)
+        fresh["after_write"] = True
+    rig.read, rig.write = read, write
+    res = run_hybrid_test(cfg, tmp_path, p_gu=numerical_p_gu, rig=rig)
+    assert res.stop_reason == "completed", res.message
+    ticks = read_ticks(res.log_path)
+    adapt = ticks["phase"] == ticks["phase"].max()
+    c = ticks["compute_time"][adapt]
+    assert c.size >= 150 and np.all(c > 0.0), c.size
+    assert np.median(c) < 0.5e-3, np.percentile(c, [50, 90, 99])
+
+
 def test_divergence_is_stopped_and_logged(numerical_cfg, numerical_p_gu, tmp_path):
     from runlog import read_json_channel
     cfg = numerical_cfg("supervisor.enabled=false", "run.duration_s=10", "run.divergence_gap_m=0.005")
