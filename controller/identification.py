@@ -183,6 +183,11 @@ def scale_response(P_gu, n_omega, n_iface, gain, phase_rad):
     return p_gu_from_response(H * (float(gain) * np.exp(1j * float(phase_rad))))
 
 
+#: the largest share of an identification's record (or of a re-identification's segment) that may be
+#: missing, i.e. lost or superseded on a real-time link; the fit uses the samples that came
+MAX_MISSING = 0.1
+
+
 class HarmonicIdentifier:
     """Online harmonic-probing identification of ``P_gu`` (see module docstring).
 
@@ -319,7 +324,7 @@ class HarmonicIdentifier:
         return u
 
     #: the largest fraction of record samples that may be missing (lost on a real-time link)
-    MAX_MISSING = 0.1
+    MAX_MISSING = MAX_MISSING
 
     def record(self, k, gap, y_exp=None):
         """Store the gap (and the measured displacement) of tick ``k`` if it falls in a record window.

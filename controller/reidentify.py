@@ -56,7 +56,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from controller.identification import _lstsq_fit, p_gu_from_response
+from controller.identification import MAX_MISSING, _lstsq_fit, p_gu_from_response
 from testconfig.schema import Reidentify as _Section   # the defaults and ranges are written there once
 
 __all__ = ["ReidentifyParams", "ReIdentifier", "fit_segments", "WATCHING", "PROBING", "FIT_DUE", "DONE",
@@ -251,10 +251,6 @@ class ReIdentifier:
         self._pmin[:] = np.inf
         self.notify = True
         return P, info
-
-
-#: the largest share of a segment's record that may be missing
-MAX_MISSING = 0.1
 
 
 def fit_segments(rec: np.ndarray, k0: int, n_segment: int, n_settle: int, dt: float, omegas: np.ndarray,
