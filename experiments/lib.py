@@ -36,7 +36,7 @@ from tickjit import JitError
 
 __all__ = ["experiment_parser", "experiment_setup", "make_config", "RunSpec", "run_all", "Progress",
            "write_summary", "md_table", "report", "fail", "n_jobs_for", "adaptation_ticks", "block_reduce",
-           "save_figure", "rel"]
+           "save_figure", "render_figures", "rel"]
 
 
 # --------------------------------------------------------------------------- command line and configuration
@@ -356,6 +356,36 @@ def report(paths, t_start: float | None = None) -> None:
         print(f"wrote {f}")
     if t_start is not None:
         print(f"wall time {time.perf_counter() - t_start:.1f} s")
+
+
+#: the jobs of :func:`render_figures`, set only in its worker processes (by their initializer)
+_figure_jobs: list = []
+
+
+def _set_figure_jobs(jobs) -> None:
+    global _figure_jobs
+    _figure_jobs = jobs
+
+
+def _render_one(i: int) -> list[pathlib.Path]:
+    return list(_figure_jobs[i]())
+
+
+def render_figures(jobs, n_jobs: int) -> list[pathlib.Path]:
+    """Draw the figures: each job a callable without arguments that writes its figure(s) and returns their paths.
+
+    With ``n_jobs > 1`` the jobs run in that many forked processes, each drawing a figure on a core
+    of its own (matplotlib draws in one thread; a study's figures took a quarter of its wall time
+    one after the other). The jobs are handed over by fork, not pickled: closures over the plotted
+    data work, and the data is shared, not copied. Returns the paths in the order of ``jobs``; an
+    exception in a job is raised here.
+    """
+    jobs = list(jobs)
+    if n_jobs <= 1 or len(jobs) <= 1 or "fork" not in mp.get_all_start_methods():
+        return [p for job in jobs for p in job()]
+    with cf.ProcessPoolExecutor(min(n_jobs, len(jobs)), mp_context=mp.get_context("fork"),
+                                initializer=_set_figure_jobs, initargs=(jobs,)) as pool:
+        return [p for paths in pool.map(_render_one, range(len(jobs))) for p in paths]
 
 
 def save_figure(fig, path: pathlib.Path, dpi: int = 100) -> pathlib.Path:

@@ -31,7 +31,8 @@ from controller.identification import response_from_p_gu  # noqa: E402
 from controller.plants import lumped_mass_gap_response  # noqa: E402
 from controller.reference import reference_metrics_joined  # noqa: E402
 from experiments.lib import (Progress, RunSpec, block_reduce, experiment_parser, experiment_setup,  # noqa: E402
-                             fail, make_config, n_jobs_for, report, run_all, save_figure, write_summary)
+                             fail, make_config, n_jobs_for, render_figures, report, run_all, save_figure,
+                             write_summary)
 from runner.build import p_gu_of, save_p_gu  # noqa: E402
 from runner.metrics import FINAL_PERIODS  # noqa: E402
 
@@ -85,7 +86,8 @@ def run_plan(cfg) -> list[tuple[str, dict, dict]]:
     return plan
 
 
-def make_figures(out: pathlib.Path, results: dict, plan, ref, cfg: dict) -> list[pathlib.Path]:
+def make_figures(out: pathlib.Path, results: dict, plan, ref, cfg: dict, n_jobs: int = 1) -> list[pathlib.Path]:
+    """Figs. 5 and 6 of the paper for our runs (on ``n_jobs`` cores: :func:`experiments.lib.render_figures`)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -100,7 +102,6 @@ def make_figures(out: pathlib.Path, results: dict, plan, ref, cfg: dict) -> list
             sel = d["phase"] == 1
             data[name] = {k: v[sel] for k, v in d.items()}
             data[name]["t"] = data[name]["t"] - data[name]["t"][0]
-    figs = []
 
     def runs_of(key):
         rows = []
@@ -111,47 +112,52 @@ def make_figures(out: pathlib.Path, results: dict, plan, ref, cfg: dict) -> list
 
     sym = {"da_mu_down": r"$\Delta_\downarrow a_\mu$", "da_gamma_up": r"$\Delta_\uparrow a_\gamma$",
            "p_lim": r"$P_{lim}$ [W]"}
-    # Fig. 5: the adaptation gain for the three sweeps
-    fig, axes = plt.subplots(3, 1, figsize=(8, 9), sharex=True)
-    for ax, key in zip(axes, SWEEPS):
-        for val, name in runs_of(key):
-            if name in data:
-                tt, mu = block_reduce(data[name]["t"], data[name]["mu"], period, np.min)
-                ax.plot(tt, np.maximum(mu, 1e-6), label=f"{sym[key]} = {val:g}")
-        ax.set_ylabel(r"$\mu$ [1/s] (floor 1e-6)")
-        ax.set_yscale("log")
-        ax.legend(fontsize=8)
-        ax.grid(True, alpha=0.3)
-        ax.set_title(f"adaptation gain, sweep of {sym[key]} (others as Table 2)", fontsize=9)
-    axes[-1].set_xlabel("time in adaptation phase [s]")
-    figs.append(save_figure(fig, out / "fig5_adaptation_gain.png", dpi=110))
-    # Fig. 6: leakage, power inflow, energy inflow and gap envelope for the Delta_down a_mu sweep
-    fig, axes = plt.subplots(4, 1, figsize=(8, 11), sharex=True)
-    for val, name in runs_of("da_mu_down"):
-        if name not in data:
-            continue
-        d = data[name]
-        lab = f"{sym['da_mu_down']} = {val:g}"
-        axes[0].plot(*block_reduce(d["t"], d["nu"], period, np.min), label=lab)
-        axes[1].plot(*block_reduce(d["t"], d["power_in"] / ref.p_max, period, np.min), label=lab)
-        axes[2].plot(d["t"][::period], d["energy_in"][::period] / ref.e_max, label=lab)
-        axes[3].semilogy(*block_reduce(d["t"], np.abs(d["gap"].reshape(len(d["t"]), -1)[:, 0]) / ref.y_amp,
-                                   period, np.max), label=lab)
-    if "unsupervised" in data:
-        d = data["unsupervised"]
-        axes[3].semilogy(*block_reduce(d["t"], np.abs(d["gap"].reshape(len(d["t"]), -1)[:, 0]) / ref.y_amp,
-                                   period, np.max), "k--", label="unsupervised")
-    axes[0].set_ylabel(r"leakage $\nu$ (min per period)")
-    axes[1].set_ylabel(r"$P_{in}^{ACT} / P^{REF}_{in,max}$")
-    axes[1].axhline(cfg.supervisor.p_lim / ref.p_max, color="r", lw=0.8, ls=":", label=r"$P_{lim}$")
-    axes[2].set_ylabel(r"$E_{in}^{ACT} / E^{REF}_{max}$")
-    axes[3].set_ylabel(r"envelope $|g| / y^{REF}_{amp}$")
-    axes[3].set_xlabel("time in adaptation phase [s]")
-    for ax in axes:
-        ax.grid(True, alpha=0.3)
-        ax.legend(fontsize=7)
-    figs.append(save_figure(fig, out / "fig6_power_and_gap.png", dpi=110))
-    return figs
+
+    def fig5():
+        """The adaptation gain for the three sweeps."""
+        fig, axes = plt.subplots(3, 1, figsize=(8, 9), sharex=True)
+        for ax, key in zip(axes, SWEEPS):
+            for val, name in runs_of(key):
+                if name in data:
+                    tt, mu = block_reduce(data[name]["t"], data[name]["mu"], period, np.min)
+                    ax.plot(tt, np.maximum(mu, 1e-6), label=f"{sym[key]} = {val:g}")
+            ax.set_ylabel(r"$\mu$ [1/s] (floor 1e-6)")
+            ax.set_yscale("log")
+            ax.legend(fontsize=8)
+            ax.grid(True, alpha=0.3)
+            ax.set_title(f"adaptation gain, sweep of {sym[key]} (others as Table 2)", fontsize=9)
+        axes[-1].set_xlabel("time in adaptation phase [s]")
+        return [save_figure(fig, out / "fig5_adaptation_gain.png", dpi=110)]
+
+    def fig6():
+        """Leakage, power inflow, energy inflow and gap envelope for the Delta_down a_mu sweep."""
+        fig, axes = plt.subplots(4, 1, figsize=(8, 11), sharex=True)
+        for val, name in runs_of("da_mu_down"):
+            if name not in data:
+                continue
+            d = data[name]
+            lab = f"{sym['da_mu_down']} = {val:g}"
+            axes[0].plot(*block_reduce(d["t"], d["nu"], period, np.min), label=lab)
+            axes[1].plot(*block_reduce(d["t"], d["power_in"] / ref.p_max, period, np.min), label=lab)
+            axes[2].plot(d["t"][::period], d["energy_in"][::period] / ref.e_max, label=lab)
+            axes[3].semilogy(*block_reduce(d["t"], np.abs(d["gap"].reshape(len(d["t"]), -1)[:, 0]) / ref.y_amp,
+                                       period, np.max), label=lab)
+        if "unsupervised" in data:
+            d = data["unsupervised"]
+            axes[3].semilogy(*block_reduce(d["t"], np.abs(d["gap"].reshape(len(d["t"]), -1)[:, 0]) / ref.y_amp,
+                                       period, np.max), "k--", label="unsupervised")
+        axes[0].set_ylabel(r"leakage $\nu$ (min per period)")
+        axes[1].set_ylabel(r"$P_{in}^{ACT} / P^{REF}_{in,max}$")
+        axes[1].axhline(cfg.supervisor.p_lim / ref.p_max, color="r", lw=0.8, ls=":", label=r"$P_{lim}$")
+        axes[2].set_ylabel(r"$E_{in}^{ACT} / E^{REF}_{max}$")
+        axes[3].set_ylabel(r"envelope $|g| / y^{REF}_{amp}$")
+        axes[3].set_xlabel("time in adaptation phase [s]")
+        for ax in axes:
+            ax.grid(True, alpha=0.3)
+            ax.legend(fontsize=7)
+        return [save_figure(fig, out / "fig6_power_and_gap.png", dpi=110)]
+
+    return render_figures([fig5, fig6], n_jobs)
 
 
 def identify(args, base: dict, cfg, out: pathlib.Path, progress: Progress) -> np.ndarray:
@@ -222,7 +228,7 @@ def main(argv=None) -> int:
              f"Adaptation phase {cfg.run.duration_s} s per run; peak gap = largest |gap| of the phase, "
              f"final gap = half the peak-to-peak gap over the last {FINAL_PERIODS} excitation periods "
              "(runner.metrics); energy outflow = -min E_in.")
-    figs = make_figures(out, results, plan, ref, cfg)
+    figs = make_figures(out, results, plan, ref, cfg, n_jobs_for(args))
     md, js = write_summary(out, rows, cols, "Numerical study (paper section 4, Tables 1-2)", notes, extra={
         "reference": {"y_amp_m": ref.y_amp, "p_max_w": ref.p_max, "e_max_j": ref.e_max},
         "identification": ident, "config": str(BASE_CONFIG)})

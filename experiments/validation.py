@@ -37,8 +37,8 @@ if str(ROOT) not in sys.path:
 import numpy as np  # noqa: E402
 
 from experiments.lib import (Progress, RunSpec, block_reduce, experiment_parser, experiment_setup,  # noqa: E402
-                             fail, make_config, md_table, n_jobs_for, report, run_all, save_figure,
-                             write_summary)
+                             fail, make_config, md_table, n_jobs_for, render_figures, report, run_all,
+                             save_figure, write_summary)
 from experiments.lib import adaptation_ticks as _adaptation_ticks  # noqa: E402
 from runner.build import save_p_gu  # noqa: E402
 from runner.metrics import FINAL_PERIODS, GROWTH_FACTOR, STABLE_TAIL_S, demand_limit, y_amp_vir  # noqa: E402
@@ -149,13 +149,15 @@ def p_in_noise(d: dict, cfg, cutoffs=CUTOFFS_HZ, seconds: float = 4.0) -> list[d
 
 
 # --------------------------------------------------------------------------- figures
-def make_figures(out: pathlib.Path, data: dict, cases: list, extra: dict) -> list[pathlib.Path]:
-    """Figs. 9-13 of the paper for our runs, and the gap-rate figure. ``data[name] = (ticks, cfg)``."""
+def make_figures(out: pathlib.Path, data: dict, cases: list, extra: dict, n_jobs: int = 1) -> list[pathlib.Path]:
+    """Figs. 9-13 of the paper for our runs, and the gap-rate figure. ``data[name] = (ticks, cfg)``.
+
+    On ``n_jobs`` cores (:func:`experiments.lib.render_figures`), a figure per job.
+    """
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    figs = []
     nrow = len(cases)
 
     def learning(ax, name, **kw):
@@ -179,9 +181,8 @@ def make_figures(out: pathlib.Path, data: dict, cases: list, extra: dict) -> lis
     def title(case):
         return f"{case['frequency_hz']:g} Hz, {case['amplitude_n']:g} N, " + r"$\mu_{init}$" + f" = {case['mu_init']:g}/s"
 
-    # Fig. 9 (unsupervised) and Fig. 13 (supervised): learning curve, synchronization early and late
-    for fig_name, mode, fig_title in (("fig9_unsupervised_learning_sync.png", "unsup", "without power-flow supervision"),
-                                      ("fig13_supervised_learning_sync.png", "sup", "with power-flow supervision")):
+    def learning_sync(fig_name, mode, fig_title):
+        """Fig. 9 (unsupervised) and Fig. 13 (supervised): learning curve, synchronization early and late."""
         fig, axes = plt.subplots(nrow, 3, figsize=(13, 3.1 * nrow), squeeze=False,
                                  gridspec_kw={"width_ratios": [1.4, 1, 1]})
         for i, case in enumerate(cases):
@@ -205,11 +206,10 @@ def make_figures(out: pathlib.Path, data: dict, cases: list, extra: dict) -> lis
         axes[-1][1].set_xlabel("t [s]")
         axes[-1][2].set_xlabel("t [s]")
         fig.suptitle(f"Learning curve and interface synchronization {fig_title}", fontsize=11)
-        figs.append(save_figure(fig, out / fig_name, dpi=100))
+        return [save_figure(fig, out / fig_name, dpi=100)]
 
-    # Fig. 10 (unsupervised) and Fig. 12 (supervised): power and energy inflow to the actuation system
-    for fig_name, mode, fig_title in (("fig10_unsupervised_power_energy.png", "unsup", "without"),
-                                      ("fig12_supervised_power_energy.png", "sup", "with")):
+    def power_energy(fig_name, mode, fig_title):
+        """Fig. 10 (unsupervised) and Fig. 12 (supervised): power and energy inflow to the actuation system."""
         fig, axes = plt.subplots(nrow, 2, figsize=(12, 3.0 * nrow), squeeze=False)
         for i, case in enumerate(cases):
             name = f"{mode}_{fhz(case['frequency_hz'])}"
@@ -235,33 +235,33 @@ def make_figures(out: pathlib.Path, data: dict, cases: list, extra: dict) -> lis
         axes[-1][1].set_xlabel("time in adaptation phase [s]")
         fig.suptitle(f"Power and energy inflow to the actuation system {fig_title} power-flow supervision",
                      fontsize=11)
-        figs.append(save_figure(fig, out / fig_name, dpi=100))
+        return [save_figure(fig, out / fig_name, dpi=100)]
 
-    # Fig. 11: adaptation gain and leakage factor with supervision
-    fig, axes = plt.subplots(1, 2, figsize=(12, 3.8))
-    for case in cases:
-        name = f"sup_{fhz(case['frequency_hz'])}"
-        if name not in data:
-            continue
-        d, cfg = data[name]
-        lab = f"{case['frequency_hz']:g} Hz"
-        axes[0].plot(d["t"], d["mu"], label=lab)
-        k = max(1, per(cfg) // 20)
-        axes[1].plot(*block_reduce(d["t"], d["nu"], k, np.min), label=lab)
-    axes[0].set_ylabel(r"$\mu$ [1/s]")
-    axes[0].set_yscale("symlog", linthresh=1.0)
-    axes[1].set_ylabel(r"leakage $\nu$")
-    for ax in axes:
-        ax.set_xlabel("time in adaptation phase [s]")
-        ax.grid(True, alpha=0.3)
-        ax.legend(fontsize=8)
-        ax.set_xlim(0, 2.0)
-    fig.suptitle("Adaptation gain and leakage factor with power-flow supervision (first 2 s)", fontsize=11)
-    figs.append(save_figure(fig, out / "fig11_supervised_mu_nu.png", dpi=100))
+    def mu_nu():
+        """Fig. 11: adaptation gain and leakage factor with supervision."""
+        fig, axes = plt.subplots(1, 2, figsize=(12, 3.8))
+        for case in cases:
+            name = f"sup_{fhz(case['frequency_hz'])}"
+            if name not in data:
+                continue
+            d, cfg = data[name]
+            lab = f"{case['frequency_hz']:g} Hz"
+            axes[0].plot(d["t"], d["mu"], label=lab)
+            k = max(1, per(cfg) // 20)
+            axes[1].plot(*block_reduce(d["t"], d["nu"], k, np.min), label=lab)
+        axes[0].set_ylabel(r"$\mu$ [1/s]")
+        axes[0].set_yscale("symlog", linthresh=1.0)
+        axes[1].set_ylabel(r"leakage $\nu$")
+        for ax in axes:
+            ax.set_xlabel("time in adaptation phase [s]")
+            ax.grid(True, alpha=0.3)
+            ax.legend(fontsize=8)
+            ax.set_xlim(0, 2.0)
+        fig.suptitle("Adaptation gain and leakage factor with power-flow supervision (first 2 s)", fontsize=11)
+        return [save_figure(fig, out / "fig11_supervised_mu_nu.png", dpi=100)]
 
-    # the gap-rate estimate: mu with and without the low pass; P_in noise in steady state
-    raw = extra.get("raw_rate_name")
-    if raw and raw in data:
+    def gap_rate(raw):
+        """The gap-rate estimate: mu with and without the low pass; P_in noise in steady state."""
         ref = f"sup_{fhz(RAW_RATE_HZ)}"
         fig, axes = plt.subplots(1, 3, figsize=(15, 3.8))
         for name, lab in ((ref, f"low pass {data[ref][1].gap_rate.cutoff_hz:g} Hz"
@@ -297,8 +297,18 @@ def make_figures(out: pathlib.Path, data: dict, cases: list, extra: dict) -> lis
             axes[2].legend(fontsize=8)
         fig.suptitle(f"Gap-rate estimate at {RAW_RATE_HZ:g} Hz: differentiated gap with and without low pass",
                      fontsize=11)
-        figs.append(save_figure(fig, out / "fig_gap_rate_estimate.png", dpi=100))
-    return figs
+        return [save_figure(fig, out / "fig_gap_rate_estimate.png", dpi=100)]
+
+    jobs = [lambda a=a: learning_sync(*a) for a in (
+        ("fig9_unsupervised_learning_sync.png", "unsup", "without power-flow supervision"),
+        ("fig13_supervised_learning_sync.png", "sup", "with power-flow supervision"))]
+    jobs += [lambda a=a: power_energy(*a) for a in (("fig10_unsupervised_power_energy.png", "unsup", "without"),
+                                                    ("fig12_supervised_power_energy.png", "sup", "with"))]
+    jobs.append(mu_nu)
+    raw = extra.get("raw_rate_name")
+    if raw and raw in data:
+        jobs.append(lambda: gap_rate(raw))
+    return render_figures(jobs, n_jobs)
 
 
 # --------------------------------------------------------------------------- the runs
@@ -499,7 +509,7 @@ def main(argv=None) -> int:
     ref_name = f"sup_{fhz(RAW_RATE_HZ)}"
     noise_rows = p_in_noise(*data[ref_name]) if ref_name in data else []
     c0 = case_config(args, base, cases[0], "x")
-    figs = make_figures(out, data, cases, {"raw_rate_name": f"{ref_name}_raw_rate"})
+    figs = make_figures(out, data, cases, {"raw_rate_name": f"{ref_name}_raw_rate"}, n_jobs)
     extra = dict(identification=ident_rows, sweep=t["sweep"], unsupervised_sweep=t["unsup_sweep"],
                  gap_rate=t["raw_rate"], p_in_noise=noise_rows,
                  cases=[{k: c[k] for k in ("frequency_hz", "amplitude_n", "mu_init", "da_mu_down")} for c in cases],
