@@ -374,6 +374,16 @@ def rescued(r, m: dict) -> bool:
             and m.get("saturated_s") is None)
 
 
+def link_figures(stats: dict) -> dict:
+    """What the loop saw of its rig, as shares of the rig's samples: ticks without a new measurement
+    (lost), samples the rig took without a command in time (held), samples the loop never saw (skipped)."""
+    seen = stats.get("loop_ticks", 0) - stats.get("stale_ticks", 0)
+    samples = max(1, seen + stats.get("skipped_samples", 0))
+    return {"samples": samples, "stale_share": stats.get("stale_ticks", 0) / samples,
+            "held_share": stats.get("demand_held_ticks", 0) / samples,
+            "skipped_share": stats.get("skipped_samples", 0) / samples}
+
+
 def tables(specs: list[RunSpec], results: dict, out: pathlib.Path) -> dict[str, list[dict]]:
     """The summary's tables: main runs, the sweep, the unsupervised sweep, the gap-rate pair."""
     def log(r, rel_to=None):
@@ -392,7 +402,7 @@ def tables(specs: list[RunSpec], results: dict, out: pathlib.Path) -> dict[str, 
                               "mu_init": s.cfg.adaptation.mu_init, "da_mu_down": s.cfg.supervisor.da_mu_down,
                               "supervised": s.cfg.supervisor.enabled, "stop_reason": r.stop_reason,
                               "left_stable_regime_by": left, **m, "t_end_s": r.t_end, "message": r.message,
-                              "log": log(r)})
+                              "log": log(r), "link": link_figures(r.stats)})
         elif g == "sweep":
             t["sweep"].append({"frequency_hz": c["frequency_hz"], "da_mu_down": c["da_mu_down"],
                                "mu_init": c["mu_init"], "mu_scale": s.tags["mu_scale"], "stop_reason": r.stop_reason,
@@ -438,8 +448,26 @@ def notes(c0, sweep_s: float) -> str:
         f"Table 4's Δ↓a_μ is {TABLE4_DA_MU_DOWN:g}.")
 
 
-def sections(t: dict, ident_rows: list[dict], noise_rows: list[dict], sweep_s: float, ref_name: str) -> list[str]:
-    md = ["", "## Identification (H_u at the excitation frequency, demand → gap)", ""]
+def sections(t: dict, ident_rows: list[dict], noise_rows: list[dict], sweep_s: float, ref_name: str,
+             link: bool = False) -> list[str]:
+    md = []
+    if link:
+        rows = [{"run": r["run"], "samples": r["link"]["samples"],
+                 **{k: 100 * r["link"][k] for k in ("stale_share", "held_share", "skipped_share")},
+                 **{k: r.get(k) for k in ("violations", "final_mu", "final_gap_rel")},
+                 "budget": (r.get("violations") or 0) * r["da_mu_down"] if r.get("supervised", True) else None}
+                for r in t["main"]]
+        md += ["", "## The link, as the loop saw it", "",
+               "Shares of the rig's samples in each run (the identification is its own run): *lost* = ticks "
+               "the loop waited out without a new measurement, *held* = samples the rig took with no new "
+               "command in time (it projected or held the demand), *skipped* = samples the loop never had a "
+               "measurement of (the virtual component ran over them). *a_μ spent* = violations × Δ↓a_μ: at 1 "
+               "Algorithm 1 has taken μ to 0 (supervised runs; the link's glitches add violations).", ""]
+        md += md_table(rows, [("run", "run"), ("samples", "rig samples"), ("stale_share", "lost [%]"),
+                              ("held_share", "held [%]"), ("skipped_share", "skipped [%]"), ("violations", "violations"),
+                              ("budget", "a_μ spent"), ("final_mu", "final μ [1/s]"),
+                              ("final_gap_rel", "final gap / y_amp^VIR")])
+    md += ["", "## Identification (H_u at the excitation frequency, demand → gap)", ""]
     md += md_table(ident_rows, [("frequency_hz", "f [Hz]"), ("abs_H_u", "abs H_u"), ("phase_H_u_deg", "∠H_u [deg]")])
     md += ["", f"## Without supervision: μ_init from Table 4's 0.1/s upwards ({sweep_s:g} s runs)", "",
            "*min gap* = smallest per-period gap amplitude after the first period; a final gap above it "
@@ -517,7 +545,8 @@ def main(argv=None) -> int:
                  wall_time_s=time.perf_counter() - t_start)
     md, js = write_summary(out, t["main"], COLUMNS, "Experimental validation on the simulated rig (paper section 5, "
                            "Table 4)", notes(c0, sweep_s), extra=extra,
-                           sections=sections(t, ident_rows, noise_rows, sweep_s, ref_name))
+                           sections=sections(t, ident_rows, noise_rows, sweep_s, ref_name,
+                                             link=bool(args.hil or args.realtime)))
     report([md, js, *figs], t_start)
     return 0
 

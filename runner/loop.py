@@ -59,7 +59,9 @@ class RunResult:
 
     ``metrics`` holds the run metrics of :mod:`runner.metrics` (SI, and
     ``*_rel`` over ``y_amp``); ``stats`` the runner's own figures (ticks of
-    the loop, held and stale ticks, pacing).
+    the loop; ticks without a new measurement, ``stale_ticks``; samples the
+    rig took without a command in time, ``demand_held_ticks``; rig samples
+    the loop never saw, ``skipped_samples``; held ticks; pacing).
     """
 
     name: str
@@ -199,7 +201,7 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
         rt = cfg.realtime
         pacer = Pacer(1.0 / dt, spin_s=rt.spin_s, max_consecutive_overruns=rt.max_consecutive_overruns)
     result = RunResult(name, str(log_path) if log_path else None, "completed", "", 0, 0.0)
-    stats = {"loop_s": 0.0, "loop_ticks": 0, "stale_ticks": 0, "demand_held_ticks": 0}
+    stats = {"loop_s": 0.0, "loop_ticks": 0, "stale_ticks": 0, "demand_held_ticks": 0, "skipped_samples": 0}
     gc_was_on = gc.isenabled()
     if realtime:
         gc.disable()          # a collection is tens of microseconds at any tick: none while the test runs
@@ -272,7 +274,8 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
         result.stats = {
             "loop_us_per_tick": 1e6 * stats["loop_s"] / max(1, stats["loop_ticks"]),
             "loop_ticks": stats["loop_ticks"], "stale_ticks": stats["stale_ticks"],
-            "demand_held_ticks": stats["demand_held_ticks"], "final_a_mu": sup.a_mu,
+            "demand_held_ticks": stats["demand_held_ticks"], "skipped_samples": stats["skipped_samples"],
+            "final_a_mu": sup.a_mu,
             "held_ticks": sup.held_ticks, "held_violations": sup.held_violations, "holds_cut": sup.holds_cut}
         if pacer is not None:
             result.stats["pacing"] = pacer.stats()
@@ -445,7 +448,7 @@ def _run_phase_python(rig, cmd, ctrl, rows: _Rows, pacer, n_ticks, stats, cfg: T
     phase_f = float(ctrl.phase)
     stale_flag = int(Status.STALE)
     held_flag = int(Status.DEMAND_HELD)
-    n_stale = n_held_demand = 0
+    n_stale = n_held_demand = n_skipped = 0
     skips = Episode()                          # rig samples missed: an event at the first, one per episode
     quiet, span = episode_samples(dt)
     try:
@@ -466,6 +469,7 @@ def _run_phase_python(rig, cmd, ctrl, rows: _Rows, pacer, n_ticks, stats, cfg: T
                 continue
             if m.t - t_prev > 1.5 * dt:        # the rig's clock ran ahead (samples missed)
                 missed = int(round((m.t - t_prev) / dt)) - 1
+                n_skipped += missed
                 ctrl.skip(min(missed, n_ticks - 1 - ctrl.k), m.force)
                 held = ctrl.hold_ticks if ctrl.phase == ADAPTATION else 0
                 if skips.hit(ctrl.k, missed):
@@ -512,6 +516,7 @@ def _run_phase_python(rig, cmd, ctrl, rows: _Rows, pacer, n_ticks, stats, cfg: T
         stats["loop_ticks"] += i + 1
         stats["stale_ticks"] += n_stale
         stats["demand_held_ticks"] += n_held_demand
+        stats["skipped_samples"] += n_skipped
 
 
 def _sum_skips(skips: Episode, rows: _Rows, t: float) -> None:

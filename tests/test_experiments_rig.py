@@ -85,3 +85,23 @@ def test_a_bad_setting_is_one_line_and_exit_2_before_anything_runs(tmp_path, scr
     p = _run(script, "--quick", "--out", str(out), "--hil", "tcp://x", timeout=60)
     assert p.returncode == 2 and "--hil" in p.stderr
     assert not out.exists()
+
+
+def test_the_link_section_gives_each_runs_shares_of_its_rig_samples():
+    """Over HIL (or in real time) the summary says what the loop saw of the rig in each main run, so
+    that a run that did not synchronize over a poor link can be told from one that failed as such."""
+    from experiments import validation as val
+    f = val.link_figures({"loop_ticks": 1000, "stale_ticks": 10, "demand_held_ticks": 50, "skipped_samples": 30})
+    assert f["samples"] == 1020                            # 990 measurements used, 30 samples never seen
+    assert f["stale_share"] == pytest.approx(10 / 1020) and f["held_share"] == pytest.approx(50 / 1020)
+    assert f["skipped_share"] == pytest.approx(30 / 1020)
+    t = {"main": [{"run": "sup_10hz", "link": f, "violations": 400, "da_mu_down": 0.002, "final_mu": 12.0,
+                   "final_gap_rel": 0.01}], "sweep": [], "unsup_sweep": [], "raw_rate": []}
+    md = "\n".join(val.sections(t, [], [], 6.0, "sup_10hz", link=True))
+    assert "## The link, as the loop saw it" in md
+    assert "| sup_10hz | 1020 | 0.9804 | 4.902 | 2.941 | 400 | 0.8 | 12 | 0.01 |" in md
+    assert "The link" not in "\n".join(val.sections(t, [], [], 6.0, "sup_10hz"))
+    t["main"][0]["supervised"] = False                     # mu stays at mu_init: no a_mu is spent
+    assert "| sup_10hz | 1020 | 0.9804 | 4.902 | 2.941 | 400 | – | 12 | 0.01 |" in "\n".join(
+        val.sections(t, [], [], 6.0, "sup_10hz", link=True))
+    assert val.link_figures({})["samples"] == 1                # an embedded run's stats: no division by 0

@@ -207,6 +207,7 @@ def test_skipped_rig_samples_are_logged_as_episodes_that_count_every_one(numeric
     missed = len(firsts) + sum(m["data"]["missed"] - 1 for m in sums)   # a sum counts its first too
     assert calls["extra"] - 1 <= missed <= calls["extra"], (missed, calls)   # (the last write's: never read)
     assert sum(m["data"]["skips"] for m in sums) + len(firsts) - len(sums) == missed
+    assert res.stats["skipped_samples"] == missed                # the run's own count, the same
     assert 2 <= len(skips) <= 2 * (math.ceil(cfg.run.duration_s / EPISODE_SPAN_S) + 2) < calls["extra"], skips
     assert EPISODE_QUIET_S * 7 < 1                        # (the quiet period never ends an episode here)
 
