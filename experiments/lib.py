@@ -375,8 +375,8 @@ def render_figures(jobs, n_jobs: int) -> list[pathlib.Path]:
     """Draw the figures: each job a callable without arguments that writes its figure(s) and returns their paths.
 
     With ``n_jobs > 1`` the jobs run in that many forked processes, each drawing a figure on a core
-    of its own (matplotlib draws in one thread; a study's figures took a quarter of its wall time
-    one after the other). The jobs are handed over by fork, not pickled: closures over the plotted
+    of its own (matplotlib draws in one thread: the validation's six figures took ~4 s one after the
+    other on this project's VM). The jobs are handed over by fork, not pickled: closures over the plotted
     data work, and the data is shared, not copied. Returns the paths in the order of ``jobs``; an
     exception in a job is raised here.
     """
