@@ -25,6 +25,7 @@ import sys
 import time
 import tomllib
 from dataclasses import dataclass, field
+from typing import Any, Callable
 
 import numpy as np
 
@@ -156,6 +157,10 @@ class RunSpec:
     meta : extra entries of the log's ``run`` metadata.
     y_amp : normalization of the ``*_rel`` metrics [m] (None: the virtual component's own amplitude).
     tags : whatever the script wants to find the run by later.
+    reduce : ``reduce(result) -> value``, called in the worker after the run (a module-level function
+        or a ``functools.partial`` of one: it is pickled); the value comes back in :func:`run_all`'s
+        ``reduced``. For what a script would read back from the run's log (the series a figure plots):
+        read where the run ran, while the other runs run, and only the little it needs comes back.
     """
 
     name: str
@@ -167,6 +172,7 @@ class RunSpec:
     meta: dict = field(default_factory=dict)
     y_amp: float | None = None
     tags: dict = field(default_factory=dict)
+    reduce: Callable[[RunResult], Any] | None = None
 
     def __post_init__(self):
         if self.cfg.run.name != self.name:
@@ -182,23 +188,28 @@ class RunFailed(Exception):
         self.line, self.code = line, code
 
 
-def _run_one(spec: RunSpec) -> tuple[str, RunResult, float]:
-    """A worker's job: one run; any exception comes back as a :class:`RunFailed` line."""
+def _run_one(spec: RunSpec) -> tuple[str, RunResult, float, Any]:
+    """A worker's job: one run (and its ``reduce``); any exception comes back as a :class:`RunFailed` line."""
     t0 = time.perf_counter()
     try:
         res = run_hybrid_test(spec.cfg, spec.out, p_gu=spec.p_gu, realtime=spec.realtime,
                               identify_only=spec.identify_only, meta=spec.meta, y_amp=spec.y_amp, live=_LIVE)
+        el = time.perf_counter() - t0
+        reduced = spec.reduce(res) if spec.reduce is not None else None
     except ConfigError as e:
         raise RunFailed(str(e), 2) from None
     except KeyboardInterrupt:
         raise
     except Exception as e:      # noqa: BLE001 - one line back to the parent, not a pool traceback
         raise RunFailed(f"run {spec.name}: {type(e).__name__}: {' '.join(str(e).split())}", 1) from None
-    return spec.name, res, time.perf_counter() - t0
+    return spec.name, res, el, reduced
 
 
-def run_all(specs: list[RunSpec], n_jobs: int, progress: "Progress | None" = None) -> dict[str, RunResult]:
+def run_all(specs: list[RunSpec], n_jobs: int, progress: "Progress | None" = None,
+            reduced: dict | None = None) -> dict[str, RunResult]:
     """Run ``specs`` (in worker processes when ``n_jobs > 1``); return ``{name: RunResult}``.
+
+    ``reduced``: a dict that receives ``{name: value}`` of each spec with a ``reduce`` (see :class:`RunSpec`).
 
     Every distinct configuration passes :func:`runner.build.preflight` here, in
     this process, before any run starts; a failure exits with its one line and
@@ -226,8 +237,10 @@ def run_all(specs: list[RunSpec], n_jobs: int, progress: "Progress | None" = Non
         if progress is not None:
             progress.start(s.name)
 
-    def done(name, res, el):
+    def done(name, res, el, red):
         results[name] = res
+        if reduced is not None and red is not None:
+            reduced[name] = red
         if progress is not None:
             progress.finish(name, f"{res.stop_reason} in {el:.1f} s")
 

@@ -7,8 +7,10 @@
 2. Sweeps of the supervisor's step sizes Delta_down a_mu, Delta_up a_gamma and
    of P_lim around Table 2, and the unsupervised run with mu_init = 10.
 3. Each run writes its MCAP log; figures in the manner of Figs. 5 and 6
-   (normalized by the monolithic reference system, as the paper does) and a
-   summary table (Markdown and JSON) are written from those logs.
+   (normalized by the monolithic reference system, as the paper does) are
+   drawn from those logs (each run's worker reads its own back and returns
+   the per-period series the figures plot), and a summary table (Markdown
+   and JSON) from the runs' metrics.
 
     python experiments/numerical_study.py [--quick] [--out DIR] [--set KEY=VALUE ...]
 
@@ -17,6 +19,7 @@ Runs go in parallel (``--jobs``, default the CPU count); with ``--hil`` or
 """
 from __future__ import annotations
 
+import functools
 import math
 import pathlib
 import sys
@@ -86,22 +89,35 @@ def run_plan(cfg) -> list[tuple[str, dict, dict]]:
     return plan
 
 
-def make_figures(out: pathlib.Path, results: dict, plan, ref, cfg: dict, n_jobs: int = 1) -> list[pathlib.Path]:
-    """Figs. 5 and 6 of the paper for our runs (on ``n_jobs`` cores: :func:`experiments.lib.render_figures`)."""
+def figure_series(res, period: int, p_max: float, e_max: float, y_amp: float) -> dict | None:
+    """What Figs. 5 and 6 plot of one run, from its log, per excitation period of ``period`` ticks
+    (a :class:`experiments.lib.RunSpec` ``reduce``: it runs in the run's worker). Times from the
+    start of the adaptation phase [s]; power over ``p_max`` [W], energy over ``e_max`` [J], the gap
+    envelope over ``y_amp`` [m]."""
+    from runlog import read_ticks
+    if not res.log_path:
+        return None
+    d = read_ticks(res.log_path)
+    sel = d["phase"] == 1
+    d = {k: v[sel] for k, v in d.items()}
+    t = d["t"] - d["t"][0]
+    return {"mu": block_reduce(t, d["mu"], period, np.min), "nu": block_reduce(t, d["nu"], period, np.min),
+            "power": block_reduce(t, d["power_in"] / p_max, period, np.min),
+            "energy": (t[::period], d["energy_in"][::period] / e_max),
+            "gap": block_reduce(t, np.abs(d["gap"].reshape(len(t), -1)[:, 0]) / y_amp, period, np.max)}
+
+
+def excitation_period(cfg) -> int:
+    """Ticks per period of the excitation."""
+    return int(round(1.0 / (cfg.excitation.frequency_hz * cfg.run.dt)))
+
+
+def make_figures(out: pathlib.Path, data: dict, plan, ref, cfg, n_jobs: int = 1) -> list[pathlib.Path]:
+    """Figs. 5 and 6 of the paper for our runs, ``data[name]`` from :func:`figure_series` (on ``n_jobs``
+    cores: :func:`experiments.lib.render_figures`)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from runlog import read_ticks
-
-    period = int(round(1.0 / (cfg.excitation.frequency_hz * cfg.run.dt)))
-    data = {}
-    for name, _, _ in plan:
-        r = results[name]
-        if r.log_path:
-            d = read_ticks(r.log_path)
-            sel = d["phase"] == 1
-            data[name] = {k: v[sel] for k, v in d.items()}
-            data[name]["t"] = data[name]["t"] - data[name]["t"][0]
 
     def runs_of(key):
         rows = []
@@ -119,7 +135,7 @@ def make_figures(out: pathlib.Path, results: dict, plan, ref, cfg: dict, n_jobs:
         for ax, key in zip(axes, SWEEPS):
             for val, name in runs_of(key):
                 if name in data:
-                    tt, mu = block_reduce(data[name]["t"], data[name]["mu"], period, np.min)
+                    tt, mu = data[name]["mu"]
                     ax.plot(tt, np.maximum(mu, 1e-6), label=f"{sym[key]} = {val:g}")
             ax.set_ylabel(r"$\mu$ [1/s] (floor 1e-6)")
             ax.set_yscale("log")
@@ -137,15 +153,12 @@ def make_figures(out: pathlib.Path, results: dict, plan, ref, cfg: dict, n_jobs:
                 continue
             d = data[name]
             lab = f"{sym['da_mu_down']} = {val:g}"
-            axes[0].plot(*block_reduce(d["t"], d["nu"], period, np.min), label=lab)
-            axes[1].plot(*block_reduce(d["t"], d["power_in"] / ref.p_max, period, np.min), label=lab)
-            axes[2].plot(d["t"][::period], d["energy_in"][::period] / ref.e_max, label=lab)
-            axes[3].semilogy(*block_reduce(d["t"], np.abs(d["gap"].reshape(len(d["t"]), -1)[:, 0]) / ref.y_amp,
-                                       period, np.max), label=lab)
+            axes[0].plot(*d["nu"], label=lab)
+            axes[1].plot(*d["power"], label=lab)
+            axes[2].plot(*d["energy"], label=lab)
+            axes[3].semilogy(*d["gap"], label=lab)
         if "unsupervised" in data:
-            d = data["unsupervised"]
-            axes[3].semilogy(*block_reduce(d["t"], np.abs(d["gap"].reshape(len(d["t"]), -1)[:, 0]) / ref.y_amp,
-                                       period, np.max), "k--", label="unsupervised")
+            axes[3].semilogy(*data["unsupervised"]["gap"], "k--", label="unsupervised")
         axes[0].set_ylabel(r"leakage $\nu$ (min per period)")
         axes[1].set_ylabel(r"$P_{in}^{ACT} / P^{REF}_{in,max}$")
         axes[1].axhline(cfg.supervisor.p_lim / ref.p_max, color="r", lw=0.8, ls=":", label=r"$P_{lim}$")
@@ -199,8 +212,11 @@ def main(argv=None) -> int:
         rcfg = make_config(args, base, *[f"supervisor.{k}={str(v).lower()}" for k, v in over.items()],
                            f'identification.source="file"', f'identification.file="{out / "identification.json"}"')
         specs.append(RunSpec(name, rcfg, out, p_gu=p_gu, realtime=args.realtime,
-                             meta={"y_amp_ref": ref.y_amp}, y_amp=ref.y_amp))
-    results = run_all(specs, n_jobs_for(args), progress)
+                             meta={"y_amp_ref": ref.y_amp}, y_amp=ref.y_amp,
+                             reduce=functools.partial(figure_series, period=excitation_period(cfg), p_max=ref.p_max,
+                                                      e_max=ref.e_max, y_amp=ref.y_amp)))
+    series: dict = {}
+    results = run_all(specs, n_jobs_for(args), progress, reduced=series)
 
     # 3. summary and figures
     rows = []
@@ -228,7 +244,7 @@ def main(argv=None) -> int:
              f"Adaptation phase {cfg.run.duration_s} s per run; peak gap = largest |gap| of the phase, "
              f"final gap = half the peak-to-peak gap over the last {FINAL_PERIODS} excitation periods "
              "(runner.metrics); energy outflow = -min E_in.")
-    figs = make_figures(out, results, plan, ref, cfg, n_jobs_for(args))
+    figs = make_figures(out, series, plan, ref, cfg, n_jobs_for(args))
     md, js = write_summary(out, rows, cols, "Numerical study (paper section 4, Tables 1-2)", notes, extra={
         "reference": {"y_amp_m": ref.y_amp, "p_max_w": ref.p_max, "e_max_j": ref.e_max},
         "identification": ident, "config": str(BASE_CONFIG)})
