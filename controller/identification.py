@@ -37,6 +37,7 @@ __all__ = [
     "response_from_p_gu",
     "scale_response",
     "HarmonicIdentifier",
+    "MAX_MISSING",
 ]
 
 
@@ -323,9 +324,6 @@ class HarmonicIdentifier:
             u[j - 1] = (1.0 - self._ramp(m)) * s
         return u
 
-    #: the largest fraction of record samples that may be missing (lost on a real-time link)
-    MAX_MISSING = MAX_MISSING
-
     def record(self, k, gap, y_exp=None):
         """Store the gap (and the measured displacement) of tick ``k`` if it falls in a record window.
 
@@ -362,10 +360,10 @@ class HarmonicIdentifier:
         # a real-time target samples on when the host misses a sample: the fit
         # uses the samples that came, at their own times, up to MAX_MISSING of them lost
         missing = int(self._seen.size - np.count_nonzero(self._seen))
-        if missing > self.MAX_MISSING * self._seen.size:
+        if missing > MAX_MISSING * self._seen.size:
             raise RuntimeError(f"identification incomplete: {missing} of "
                                f"{self._seen.size} record samples missing "
-                               f"(at most {100 * self.MAX_MISSING:g} % may be)")
+                               f"(at most {100 * MAX_MISSING:g} % may be)")
         n = self.n_iface
         H = np.empty((self.n_omega, n, n), dtype=complex)
         res_rms = np.empty(n)
