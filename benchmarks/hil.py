@@ -2,6 +2,7 @@
 """The HIL link on loopback against this machine's floor, measured in the same run. Prints one JSON object.
 
     python benchmarks/hil.py [--seconds 60] [--rates 5000,10000] [--watchdog-ms 20] [--no-floor] [--nice N]
+                             [--floor-work HOST_US:TARGET_US]
 
 For each rate, two pairs of processes run one after the other for the same time:
 
@@ -37,6 +38,18 @@ inherit it) at that niceness, and so its session's scheduler autogroup
 alone does not weigh against other sessions): on a VM that other work keeps
 busy, a negative value (root) gives the pairs the cores a real target would
 have to itself. Floor and link get the same, and the output says so.
+
+``--floor-work HOST_US:TARGET_US`` gives the floor pair fixed work per
+sample: a Python loop calibrated to HOST_US microseconds on the host before
+it answers, and to TARGET_US on the target after it sends (a loop of
+bytecodes, not a wait on the clock, so that a preemption stretches it as it
+stretches real work). It says how much work per sample this machine takes
+before answers come late, beside the link's own medians (the host's
+reaction, the target's tick). Measured on 2026-12-22 at 10 kHz: 25:40 left
+the floor at 0.08 % late (0.26 % in another run, not at nice -20), 40:40
+took it to 2 %, while the link, with about the first medians (host 24-25
+µs, target 43-49 µs), was at 4.0-5.8 %: its tails, not its medians, make it
+late. ``link_vs_floor`` is then a ratio to that floor, not to the bare one.
 """
 from __future__ import annotations
 
@@ -94,8 +107,19 @@ def _set_autogroup_nice(nice: int):
 
 
 # --------------------------------------------------------------------------- the floor pair
-def floor_target(rate: float, seconds: float) -> int:
-    """The floor's target: paced as rig serve, drain, send; print its figures as JSON."""
+def _loop_iterations(us: float) -> int:
+    """Iterations of an empty Python loop that take ``us`` microseconds here (calibrated now)."""
+    if us <= 0:
+        return 0
+    n = 200_000
+    t = time.perf_counter()
+    for _ in range(n):
+        pass
+    return max(1, int(round(us * 1e-6 * n / (time.perf_counter() - t))))
+
+
+def floor_target(rate: float, seconds: float, work_us: float = 0.0) -> int:
+    """The floor's target: paced as rig serve, drain, send, then ``work_us`` of work; print its figures as JSON."""
     from rig.pacing import Pacer
 
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -115,6 +139,7 @@ def floor_target(rate: float, seconds: float) -> int:
                                               _FLOOR.unpack_from, _FLOOR.pack)
     sel = select.select
     state = {"k_sent": -1, "new": False}
+    work = _loop_iterations(work_us)
 
     def drain():
         while True:
@@ -151,6 +176,8 @@ def floor_target(rate: float, seconds: float) -> int:
         sent_t[k] = now
         sendto(pack(k, now), peer)
         state["k_sent"] = k
+        for _ in range(work):                        # --floor-work: the target's sample after its send
+            pass
     end = clock() + 20_000_000                            # the last answers
     while clock() < end:
         drain()
@@ -165,8 +192,9 @@ def floor_target(rate: float, seconds: float) -> int:
     return 0
 
 
-def floor_host(port: int) -> int:
-    """The floor's host: spin on the socket, answer each datagram at once; print its CPU per wall second."""
+def floor_host(port: int, work_us: float = 0.0) -> int:
+    """The floor's host: spin on the socket, answer each datagram after ``work_us`` of work (0: at once);
+    print its CPU per wall second."""
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.connect(("127.0.0.1", port))
     sock.send(b"hello")
@@ -174,6 +202,7 @@ def floor_host(port: int) -> int:
     buf = bytearray(64)
     view = memoryview(buf)
     recv_into, send = sock.recv_into, sock.send
+    work = _loop_iterations(work_us)
     gc.disable()
     cpu0, wall0 = time.process_time(), time.perf_counter()
     newest = bytearray(64)
@@ -183,6 +212,8 @@ def floor_host(port: int) -> int:
             m = recv_into(buf)
         except BlockingIOError:
             if m_new:                                # the socket is drained: answer the newest
+                for _ in range(work):                # --floor-work: the host's tick
+                    pass
                 send(memoryview(newest)[:m_new])
                 m_new = 0
             continue
@@ -195,12 +226,12 @@ def floor_host(port: int) -> int:
     return 0
 
 
-def run_floor(rate: float, seconds: float) -> dict:
+def run_floor(rate: float, seconds: float, host_us: float = 0.0, target_us: float = 0.0) -> dict:
     me = [sys.executable, str(pathlib.Path(__file__).resolve())]
-    t = subprocess.Popen([*me, "--floor-target", f"{rate}:{seconds}"], stdout=subprocess.PIPE, text=True)
+    t = subprocess.Popen([*me, "--floor-target", f"{rate}:{seconds}:{target_us}"], stdout=subprocess.PIPE, text=True)
     try:
         port = int(t.stdout.readline())
-        h = subprocess.Popen([*me, "--floor-host", str(port)], stdout=subprocess.PIPE, text=True)
+        h = subprocess.Popen([*me, "--floor-host", f"{port}:{host_us}"], stdout=subprocess.PIPE, text=True)
         try:
             out_t = json.loads(t.stdout.readline())
             out_h = json.loads(h.communicate(timeout=30)[0])
@@ -213,6 +244,7 @@ def run_floor(rate: float, seconds: float) -> dict:
     return {"samples": n, "late": out_t["late"], "late_share": round(out_t["late"] / n, 5),
             "without_answer_share": round(out_t["without_answer"] / n, 5), "never_answered": out_t["never_answered"],
             "rtt_us": out_t["rtt_us"], "target_lateness_us": out_t["lateness_us"],
+            "work_per_sample_us": {"host": host_us, "target": target_us},
             "cpu_per_wall_s": {"target": out_t["cpu_per_wall_s"], "host": out_h["cpu_per_wall_s"]}}
 
 
@@ -294,10 +326,11 @@ def run_link(rate: float, seconds: float, watchdog_ms: float) -> dict:
     return out
 
 
-def one_rate(rate: float, seconds: float, watchdog_ms: float, with_floor: bool) -> dict:
+def one_rate(rate: float, seconds: float, watchdog_ms: float, with_floor: bool,
+             floor_work: tuple[float, float] = (0.0, 0.0)) -> dict:
     res: dict = {"rate_hz": rate}
     if with_floor:
-        res["floor"] = run_floor(rate, seconds)
+        res["floor"] = run_floor(rate, seconds, *floor_work)
     res["link"] = link = run_link(rate, seconds, watchdog_ms)
     if with_floor:
         f = res["floor"]
@@ -320,21 +353,30 @@ def main(argv=None) -> int:
     ap.add_argument("--watchdog-ms", type=float, default=20.0, help="the target's watchdog (default 20)")
     ap.add_argument("--no-floor", action="store_true", help="measure the link only")
     ap.add_argument("--nice", type=int, default=0, help="niceness of every process of the benchmark (default 0)")
-    ap.add_argument("--floor-target", metavar="RATE:SECONDS", help=argparse.SUPPRESS)
-    ap.add_argument("--floor-host", metavar="PORT", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--floor-work", metavar="HOST_US:TARGET_US", default="0:0",
+                    help="fixed work per sample in the floor pair [us] (default 0:0: none)")
+    ap.add_argument("--floor-target", metavar="RATE:SECONDS:WORK_US", help=argparse.SUPPRESS)
+    ap.add_argument("--floor-host", metavar="PORT:WORK_US", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.floor_target:
-        rate, seconds = (float(x) for x in args.floor_target.split(":"))
-        return floor_target(rate, seconds)
+        rate, seconds, work = (float(x) for x in args.floor_target.split(":"))
+        return floor_target(rate, seconds, work)
     if args.floor_host:
-        return floor_host(args.floor_host)
+        port, work = args.floor_host.split(":")
+        return floor_host(int(port), float(work))
+    try:
+        floor_work = tuple(float(x) for x in args.floor_work.split(":"))
+        if len(floor_work) != 2 or not all(0 <= x < 1e6 for x in floor_work):
+            raise ValueError
+    except ValueError:
+        ap.error(f"--floor-work {args.floor_work!r}: expected HOST_US:TARGET_US, two numbers >= 0")
     group_nice = None
     if args.nice:
         os.nice(args.nice)                           # inherited by every process started below
         group_nice = _set_autogroup_nice(args.nice)
     load0 = os.getloadavg()[0]
     try:
-        runs = [one_rate(float(r), args.seconds, args.watchdog_ms, not args.no_floor)
+        runs = [one_rate(float(r), args.seconds, args.watchdog_ms, not args.no_floor, floor_work)
                 for r in args.rates.split(",") if r.strip()]
     finally:
         if group_nice is not None:
