@@ -208,9 +208,9 @@ ENVELOPE_POINTS = 150
 def envelope(log_path: str, cfg) -> tuple[np.ndarray, np.ndarray]:
     """Half the peak-to-peak gap over blocks of whole excitation periods (at most :data:`ENVELOPE_POINTS`
     blocks) over y_amp^VIR, against the phase's time."""
-    from experiments.lib import adaptation_ticks, block_reduce
+    from experiments.lib import adaptation_ticks, block_reduce, period_ticks
     d = adaptation_ticks(log_path, ("gap",))
-    per = max(1, int(round(1.0 / (cfg.excitation.frequency_hz * cfg.run.dt))))
+    per = period_ticks(cfg)
     n = per * max(1, math.ceil(len(d["t"]) / per / ENVELOPE_POINTS))
     tb, p2p = block_reduce(d["t"], d["gap"], n, np.ptp)
     return tb, 0.5 * p2p / y_amp_vir(cfg)

@@ -37,7 +37,7 @@ from tickjit import JitError
 
 __all__ = ["experiment_parser", "experiment_setup", "make_config", "RunSpec", "run_all", "Progress",
            "write_summary", "md_table", "report", "fail", "n_jobs_for", "adaptation_ticks", "block_reduce",
-           "save_figure", "render_figures", "rel"]
+           "period_ticks", "save_figure", "render_figures", "rel"]
 
 
 # --------------------------------------------------------------------------- command line and configuration
@@ -290,6 +290,11 @@ class Progress:
 def rel(value, y_amp: float):
     """``value / y_amp``, None for None."""
     return None if value is None else value / y_amp
+
+
+def period_ticks(cfg: TestConfig) -> int:
+    """Ticks of one excitation period, ``round(1 / (f dt))`` (at least 1)."""
+    return max(1, int(round(1.0 / (cfg.excitation.frequency_hz * cfg.run.dt))))
 
 
 def block_reduce(t: np.ndarray, x: np.ndarray, n: int, how=np.max) -> tuple[np.ndarray, np.ndarray]:

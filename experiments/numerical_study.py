@@ -34,8 +34,8 @@ from controller.identification import response_from_p_gu  # noqa: E402
 from controller.plants import lumped_mass_gap_response  # noqa: E402
 from controller.reference import reference_metrics_joined  # noqa: E402
 from experiments.lib import (Progress, RunSpec, block_reduce, experiment_parser, experiment_setup,  # noqa: E402
-                             fail, make_config, n_jobs_for, render_figures, report, run_all, save_figure,
-                             write_summary)
+                             fail, make_config, n_jobs_for, period_ticks, render_figures, report, run_all,
+                             save_figure, write_summary)
 from runner.build import p_gu_of, save_p_gu  # noqa: E402
 from runner.metrics import FINAL_PERIODS  # noqa: E402
 
@@ -105,11 +105,6 @@ def figure_series(res, period: int, p_max: float, e_max: float, y_amp: float) ->
             "power": block_reduce(t, d["power_in"] / p_max, period, np.min),
             "energy": (t[::period], d["energy_in"][::period] / e_max),
             "gap": block_reduce(t, np.abs(d["gap"].reshape(len(t), -1)[:, 0]) / y_amp, period, np.max)}
-
-
-def excitation_period(cfg) -> int:
-    """Ticks per period of the excitation."""
-    return int(round(1.0 / (cfg.excitation.frequency_hz * cfg.run.dt)))
 
 
 def make_figures(out: pathlib.Path, data: dict, plan, ref, cfg, n_jobs: int = 1) -> list[pathlib.Path]:
@@ -213,7 +208,7 @@ def main(argv=None) -> int:
                            f'identification.source="file"', f'identification.file="{out / "identification.json"}"')
         specs.append(RunSpec(name, rcfg, out, p_gu=p_gu, realtime=args.realtime,
                              meta={"y_amp_ref": ref.y_amp}, y_amp=ref.y_amp,
-                             reduce=functools.partial(figure_series, period=excitation_period(cfg), p_max=ref.p_max,
+                             reduce=functools.partial(figure_series, period=period_ticks(cfg), p_max=ref.p_max,
                                                       e_max=ref.e_max, y_amp=ref.y_amp)))
     series: dict = {}
     results = run_all(specs, n_jobs_for(args), progress, reduced=series)

@@ -37,8 +37,8 @@ if str(ROOT) not in sys.path:
 import numpy as np  # noqa: E402
 
 from experiments.lib import (Progress, RunSpec, block_reduce, experiment_parser, experiment_setup,  # noqa: E402
-                             fail, make_config, md_table, n_jobs_for, render_figures, report, run_all,
-                             save_figure, write_summary)
+                             fail, make_config, md_table, n_jobs_for, period_ticks, render_figures, report,
+                             run_all, save_figure, write_summary)
 from experiments.lib import adaptation_ticks as _adaptation_ticks  # noqa: E402
 from runner.build import save_p_gu  # noqa: E402
 from runner.metrics import FINAL_PERIODS, GROWTH_FACTOR, STABLE_TAIL_S, demand_limit, y_amp_vir  # noqa: E402
@@ -93,11 +93,6 @@ def case_config(args, base: dict, case: dict, name: str, extra: list[str] = ()):
 
 def fhz(f: float) -> str:
     return f"{f:g}hz"
-
-
-def per(cfg) -> int:
-    """Ticks of one excitation period."""
-    return max(1, int(round(1.0 / (cfg.excitation.frequency_hz * cfg.run.dt))))
 
 
 def adaptation_ticks(path) -> dict:
@@ -164,14 +159,14 @@ def make_figures(out: pathlib.Path, data: dict, cases: list, extra: dict, n_jobs
         if name not in data:
             return
         d, cfg = data[name]
-        tb, amp = period_amplitude(d["t"], d["gap"], per(cfg))
+        tb, amp = period_amplitude(d["t"], d["gap"], period_ticks(cfg))
         ax.semilogy(tb, np.maximum(amp, 1e-6) / y_amp_vir(cfg), **kw)
 
     def sync(ax, name, late: bool, n_periods=3):
         if name not in data:
             return
         d, cfg = data[name]
-        n = n_periods * per(cfg)
+        n = n_periods * period_ticks(cfg)
         s = slice(max(0, len(d["t"]) - n), len(d["t"])) if late else slice(0, min(len(d["t"]), n))
         ax.plot(d["t"][s], 1e3 * d["y_vir"][s], label=r"$y^{VIR}$")
         ax.plot(d["t"][s], 1e3 * d["y_exp"][s], "--", label=r"$y^{EXP}$")
@@ -216,7 +211,7 @@ def make_figures(out: pathlib.Path, data: dict, cases: list, extra: dict, n_jobs
             if name not in data:
                 continue
             d, cfg = data[name]
-            k = max(1, per(cfg) // 20)
+            k = max(1, period_ticks(cfg) // 20)
             tb, pmin = block_reduce(d["t"], d["power_in"], k, np.min)
             _, pmax = block_reduce(d["t"], d["power_in"], k, np.max)
             ax = axes[i][0]
@@ -247,7 +242,7 @@ def make_figures(out: pathlib.Path, data: dict, cases: list, extra: dict, n_jobs
             d, cfg = data[name]
             lab = f"{case['frequency_hz']:g} Hz"
             axes[0].plot(d["t"], d["mu"], label=lab)
-            k = max(1, per(cfg) // 20)
+            k = max(1, period_ticks(cfg) // 20)
             axes[1].plot(*block_reduce(d["t"], d["nu"], k, np.min), label=lab)
         axes[0].set_ylabel(r"$\mu$ [1/s]")
         axes[0].set_yscale("symlog", linthresh=1.0)
@@ -270,7 +265,7 @@ def make_figures(out: pathlib.Path, data: dict, cases: list, extra: dict, n_jobs
                 continue
             d, cfg = data[name]
             axes[0].plot(d["t"], d["mu"], label=lab)
-            tb, amp = period_amplitude(d["t"], d["gap"], per(cfg))
+            tb, amp = period_amplitude(d["t"], d["gap"], period_ticks(cfg))
             axes[1].semilogy(tb, np.maximum(amp, 1e-6) / y_amp_vir(cfg), label=lab)
         axes[0].set_ylabel(r"$\mu$ [1/s]")
         axes[0].set_yscale("symlog", linthresh=1.0)
