@@ -249,7 +249,6 @@ class McapFile:
         self._chunk_indexes: list[Any] = []
         self._attachment_indexes: list[Any] = []
         self._metadata_indexes: list[Any] = []
-        self._t_min, self._t_max = -1, 0  # log times of the file's messages [ns] (-1: none yet), chunk by chunk
         self._tick_blocks: dict[int, np.ndarray] = {}
         self.seconds = 0.0  # time spent adding tick rows, compression and file writes included [s]
         self._new_chunk()
@@ -298,10 +297,6 @@ class McapFile:
             self._c_out.append(self._c_comp.flush())
         data = b"".join(self._c_out)
         name = self.compression.encode()
-        if self._c_t0 >= 0:                    # the chunk holds messages
-            if self._t_min < 0 or self._c_t0 < self._t_min:
-                self._t_min = self._c_t0
-            self._t_max = max(self._t_max, self._c_t1)
         t0, t1 = max(self._c_t0, 0), self._c_t1
         length = 8 + 8 + 8 + 4 + 4 + len(name) + 8 + len(data)
         head = (_CHUNK_HEAD.pack(0x06, length, t0, t1, self._c_size, self._c_crc)
@@ -440,6 +435,7 @@ class McapFile:
 
         self._close_chunk()
         self._write(_record(DataEnd(data_section_crc=0)))
+        timed = [c for c in self._chunk_indexes if c.message_index_offsets]    # the chunks that hold messages
         start = self.pos
         groups: list[tuple[int, list[bytes]]] = [
             (Opcode.SCHEMA, [_record(s) for s in self._schemas]),
@@ -448,7 +444,8 @@ class McapFile:
                 message_count=sum(self.channel_message_counts.values()), schema_count=len(self._schemas),
                 channel_count=len(self._channels), attachment_count=len(self._attachment_indexes),
                 metadata_count=len(self._metadata_indexes), chunk_count=len(self._chunk_indexes),
-                message_start_time=max(self._t_min, 0), message_end_time=self._t_max,
+                message_start_time=min((c.message_start_time for c in timed), default=0),
+                message_end_time=max((c.message_end_time for c in timed), default=0),
                 channel_message_counts=dict(self.channel_message_counts)))]),
             (Opcode.CHUNK_INDEX, [_record(c) for c in self._chunk_indexes]),
             (Opcode.ATTACHMENT_INDEX, [_record(a) for a in self._attachment_indexes]),
