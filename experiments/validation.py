@@ -397,7 +397,8 @@ def tables(specs: list[RunSpec], results: dict, out: pathlib.Path) -> dict[str, 
                               "mu_init": s.cfg.adaptation.mu_init, "da_mu_down": s.cfg.supervisor.da_mu_down,
                               "supervised": s.cfg.supervisor.enabled, "stop_reason": r.stop_reason,
                               "left_stable_regime_by": left, **m, "t_end_s": r.t_end, "message": r.message,
-                              "log": log(r), "link": link_figures(r.stats)})
+                              "log": log(r), "link": link_figures(r.stats),
+                              "a_mu_spent": 1.0 - r.stats["final_a_mu"] if "final_a_mu" in r.stats else None})
         elif g == "sweep":
             t["sweep"].append({"frequency_hz": c["frequency_hz"], "da_mu_down": c["da_mu_down"],
                                "mu_init": c["mu_init"], "mu_scale": s.tags["mu_scale"], "stop_reason": r.stop_reason,
@@ -450,14 +451,15 @@ def sections(t: dict, ident_rows: list[dict], noise_rows: list[dict], sweep_s: f
         rows = [{"run": r["run"], "samples": r["link"]["samples"],
                  **{k: 100 * r["link"][k] for k in ("stale_share", "held_share", "skipped_share")},
                  **{k: r.get(k) for k in ("violations", "final_mu", "final_gap_rel")},
-                 "budget": (r.get("violations") or 0) * r["da_mu_down"] if r.get("supervised", True) else None}
+                 "budget": r.get("a_mu_spent") if r.get("supervised", True) else None}
                 for r in t["main"]]
         md += ["", "## The link, as the loop saw it", "",
                "Shares of the rig's samples in each run (the identification is its own run): *lost* = ticks "
                "the loop waited out without a new measurement, *held* = samples the rig took with no new "
                "command in time (it projected or held the demand), *skipped* = samples the loop never had a "
-               "measurement of (the virtual component ran over them). *a_μ spent* = violations × Δ↓a_μ: at 1 "
-               "Algorithm 1 has taken μ to 0 (supervised runs; the link's glitches add violations).", ""]
+               "measurement of (the virtual component ran over them). *a_μ spent* = 1 − a_μ at the end (Algorithm 1 "
+               "takes Δ↓a_μ off a_μ per violation; at 1 it has taken μ to 0; supervised runs; the link's glitches "
+               "add violations).", ""]
         md += md_table(rows, [("run", "run"), ("samples", "rig samples"), ("stale_share", "lost [%]"),
                               ("held_share", "held [%]"), ("skipped_share", "skipped [%]"), ("violations", "violations"),
                               ("budget", "a_μ spent"), ("final_mu", "final μ [1/s]"),

@@ -95,8 +95,8 @@ def test_the_link_section_gives_each_runs_shares_of_its_rig_samples():
     assert f["samples"] == 1020                            # 990 measurements used, 30 samples never seen
     assert f["stale_share"] == pytest.approx(10 / 1020) and f["held_share"] == pytest.approx(50 / 1020)
     assert f["skipped_share"] == pytest.approx(30 / 1020)
-    t = {"main": [{"run": "sup_10hz", "link": f, "violations": 400, "da_mu_down": 0.002, "final_mu": 12.0,
-                   "final_gap_rel": 0.01}], "sweep": [], "unsup_sweep": [], "raw_rate": []}
+    t = {"main": [{"run": "sup_10hz", "link": f, "violations": 400, "da_mu_down": 0.002, "a_mu_spent": 0.8,
+                   "final_mu": 12.0, "final_gap_rel": 0.01}], "sweep": [], "unsup_sweep": [], "raw_rate": []}
     md = "\n".join(val.sections(t, [], [], 6.0, "sup_10hz", link=True))
     assert "## The link, as the loop saw it" in md
     assert "| sup_10hz | 1020 | 0.9804 | 4.902 | 2.941 | 400 | 0.8 | 12 | 0.01 |" in md
