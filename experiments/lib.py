@@ -161,6 +161,9 @@ class RunSpec:
         or a ``functools.partial`` of one: it is pickled); the value comes back in :func:`run_all`'s
         ``reduced``. For what a script would read back from the run's log (the series a figure plots):
         read where the run ran, while the other runs run, and only the little it needs comes back.
+    keep : tick fields the run keeps in memory (``RunResult.series``, see :func:`runner.run_hybrid_test`),
+        for its ``reduce`` to use instead of reading its log back; with a ``reduce`` they stay in the
+        worker (only the reduced value comes back).
     """
 
     name: str
@@ -173,6 +176,7 @@ class RunSpec:
     y_amp: float | None = None
     tags: dict = field(default_factory=dict)
     reduce: Callable[[RunResult], Any] | None = None
+    keep: tuple[str, ...] = ()
 
     def __post_init__(self):
         if self.cfg.run.name != self.name:
@@ -193,9 +197,13 @@ def _run_one(spec: RunSpec) -> tuple[str, RunResult, float, Any]:
     t0 = time.perf_counter()
     try:
         res = run_hybrid_test(spec.cfg, spec.out, p_gu=spec.p_gu, realtime=spec.realtime,
-                              identify_only=spec.identify_only, meta=spec.meta, y_amp=spec.y_amp, live=_LIVE)
+                              identify_only=spec.identify_only, meta=spec.meta, y_amp=spec.y_amp, live=_LIVE,
+                              keep=spec.keep)
         el = time.perf_counter() - t0
-        reduced = spec.reduce(res) if spec.reduce is not None else None
+        reduced = None
+        if spec.reduce is not None:
+            reduced = spec.reduce(res)
+            res.series = {}           # used: not pickled back to the parent
     except ConfigError as e:
         raise RunFailed(str(e), 2) from None
     except KeyboardInterrupt:

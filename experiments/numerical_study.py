@@ -89,15 +89,19 @@ def run_plan(cfg) -> list[tuple[str, dict, dict]]:
     return plan
 
 
+#: the tick fields :func:`figure_series` reduces (each run keeps them in memory: ``RunSpec.keep``)
+SERIES_FIELDS = ("t", "phase", "mu", "nu", "power_in", "energy_in", "gap")
+
+
 def figure_series(res, period: int, p_max: float, e_max: float, y_amp: float) -> dict | None:
-    """What Figs. 5 and 6 plot of one run, from its log, per excitation period of ``period`` ticks
-    (a :class:`experiments.lib.RunSpec` ``reduce``: it runs in the run's worker). Times from the
-    start of the adaptation phase [s]; power over ``p_max`` [W], energy over ``e_max`` [J], the gap
-    envelope over ``y_amp`` [m]."""
-    from runlog import read_ticks
-    if not res.log_path:
+    """What Figs. 5 and 6 plot of one run, per excitation period of ``period`` ticks (a
+    :class:`experiments.lib.RunSpec` ``reduce``: it runs in the run's worker, on the
+    :data:`SERIES_FIELDS` the run kept, the same values its log holds). Times from the start of the
+    adaptation phase [s]; power over ``p_max`` [W], energy over ``e_max`` [J], the gap envelope over
+    ``y_amp`` [m]."""
+    d = res.series
+    if not d:
         return None
-    d = read_ticks(res.log_path)
     sel = d["phase"] == 1
     d = {k: v[sel] for k, v in d.items()}
     t = d["t"] - d["t"][0]
@@ -209,7 +213,8 @@ def main(argv=None) -> int:
         specs.append(RunSpec(name, rcfg, out, p_gu=p_gu, realtime=args.realtime,
                              meta={"y_amp_ref": ref.y_amp}, y_amp=ref.y_amp,
                              reduce=functools.partial(figure_series, period=period_ticks(cfg), p_max=ref.p_max,
-                                                      e_max=ref.e_max, y_amp=ref.y_amp)))
+                                                      e_max=ref.e_max, y_amp=ref.y_amp),
+                             keep=SERIES_FIELDS))
     series: dict = {}
     results = run_all(specs, n_jobs_for(args), progress, reduced=series)
 

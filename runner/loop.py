@@ -74,6 +74,7 @@ class RunResult:
     delay_s: list | None = None             # the identification's delay estimate per interface DOF [s]
     metrics: dict = field(default_factory=dict)
     stats: dict = field(default_factory=dict)
+    series: dict = field(default_factory=dict)  # the tick fields ``keep`` asked for, shaped as read_ticks gives them
 
     @property
     def diverged(self) -> bool:
@@ -98,10 +99,11 @@ class _Rows:
     so that the log stays in time order.
     """
 
-    def __init__(self, width: int, logger, metrics: RunMetrics, live=None):
+    def __init__(self, width: int, logger, metrics: RunMetrics, live=None, keep: np.ndarray | None = None):
         self.block = np.zeros((BLOCK_TICKS, width))
         self.n = 0
         self.logger, self.metrics, self.live = logger, metrics, live
+        self.keep, self.kept = keep, []      # row columns kept in memory, and their blocks
 
     def free(self) -> np.ndarray:
         """The rows still free in the block (a full block is handed over first)."""
@@ -132,15 +134,38 @@ class _Rows:
             if self.logger is not None:
                 self.logger.record_rows(rows)
             self.metrics.add(rows)
+            if self.keep is not None:
+                self.kept.append(rows[:, self.keep])        # a copy: the block is filled again
             if self.live is not None:
                 self.live.rows(rows)
             self.n = 0
 
 
+def _keep_columns(layout, keep) -> np.ndarray | None:
+    """The row columns of the tick fields ``keep`` names (None: none); an unknown name is a ValueError."""
+    if not keep:
+        return None
+    unknown = [k for k in keep if k not in layout.offset]
+    if unknown:
+        raise ValueError(f"keep: no tick field {unknown[0]!r} in this run (its fields: {', '.join(layout.offset)})")
+    return np.concatenate([np.arange(layout.slice(k).start, layout.slice(k).stop) for k in keep])
+
+
+def _kept_series(layout, keep, kept: list) -> dict[str, np.ndarray]:
+    """``{field: (N,) or (N, size)}`` of the kept blocks, as :func:`runlog.read_ticks` shapes them."""
+    block = np.concatenate(kept) if kept else np.zeros((0, sum(layout.size[k] for k in keep)))
+    out, j = {}, 0
+    for k in keep:
+        n = layout.size[k]
+        out[k] = block[:, j] if n == 1 else block[:, j:j + n]
+        j += n
+    return out
+
+
 def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, *, p_gu=None,
                     realtime: bool = False, log: bool | None = None, progress=None, rig: RigDriver | None = None,
                     identify_only: bool = False, meta: dict | None = None, y_amp: float | None = None,
-                    compiled: bool | None = None, live=None) -> RunResult:
+                    compiled: bool | None = None, live=None, keep: tuple[str, ...] = ()) -> RunResult:
     """Run one hybrid test.
 
     Parameters
@@ -157,6 +182,9 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
     y_amp : normalization of the ``*_rel`` metrics [m] (default: :func:`runner.metrics.y_amp_vir`).
     compiled : run the compiled tick (default: unless ``RTHT_NO_JIT=1``) or the readable reference.
     live : a :class:`runlog.live.LiveView` that streams the run to Foxglove while it runs (None: off).
+    keep : tick fields (names of :func:`runner.build.tick_fields`) to keep in memory: every tick the log
+        gets, in ``RunResult.series`` as :func:`runlog.read_ticks` would read them back (what a study
+        plots, without reading its log again). An unknown name is a ValueError that names it.
 
     Returns
     -------
@@ -166,6 +194,8 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
     name = cfg.run.name
     controller = build_controller(cfg, compiled=compiled)
     layout = controller.layout
+    keep = tuple(keep)
+    keep_cols = _keep_columns(layout, keep)
     if p_gu is None:
         p_gu = p_gu_of(cfg)
     if p_gu is not None:
@@ -192,7 +222,7 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
                                               "realtime": str(realtime), "rig": json.dumps(rig.describe()),
                                               "y_amp_m": repr(y_amp),
                                               **{k: str(v) for k, v in (meta or {}).items()}}})
-    rows = _Rows(layout.width, logger, metrics, live)
+    rows = _Rows(layout.width, logger, metrics, live, keep_cols)
     if live is not None:
         live.start_run(tick_fields(layout), name, *_live_model(cfg, rig))
     pacer = None
@@ -270,6 +300,9 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
         result.ticks = controller.k
         result.t_end = float(getattr(rig.read(), "t", 0.0)) if rig.state.value != "unconfigured" else 0.0
         result.metrics = metrics.result()
+        if keep:
+            result.series = _kept_series(layout, keep, rows.kept)
+            rows.kept = []
         sup = controller.supervisor
         result.stats = {
             "loop_us_per_tick": 1e6 * stats["loop_s"] / max(1, stats["loop_ticks"]),

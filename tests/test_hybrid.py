@@ -154,6 +154,31 @@ def test_fields_match_the_record():
     assert [x.name for x in f][:2] == ["t", "phase"]
 
 
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "reference"])
+def test_kept_series_are_the_logs_ticks_bit_for_bit(numerical_cfg, tmp_path, compiled):
+    """``keep``: the fields a study plots, in memory, equal to what its log reads back (every tick of the
+    identification, the rest and the adaptation, across the blocks the events cut), so a study need not
+    read its log again."""
+    from runlog import read_ticks
+    cfg = numerical_cfg("identification.settle_s=0.2", "identification.record_s=0.2", "run.duration_s=0.3",
+                        "run.name=kept")
+    keep = ("t", "phase", "gap", "theta", "mu")
+    res = run_hybrid_test(cfg, tmp_path, keep=keep, compiled=compiled)
+    assert res.stop_reason == "completed", res.message
+    d = read_ticks(res.log_path)
+    assert list(res.series) == list(keep)
+    assert len(d["t"]) > res.ticks         # the rest between the phases is logged too
+    assert set(np.unique(d["phase"])) == {0.0, 1.0, 2.0}   # identification, rest, adaptation
+    for k in keep:
+        assert res.series[k].shape == d[k].shape, k
+        np.testing.assert_array_equal(res.series[k], d[k], err_msg=k)
+    # without a log, the same values
+    res2 = run_hybrid_test(cfg, None, keep=("gap",), compiled=compiled)
+    np.testing.assert_array_equal(res2.series["gap"], d["gap"])
+    with pytest.raises(ValueError, match="'thetta'"):
+        run_hybrid_test(cfg, None, keep=("gap", "thetta"))
+
+
 def test_interrupt_leaves_a_readable_log(numerical_cfg, numerical_p_gu, tmp_path):
     """Ctrl-C inside the loop: the run stops safely, the rig is closed and the log is complete."""
     from runlog import read_json_channel, read_ticks

@@ -93,7 +93,7 @@ def test_a_worker_that_dies_never_leaves_the_script_waiting(numerical_cfg, capsy
 
 
 def _where(res, tag):
-    return {"pid": os.getpid(), "ticks": res.ticks, "tag": tag}
+    return {"pid": os.getpid(), "ticks": res.ticks, "tag": tag, "kept": len(res.series["t"])}
 
 
 def _reduce_fails(res):
@@ -102,13 +102,15 @@ def _reduce_fails(res):
 
 def test_a_runs_reduce_runs_in_its_worker_and_its_value_comes_back(numerical_cfg, capsys):
     """RunSpec.reduce: called where the run ran (a worker process with n_jobs > 1, here with 1), with its
-    result; the value comes back in run_all's `reduced`; a reduce that raises ends the script as a run does."""
+    result and the fields it kept (`keep`, which stay in the worker); the value comes back in run_all's
+    `reduced`; a reduce that raises ends the script as a run does."""
     import functools
-    specs = [lib.RunSpec(s.name, s.cfg, None, p_gu=s.p_gu, reduce=functools.partial(_where, tag=s.name))
+    specs = [lib.RunSpec(s.name, s.cfg, None, p_gu=s.p_gu, reduce=functools.partial(_where, tag=s.name), keep=("t",))
              for s in (_spec(numerical_cfg, "a"), _spec(numerical_cfg, "b"))]
     got: dict = {}
     res = lib.run_all(specs, n_jobs=2, reduced=got)
     assert set(got) == {"a", "b"} and all(got[n]["tag"] == n and got[n]["ticks"] == res[n].ticks > 0 for n in got)
+    assert all(got[n]["kept"] == res[n].ticks and res[n].series == {} for n in got)
     assert os.getpid() not in {v["pid"] for v in got.values()}
     got1: dict = {}
     lib.run_all(specs[:1], n_jobs=1, reduced=got1)
