@@ -183,6 +183,9 @@ if hasattr(os, "register_at_fork"):
     os.register_at_fork(after_in_child=_after_fork_in_child)
 
 _BOOT = "import runpy, sys; f = sys.argv.pop(1); sys.argv[0] = f; runpy.run_path(f, run_name='__main__')"
+#: the writer child's environment: no BLAS thread pool (it multiplies no matrices; OpenBLAS starting one
+#: per core doubled the CPU of the child's start, ~0.1 s of it per run on a 2-core machine)
+_CHILD_ENV = {k: "1" for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
 _BLOCK_SIGINT = hasattr(signal, "pthread_sigmask")
 _SIGINT_SET = {signal.SIGINT}
 
@@ -313,6 +316,7 @@ class McapLogger:
             # only, whatever the package __init__ files grow to import
             self._proc = subprocess.Popen(
                 [sys.executable, "-c", _BOOT, str(_CHILD), "--writer-child", str(out_fd)],
+                env={**os.environ, **_CHILD_ENV},
                 stdin=subprocess.PIPE,
                 stdout=subprocess.PIPE,  # one byte "ready", then closed
                 pass_fds=(out_fd,),
