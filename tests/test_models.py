@@ -75,12 +75,11 @@ def _warnings(d) -> dict:
             if k != "mjNWARNING" and d.warning[int(w)].number}
 
 
-@pytest.mark.parametrize("folder", FOLDERS, ids=lambda p: p.name)
-def test_scene_steps_one_second_under_random_control_without_warnings(folder):
-    """Random controls held for 10 ms each, within ctrlrange (unlimited: +/-0.02, the stroke scale)."""
-    m = mujoco.MjModel.from_xml_path(str(folder / "scene.xml"))
+def _random_steps(m, seconds: float, seed: int = 0):
+    """Step ``m`` under random controls held for 10 ms each, within ctrlrange (unlimited: +/-0.02, the
+    stroke scale); return the data and the (qpos, sensordata) of every step."""
     d = mujoco.MjData(m)
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(seed)
     lo = np.full(m.nu, -0.02)
     hi = np.full(m.nu, 0.02)
     for a in range(m.nactuator):
@@ -89,12 +88,40 @@ def test_scene_steps_one_second_under_random_control_without_warnings(folder):
             adr = int(m.actuator_ctrladr[a])
             lo[adr:adr + n], hi[adr:adr + n] = m.actuator_ctrlrange[a]
     hold = max(1, int(round(0.01 / m.opt.timestep)))
-    n_steps = int(round(1.0 / m.opt.timestep))
+    n_steps = int(round(seconds / m.opt.timestep))
+    traj = np.empty((n_steps, m.nq + m.nsensordata))
     for i in range(n_steps):
         if i % hold == 0:
             d.ctrl[:] = rng.uniform(lo, hi)
         mujoco.mj_step(m, d)
+        traj[i, :m.nq], traj[i, m.nq:] = d.qpos, d.sensordata
+    return d, traj
+
+
+@pytest.mark.parametrize("folder", FOLDERS, ids=lambda p: p.name)
+def test_scene_steps_one_second_under_random_control_without_warnings(folder):
+    m = mujoco.MjModel.from_xml_path(str(folder / "scene.xml"))
+    d, _ = _random_steps(m, 1.0)
     assert d.time == pytest.approx(1.0, abs=m.opt.timestep)
     assert not _warnings(d), f"{folder.name}: MuJoCo warnings {_warnings(d)}"
     assert np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel)) and np.all(np.isfinite(d.act))
     assert np.all(np.isfinite(d.sensordata))
+
+
+_SKIPS = mujoco.mjtDisableBit.mjDSBL_CONTACT | mujoco.mjtDisableBit.mjDSBL_CONSTRAINT
+
+
+@pytest.mark.parametrize("folder", FOLDERS, ids=lambda p: p.name)
+def test_disabled_contacts_and_constraints_only_skip_work(folder):
+    """An assembly that turns contacts or constraints off (to step faster) has none to lose: stepped with
+    the flags back on, the same trajectory (and no contact or constraint row on the way). A limit, a
+    friction loss or a contact added to such a model fails here, not silently in a study."""
+    m = mujoco.MjModel.from_xml_path(str(folder / "scene.xml"))
+    if not m.opt.disableflags & _SKIPS:
+        pytest.skip(f"{folder.name} steps contacts and constraints")
+    on = mujoco.MjModel.from_xml_path(str(folder / "scene.xml"))
+    on.opt.disableflags &= ~_SKIPS
+    _, fast = _random_steps(m, 0.5)
+    d_on, full = _random_steps(on, 0.5)
+    assert d_on.ncon == 0 and d_on.nefc == 0, f"{folder.name}: {d_on.ncon} contacts, {d_on.nefc} constraint rows"
+    np.testing.assert_allclose(fast, full, rtol=1e-12, atol=1e-15)

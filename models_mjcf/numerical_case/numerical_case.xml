@@ -34,10 +34,19 @@
   Physics step 1e-4 s = the paper's 10 kHz; implicitfast integrates the
   joint and tendon damping implicitly. Gravity is off: the stroke is
   horizontal and nothing here depends on it.
+
+  Contacts and constraints are off (<flag>): the lumped system has neither
+  (no contact, joint or tendon limit, friction loss or equality), so the
+  step skips the collision and constraint stages, 2.7 -> 2.1 us per step on
+  the project's VM with the same trajectory (tests/test_models.py holds the
+  model to stepping as with the flags on). A limit or a contact added here
+  needs them back on.
 -->
 <mujoco model="numerical_case">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="1e-4" integrator="implicitfast" gravity="0 0 0"/>
+  <option timestep="1e-4" integrator="implicitfast" gravity="0 0 0">
+    <flag contact="disable" constraint="disable"/>
+  </option>
 
   <worldbody>
     <site name="exp_anchor" pos="-1 0 0" size="0.005"/>
