@@ -36,7 +36,7 @@ INF = math.inf
 #: the host driver's link options a HIL URL may carry (``udp://HOST:PORT?max_outage_ms=100&max_lost=200``):
 #: handshake timeout [ms], late tolerance [ms], consecutive lost ticks and time without a packet [ms]
 #: before the host stops safely, the watchdog [ms] and the disable ramp [ms] it asks the target for
-HIL_URL_OPTIONS = ("handshake_ms", "late_ms", "max_lost", "max_outage_ms", "watchdog_ms", "ramp_ms")
+HIL_URL_OPTIONS = ("handshake_ms", "late_ms", "max_lost", "max_outage_ms", "watchdog_ms", "ramp_ms", "busy_wait_ms")
 
 
 def parse_hil_url(url: str) -> tuple[str, int, dict[str, str]]:

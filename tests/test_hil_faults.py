@@ -40,14 +40,15 @@ def sets(*items: str) -> list[str]:
 
 
 @contextlib.contextmanager
-def emulator(tmp_path, *extra, watchdog_ms=200, max_seconds=40):
+def emulator(tmp_path, *extra, watchdog_ms=200, max_seconds=40, once=True):
     """Start `rig serve` at 1 kHz; yield (url, process, log path).
 
     ``extra``: more arguments of `rig serve` (``--config FILE``, ``--set target.KEY=VALUE``, see :func:`sets`).
+    ``once``: the emulator exits after its first session.
     """
     log = tmp_path / f"serve-{time.monotonic_ns()}.log"
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    cmd = [sys.executable, "-m", "rigcli.serve", "--set", f"run.dt={DT}", "--once",
+    cmd = [sys.executable, "-m", "rigcli.serve", "--set", f"run.dt={DT}", *(["--once"] if once else []),
            "--max-seconds", str(max_seconds), "--set", f"target.watchdog_s={watchdog_ms / 1000!r}", *extra]
     with open(log, "w") as err:
         p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=err, text=True, cwd=ROOT, env=env)
@@ -119,7 +120,7 @@ def test_clean_session(tmp_path):
         assert d.dt == pytest.approx(DT) and d.n_iface == 1
         info = d.describe()
         assert info["target"].startswith("SimRig") and info["watchdog_s"] == pytest.approx(0.2)
-        other = UdpRigDriver(url, handshake_timeout_s=0.05, handshake_attempts=3)
+        other = UdpRigDriver(url, handshake_timeout_s=0.05, handshake_attempts=3, busy_wait_s=0)
         with pytest.raises(DriverError, match="BUSY"):
             other.configure()                               # one session at a time
         other.close()
@@ -148,6 +149,37 @@ def test_clean_session(tmp_path):
     # close() waited for the session's last STATUS (R24): the host has the target's final counters
     assert s["session_over"] and {k: v for k, v in s["target"].items() if k != "commands_late_last"} == \
         summary["counters"]
+
+
+def test_a_busy_target_is_asked_again_until_its_other_session_ends(tmp_path):
+    """A HELLO answered BUSY (the target still in another session: one whose host gave the target up
+    and whose BYE was lost ends only at the target's session timeout) is asked again for busy_wait_s;
+    the session opens once the other one has ended, and the wait is logged. A target still busy at
+    the end of the wait is the BUSY error, saying how long it was asked."""
+    import threading
+    with emulator(tmp_path, once=False) as (url, proc, log):
+        first = driver(url)
+        first.configure()
+        closer = threading.Timer(0.5, first.close)
+        closer.start()
+        second = driver(url, handshake_timeout_s=0.05, busy_wait_s=10.0)
+        t0 = time.monotonic()
+        second.configure()
+        waited = time.monotonic() - t0
+        closer.join()
+        assert second.state is Lifecycle.INACTIVE
+        assert 0.3 < waited < 10.0
+        busy = [m for _, k, m in second.events() if k == "hil.busy"]
+        assert len(busy) == 2 and "asking again for up to 10 s" in busy[0] and "session opened after" in busy[1]
+        third = driver(url, handshake_timeout_s=0.05, busy_wait_s=0.3)
+        t0 = time.monotonic()
+        with pytest.raises(DriverError, match=r"BUSY.*after asking for 0.3 s"):
+            third.configure()
+        assert time.monotonic() - t0 >= 0.3
+        third.close()
+        second.close()
+    with pytest.raises(ValueError, match="busy_wait"):
+        UdpRigDriver("udp://127.0.0.1:5555?busy_wait_ms=-1")
 
 
 def test_no_target_is_a_clear_error():

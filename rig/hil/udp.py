@@ -91,7 +91,7 @@ class UdpRigDriver(RigDriver):
     url : ``udp://HOST:PORT``; options may also be given as a query, e.g.
         ``udp://127.0.0.1:5555?max_outage_ms=100&max_lost=20``
         (``handshake_ms``, ``late_ms``, ``max_lost``, ``max_outage_ms``,
-        ``watchdog_ms``, ``ramp_ms``). Keyword arguments win.
+        ``watchdog_ms``, ``ramp_ms``, ``busy_wait_ms``). Keyword arguments win.
     dt : the control period the host expects [s]; the target refuses the
         session if it runs another one (None: accept the target's).
     n_iface : the DOF count the host expects (None: accept the target's).
@@ -107,13 +107,19 @@ class UdpRigDriver(RigDriver):
     spin_s : :meth:`read` sleeps on the socket until this long before the next
         measurement is due, then spins on it (default 200 us; 0: sleep only).
         At 10 kHz a wake-up from sleep costs a good part of the period.
+    busy_wait_s : a target that answers HELLO with BUSY (another session is open) is asked again
+        every ``handshake_timeout_s`` for this long before ``configure`` fails (default 6 s: a session
+        whose host was lost ends at the target's session timeout, 5 s for ``rig serve``; the BYE of a
+        host that gave the target up can drown in a stalled target's full receive buffer). 0: fail at
+        once. The wait is logged (``hil.busy``).
     """
 
     def __init__(self, url: str, *, dt: float | None = None, n_iface: int | None = None,
                  handshake_timeout_s: float | None = None, handshake_attempts: int = 20,
                  late_tolerance_s: float | None = None, max_lost: int | None = None,
                  max_outage_s: float | None = None, watchdog_s: float | None = None,
-                 ramp_s: float | None = None, max_events: int = 10_000, spin_s: float = 200e-6):
+                 ramp_s: float | None = None, max_events: int = 10_000, spin_s: float = 200e-6,
+                 busy_wait_s: float | None = None):
         super().__init__()
         host, port, opts = parse_url(url)
 
@@ -144,6 +150,9 @@ class UdpRigDriver(RigDriver):
         self.max_outage_s = opt(max_outage_s, "max_outage_ms", 1e-3, 0.05)
         self.watchdog_req_s = opt(watchdog_s, "watchdog_ms", 1e-3, None)
         self.ramp_s = opt(ramp_s, "ramp_ms", 1e-3, None)
+        self.busy_wait_s = opt(busy_wait_s, "busy_wait_ms", 1e-3, 6.0)
+        if not self.busy_wait_s >= 0:
+            raise ValueError(f"HIL target {url!r}: busy_wait must be >= 0 s, got {self.busy_wait_s!r}")
         self.max_events = int(max_events)
         if not spin_s >= 0:
             raise ValueError(f"spin_s must be >= 0, got {spin_s!r}")
@@ -461,16 +470,32 @@ class UdpRigDriver(RigDriver):
         n_req = int(self.expect_n or 0)
         timeout = int(self.handshake_timeout_s * 1e9)
         done = lambda: self._hello is not None or self._hello_refusal is not None or self._version_error  # noqa: E731
-        for _ in range(self.handshake_attempts):
-            self._send(P.pack_hello(self.sid, self._seq(), self.clock(), dt_ns=dt_ns, watchdog_ns=wd_ns,
-                                    n_iface=n_req))
-            if self._pump(self.clock() + timeout, done):
+        busy_until = self.clock() + int(self.busy_wait_s * 1e9)
+        busy_since = None
+        while True:
+            for _ in range(self.handshake_attempts):
+                self._send(P.pack_hello(self.sid, self._seq(), self.clock(), dt_ns=dt_ns, watchdog_ns=wd_ns,
+                                        n_iface=n_req))
+                if self._pump(self.clock() + timeout, done):
+                    break
+            r = self._hello_refusal
+            if r is None or r.result != Result.BUSY or self.clock() >= busy_until:
                 break
+            if busy_since is None:                    # another session is open: it may be ending (R16, R18)
+                busy_since = self.clock()
+                self._event("hil.busy", f"target busy ({r.reason}): asking again for up to {self.busy_wait_s:g} s")
+            self._hello_refusal = None
+            self._pump(min(busy_until, self.clock() + timeout), lambda: False)
+        if busy_since is not None and self._hello is not None:
+            self._event("hil.busy", f"session opened after {(self.clock() - busy_since) * 1e-9:.2f} s "
+                                    f"of a busy target")
         if self._version_error is not None:
             raise DriverError(f"HIL target {self.url}: protocol mismatch: {self._version_error}")
         if self._hello_refusal is not None:
             r = self._hello_refusal
-            raise DriverError(f"HIL target {self.url} refused the session: {Result(r.result).name}: {r.reason}")
+            waited = f" (still, after asking for {self.busy_wait_s:g} s)" if busy_since is not None else ""
+            raise DriverError(f"HIL target {self.url} refused the session: {Result(r.result).name}: {r.reason}"
+                              + waited)
         if self._hello is None:
             why = " (connection refused: nothing listens there)" if self._refused_recent else ""
             raise DriverError(f"HIL target {self.url}: no answer to HELLO after {self.handshake_attempts} "
