@@ -316,7 +316,7 @@ def block_reduce(t: np.ndarray, x: np.ndarray, n: int, how=np.max) -> tuple[np.n
 def first_dof(d: dict, key: str):
     """A logged tick field as a 1-D array (its first element per tick)."""
     x = np.asarray(d[key])
-    return x.reshape(len(x), -1)[:, 0]
+    return x if x.ndim == 1 else x[:, 0]       # (N,) or (N, size); N = 0 for a run that never ticked
 
 
 def adaptation_ticks(path, keys, rebase: bool = True) -> dict:

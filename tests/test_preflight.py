@@ -121,3 +121,17 @@ def test_a_runs_reduce_runs_in_its_worker_and_its_value_comes_back(numerical_cfg
     assert e.value.code == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "run bad" in err[0] and "no such field 'mu2'" in err[0], err
+
+
+def test_the_adaptation_of_a_run_that_never_ticked_is_empty(numerical_cfg, tmp_path):
+    """A run refused before its first tick (a HIL target busy with another session) leaves a log with
+    no tick: the scripts read its adaptation phase as empty arrays (they summarize it), not a traceback."""
+    from runlog import McapLogger
+    from runner.build import build_controller, tick_fields
+    layout = build_controller(numerical_cfg()).layout
+    path = tmp_path / "refused.mcap"
+    with McapLogger(path, tick_fields(layout)):
+        pass
+    d = lib.adaptation_ticks(path, ("gap", "theta", "mu"))
+    assert set(d) == {"t", "gap", "theta", "mu"} and all(v.shape == (0,) for v in d.values()), \
+        {k: v.shape for k, v in d.items()}
