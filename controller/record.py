@@ -126,6 +126,10 @@ class TickLayout:
         a = self.offset[name]
         return slice(a, a + self.size[name])
 
+    def index(self, name: str) -> int | slice:
+        """The row index of field ``name``: its column for size 1 (``rows[:, i]`` is ``(n,)``), else its slice."""
+        return self.offset[name] if self.size[name] == 1 else self.slice(name)
+
     def fields(self) -> list[tuple[str, int, str, str]]:
         """``(name, size, unit, description)`` of every field, in row order (the log's schema)."""
         return [(f.name, self.size[f.name], f.unit, f.description) for f in self._fields]
@@ -141,8 +145,4 @@ class TickLayout:
 
     def columns(self, rows: np.ndarray) -> dict[str, np.ndarray]:
         """Views of an ``(n, width)`` block by field: ``(n,)`` for size 1, ``(n, size)`` otherwise."""
-        out = {}
-        for f in self._fields:
-            s = self.slice(f.name)
-            out[f.name] = rows[:, s.start] if self.size[f.name] == 1 else rows[:, s]
-        return out
+        return {f.name: rows[:, self.index(f.name)] for f in self._fields}

@@ -99,11 +99,16 @@ class _Rows:
     so that the log stays in time order.
     """
 
-    def __init__(self, width: int, logger, metrics: RunMetrics, live=None, keep: np.ndarray | None = None):
+    def __init__(self, width: int, logger, metrics: RunMetrics, live=None, keep: dict | None = None):
         self.block = np.zeros((BLOCK_TICKS, width))
         self.n = 0
         self.logger, self.metrics, self.live = logger, metrics, live
-        self.keep, self.kept = keep, []      # row columns kept in memory, and their blocks
+        self.keep = keep or {}                            # field -> its row index, kept in memory
+        self.kept = {k: [] for k in self.keep}            # field -> its blocks
+
+    def series(self) -> dict[str, np.ndarray]:
+        """The kept fields of every row handed over, shaped as :func:`runlog.read_ticks` gives them."""
+        return {k: np.concatenate(v) if v else self.block[:0, self.keep[k]].copy() for k, v in self.kept.items()}
 
     def free(self) -> np.ndarray:
         """The rows still free in the block (a full block is handed over first)."""
@@ -134,32 +139,19 @@ class _Rows:
             if self.logger is not None:
                 self.logger.record_rows(rows)
             self.metrics.add(rows)
-            if self.keep is not None:
-                self.kept.append(rows[:, self.keep])        # a copy: the block is filled again
+            for k, i in self.keep.items():
+                self.kept[k].append(rows[:, i].copy())     # the block is filled again
             if self.live is not None:
                 self.live.rows(rows)
             self.n = 0
 
 
-def _keep_columns(layout, keep) -> np.ndarray | None:
-    """The row columns of the tick fields ``keep`` names (None: none); an unknown name is a ValueError."""
-    if not keep:
-        return None
+def _keep_index(layout, keep) -> dict:
+    """``{field: row index}`` of the tick fields ``keep`` names; an unknown name is a ValueError."""
     unknown = [k for k in keep if k not in layout.offset]
     if unknown:
         raise ValueError(f"keep: no tick field {unknown[0]!r} in this run (its fields: {', '.join(layout.offset)})")
-    return np.concatenate([np.arange(layout.slice(k).start, layout.slice(k).stop) for k in keep])
-
-
-def _kept_series(layout, keep, kept: list) -> dict[str, np.ndarray]:
-    """``{field: (N,) or (N, size)}`` of the kept blocks, as :func:`runlog.read_ticks` shapes them."""
-    block = np.concatenate(kept) if kept else np.zeros((0, sum(layout.size[k] for k in keep)))
-    out, j = {}, 0
-    for k in keep:
-        n = layout.size[k]
-        out[k] = block[:, j] if n == 1 else block[:, j:j + n]
-        j += n
-    return out
+    return {k: layout.index(k) for k in keep}
 
 
 def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, *, p_gu=None,
@@ -194,8 +186,7 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
     name = cfg.run.name
     controller = build_controller(cfg, compiled=compiled)
     layout = controller.layout
-    keep = tuple(keep)
-    keep_cols = _keep_columns(layout, keep)
+    keep = _keep_index(layout, keep)
     if p_gu is None:
         p_gu = p_gu_of(cfg)
     if p_gu is not None:
@@ -222,7 +213,7 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
                                               "realtime": str(realtime), "rig": json.dumps(rig.describe()),
                                               "y_amp_m": repr(y_amp),
                                               **{k: str(v) for k, v in (meta or {}).items()}}})
-    rows = _Rows(layout.width, logger, metrics, live, keep_cols)
+    rows = _Rows(layout.width, logger, metrics, live, keep)
     if live is not None:
         live.start_run(tick_fields(layout), name, *_live_model(cfg, rig))
     pacer = None
@@ -300,9 +291,7 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
         result.ticks = controller.k
         result.t_end = float(getattr(rig.read(), "t", 0.0)) if rig.state.value != "unconfigured" else 0.0
         result.metrics = metrics.result()
-        if keep:
-            result.series = _kept_series(layout, keep, rows.kept)
-            rows.kept = []
+        result.series = rows.series()
         sup = controller.supervisor
         result.stats = {
             "loop_us_per_tick": 1e6 * stats["loop_s"] / max(1, stats["loop_ticks"]),
