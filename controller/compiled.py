@@ -18,6 +18,7 @@ import numpy as np
 from controller import kernel as K
 from controller.hybrid import HybridController
 from tickjit import compiled
+from tickjit.views import table_of
 from controller.record import ADAPTATION, IDENTIFICATION
 
 __all__ = ["CompiledController", "kernel_of"]
@@ -191,6 +192,16 @@ class CompiledController:
         self.kernel = k = kernel_of(self.ref)
         self.supervisor = _SupervisorView(k, self.ref.supervisor.enabled, self.ref.params)
 
+    @property
+    def kernel(self) -> K.CtrlKernel:
+        """The kernel (set it only whole: :attr:`kernel_table` is made anew with it)."""
+        return self._kernel
+
+    @kernel.setter
+    def kernel(self, k: K.CtrlKernel) -> None:
+        self._kernel = k
+        self.kernel_table = table_of(k)       # the addresses of k's arrays (tickjit.views): valid while k is
+
     # -- phases (the reference's, then packed) --------------------------------------
     def start_identification(self, amplitude: float, settle_s: float, record_s: float, ramp_s: float = 1.0):
         ident = self.ref.start_identification(amplitude, settle_s, record_s, ramp_s)
@@ -222,15 +233,15 @@ class CompiledController:
         """One tick (compiled); returns the demand ``u`` (a buffer reused by the next call)."""
         if row is None:
             row = self.layout.new_row()
-        K.tick(self.kernel, y_exp, force, row)
-        return self.kernel.u
+        K.tick_table(self.kernel_table, y_exp, force, row)
+        return self._kernel.u
 
     def warm_up(self) -> None:
         """Compile the kernels now (on copies: the state does not move); a numba failure is a JitError."""
         k = K.CtrlKernel(*(a.copy() for a in self.kernel))
         k.i[K.I_PHASE] = K.ADAPTATION          # a valid tick whatever the phase (all of tick compiles at once)
         ni = self.n_iface
-        compiled("the controller's tick", K.tick, k, np.zeros(ni), np.zeros(ni), self.layout.new_row())
+        compiled("the controller's tick", K.tick_table, table_of(k), np.zeros(ni), np.zeros(ni), self.layout.new_row())
         compiled("the controller's skip", K.skip, k, 1, np.zeros(ni), 0)
         compiled("the controller's hold", K.hold, k, 0)
         if self.ref.reid is not None:

@@ -29,8 +29,9 @@ from typing import NamedTuple
 import numpy as np
 
 from tickjit import njit
+from tickjit.views import B2, F1, F2, F3, I1, unpacker
 
-__all__ = ["CtrlKernel", "tick", "skip", "hold", "restart"]
+__all__ = ["CtrlKernel", "tick", "tick_table", "ctrl_of", "skip", "hold", "restart"]
 
 
 # Indices of the float constants ``k.f`` (numba reads module-level ints as constants)
@@ -179,47 +180,47 @@ GRACE_NONE, GRACE_TIME, GRACE_ENERGY = 0, 1, 2
 class CtrlKernel(NamedTuple):
     """One controller's constants and state as arrays (built by :func:`controller.compiled.kernel_of`)."""
 
-    f: np.ndarray          # float constants, F.*
-    i: np.ndarray          # int constants, I.*
-    omegas: np.ndarray     # (n_omega,) basis frequencies [rad/s]
-    f_ext_amp: np.ndarray  # (n_dof,) [N]
-    G: np.ndarray          # (n_iface, n_dof)
-    phi: np.ndarray        # (2 n_dof, 2 n_dof + n_iface + n_dof): x[k+1] = phi [x; f_b; f_ext]
-    P: np.ndarray          # (n_theta, n_theta) P_gu
-    sections: np.ndarray   # (n_sections, 5) b0 b1 b2 a1 a2 of the peak filter
-    s: np.ndarray          # float state, S.*
-    n: np.ndarray          # int state, N.*
-    x: np.ndarray          # (2 n_dof,) virtual state [q; q']
-    theta: np.ndarray      # (n_theta,)
-    prev: np.ndarray       # (n_iface,) last gap (differentiator)
-    lp: np.ndarray         # (n_iface,) low pass on the rate
-    s1: np.ndarray         # (n_sections, n_iface) biquad states
-    s2: np.ndarray
-    gap: np.ndarray        # (n_iface,) signals of the last tick
-    gap_rate: np.ndarray
-    u_ff: np.ndarray
-    u: np.ndarray
-    f_ext: np.ndarray      # (n_dof,)
-    y_vir: np.ndarray      # (n_iface,)
-    W: np.ndarray          # (n_iface, n_theta) basis matrix
-    wg: np.ndarray         # (n_theta,) scratch
-    zb: np.ndarray         # (n_theta,) scratch
-    tmp_in: np.ndarray     # (n_iface,) scratch of skip()
-    tmp_out: np.ndarray
-    z: np.ndarray          # (2 n_dof + n_iface + n_dof,) scratch
-    rec: np.ndarray        # (n_iface, n_record, n_iface) identification record
-    seen: np.ndarray       # (n_iface, n_record) bool
-    re_rec: np.ndarray     # (1 + n_iface, n_record, n_iface) re-identification record (NaN: not delivered)
-    re_pmax: np.ndarray    # (n_iface,) the watcher's running max / min of the gap over the period
-    re_pmin: np.ndarray
-    cf: np.ndarray         # the compensator kind's float constants, int constants and state, float state,
-    ci: np.ndarray         # and 2-D buffer (controller.compensators: each kind's arrays())
-    cs: np.ndarray
-    cb: np.ndarray
-    coef: np.ndarray       # (3 n_iface,) the compensator's coefficients (the record's comp field)
-    ydot: np.ndarray       # (n_iface,) virtual interface velocity G q' of the tick
-    fseq: np.ndarray       # (n, n_dof) the excitation sequence of a non-harmonic excitation
-    rec_y: np.ndarray      # (n_iface, n_record, n_iface) identification record of y_exp
+    f: F1                  # float constants, F.*
+    i: I1                  # int constants, I.*
+    omegas: F1             # (n_omega,) basis frequencies [rad/s]
+    f_ext_amp: F1          # (n_dof,) [N]
+    G: F2                  # (n_iface, n_dof)
+    phi: F2                # (2 n_dof, 2 n_dof + n_iface + n_dof): x[k+1] = phi [x; f_b; f_ext]
+    P: F2                  # (n_theta, n_theta) P_gu
+    sections: F2           # (n_sections, 5) b0 b1 b2 a1 a2 of the peak filter
+    s: F1                  # float state, S.*
+    n: I1                  # int state, N.*
+    x: F1                  # (2 n_dof,) virtual state [q; q']
+    theta: F1              # (n_theta,)
+    prev: F1               # (n_iface,) last gap (differentiator)
+    lp: F1                 # (n_iface,) low pass on the rate
+    s1: F2                 # (n_sections, n_iface) biquad states
+    s2: F2
+    gap: F1                # (n_iface,) signals of the last tick
+    gap_rate: F1
+    u_ff: F1
+    u: F1
+    f_ext: F1              # (n_dof,)
+    y_vir: F1              # (n_iface,)
+    W: F2                  # (n_iface, n_theta) basis matrix
+    wg: F1                 # (n_theta,) scratch
+    zb: F1                 # (n_theta,) scratch
+    tmp_in: F1             # (n_iface,) scratch of skip()
+    tmp_out: F1
+    z: F1                  # (2 n_dof + n_iface + n_dof,) scratch
+    rec: F3                # (n_iface, n_record, n_iface) identification record
+    seen: B2               # (n_iface, n_record) bool
+    re_rec: F3             # (1 + n_iface, n_record, n_iface) re-identification record (NaN: not delivered)
+    re_pmax: F1            # (n_iface,) the watcher's running max / min of the gap over the period
+    re_pmin: F1
+    cf: F1                 # the compensator kind's float constants, int constants and state, float state,
+    ci: I1                 # and 2-D buffer (controller.compensators: each kind's arrays())
+    cs: F1
+    cb: F2
+    coef: F1               # (3 n_iface,) the compensator's coefficients (the record's comp field)
+    ydot: F1               # (n_iface,) virtual interface velocity G q' of the tick
+    fseq: F2               # (n, n_dof) the excitation sequence of a non-harmonic excitation
+    rec_y: F3              # (n_iface, n_record, n_iface) identification record of y_exp
 
 
 @njit(inline="always")
@@ -976,3 +977,16 @@ def skip(k: CtrlKernel, count: int, force: np.ndarray, hold_ticks: int) -> None:
             k.lp[r] = 0.0
     if count > 0 and hold_ticks:
         hold(k, hold_ticks)
+
+
+#: ``ctrl_of(table) -> CtrlKernel``: the kernel of :func:`tickjit.views.table_of`'s table (compiled code only)
+ctrl_of = unpacker(CtrlKernel)
+
+
+@njit
+def tick_table(table: np.ndarray, y_exp: np.ndarray, force: np.ndarray, row: np.ndarray) -> None:
+    """:func:`tick` on the kernel ``table`` describes: the call Python makes every tick.
+
+    One array to unbox instead of the kernel's forty-one (tickjit.views): 0.3 us a call instead of 4.5-6.
+    """
+    tick(ctrl_of(table), y_exp, force, row)

@@ -111,7 +111,7 @@ def warm_up(cfg: TestConfig) -> None:
     rig.warm_up()
     o = ctrl.layout.offset
     offsets = np.array([o["t"], o["phase"], o["status"], o["lateness"], o["compute_time"]], dtype=np.int64)
-    tickjit.compiled("the runner's compiled loop", RK.run_block, ctrl.kernel, rig.kernel,
+    tickjit.compiled("the runner's compiled loop", RK.run_block, ctrl.kernel_table, rig.kernel_table,
                      np.zeros((0, ctrl.layout.width)), 0, np.inf, 0.0, offsets, np.full(5, np.inf), 0.0,
                      np.zeros(2, dtype=np.int64))
     rig.close()

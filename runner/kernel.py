@@ -29,7 +29,8 @@ __all__ = ["run_block", "BLOCK_FULL", "PHASE_END", "EVENT_DUE", "NOISE", "RIG", 
            "key_cache_on", "CALLEES"]
 
 #: the files whose compiled functions run_block calls (and inlines), relative to the project root
-CALLEES = ("controller/kernel.py", "rig/sim/kernel.py", "rig/limits.py", "tickjit/__init__.py")
+CALLEES = ("controller/kernel.py", "rig/sim/kernel.py", "rig/limits.py", "tickjit/__init__.py",
+           "tickjit/views.py")
 
 BLOCK_FULL, PHASE_END, EVENT_DUE, NOISE, RIG, DIVERGED, SAFETY, CONTROLLER = range(8)
 
@@ -42,12 +43,13 @@ def _needs_noise(rk) -> bool:
 
 
 @njit
-def run_block(ck, rk, rows, n_ticks, next_event_t, phase_f, offsets, limits, lateness, ts):
+def run_block(ctable, rtable, rows, n_ticks, next_event_t, phase_f, offsets, limits, lateness, ts):
     """Up to ``len(rows)`` ticks; returns ``(rows filled, why it stopped, the rig's last step code)``.
 
     Parameters
     ----------
-    ck, rk : the controller's and the rig's kernels.
+    ctable, rtable : the tables of the controller's and the rig's kernels (:func:`tickjit.views.table_of`:
+        two arrays to unbox per call, not the kernels' 54).
     rows : (n, width) float64, the rows to fill (the tick record's layout).
     n_ticks : the phase ends when the controller's tick count reaches it.
     next_event_t : rig time of the next scenario event [s] (inf: none).
@@ -60,6 +62,7 @@ def run_block(ck, rk, rows, n_ticks, next_event_t, phase_f, offsets, limits, lat
     o_t, o_phase, o_st, o_late, o_comp = offsets[0], offsets[1], offsets[2], offsets[3], offsets[4]
     div, pos_lim, f_lim, v_lim, e_lim = limits[0], limits[1], limits[2], limits[3], limits[4]
     check = pos_lim < np.inf or f_lim < np.inf or v_lim < np.inf or e_lim > -np.inf
+    ck, rk = C.ctrl_of(ctable), R.rig_of(rtable)
     ni = ck.i[C.I_NI]
     j = 0
     rc = 0

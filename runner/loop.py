@@ -399,7 +399,6 @@ def _run_phase_compiled(rig, ctrl, rows: _Rows, pacer, n_ticks, stats, cfg, prog
     limits = np.array(lim)
     phase_f = float(ctrl.phase)
     ts = np.zeros(2, dtype=np.int64)
-    ck = ctrl.kernel
     perf = time.perf_counter
     t_phase = perf()
     k0 = ctrl.k
@@ -421,8 +420,8 @@ def _run_phase_compiled(rig, ctrl, rows: _Rows, pacer, n_ticks, stats, cfg, prog
                                f"{timing.skipped} deadline(s) skipped, no catch-up burst",
                                skipped=timing.skipped, lateness_s=lateness)
                 free = rows.free()[:1]
-            j, why, rc = RK.run_block(ck, rig.kernel, free, n_ticks, rig.scenario.next_t, phase_f, offsets, limits,
-                                      lateness, ts)
+            j, why, rc = RK.run_block(ctrl.kernel_table, rig.kernel_table, free, n_ticks, rig.scenario.next_t,
+                                      phase_f, offsets, limits, lateness, ts)
             rows.n += j
             if j:
                 rig.after_steps(rc, j)

@@ -23,6 +23,7 @@ from rig.sim import kernel as K
 from rig.sim.drives.cascaded import CascadedDrive
 from rig.sim.rig import SimRig
 from tickjit import compiled
+from tickjit.views import table_of
 
 __all__ = ["CompiledSimRig"]
 
@@ -35,6 +36,16 @@ class CompiledSimRig(SimRig):
     def _reset_state(self) -> None:
         super()._reset_state()
         self._pack()
+
+    @property
+    def kernel(self) -> K.RigKernel:
+        """The kernel (set it only whole: :attr:`kernel_table` is made anew with it)."""
+        return self._kernel
+
+    @kernel.setter
+    def kernel(self, k: K.RigKernel) -> None:
+        self._kernel = k
+        self.kernel_table = table_of(k)       # the addresses of k's arrays (tickjit.views): valid while k is
 
     # -- packing ---------------------------------------------------------------
     def _pack(self) -> None:
@@ -161,7 +172,7 @@ class CompiledSimRig(SimRig):
         k2 = K.RigKernel(k.f.copy(), i2, k.s.copy(), k.n.copy(), k.line_f.copy(), k.line_x.copy(), k.noise_f.copy(),
                          k.noise_x.copy(), k.meas.copy(), d2.ctrl, d2.act, d2.qpos, d2.sensordata)
         k2.n[K.N_SF_NI] = k2.n[K.N_SX_NI] = 0
-        compiled("the simulated rig's step", K.step, k2, 0.0, True)
+        compiled("the simulated rig's step", K.step_table, table_of(k2), 0.0, True)
 
     # -- the hot path ---------------------------------------------------------------
     def write(self, command: Command) -> None:
@@ -170,10 +181,10 @@ class CompiledSimRig(SimRig):
         if self.kernel.s[K.S_TIME] + 1e-12 >= self.scenario.next_t:
             self.apply_due_events()
         u = command.position_demand.item(0)
-        rc = K.step(self.kernel, u, command.enable)
+        rc = K.step_table(self.kernel_table, u, command.enable)
         while rc & K.RC_NOISE:
             self.refill()
-            rc = K.step(self.kernel, u, command.enable)
+            rc = K.step_table(self.kernel_table, u, command.enable)
         self.after_steps(rc, 1)
 
     @property

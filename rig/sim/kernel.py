@@ -26,9 +26,10 @@ from typing import NamedTuple
 import numpy as np
 
 from tickjit import enabled, njit
+from tickjit.views import F1, I1, unpacker
 from rig.limits import limit_flags
 
-__all__ = ["RigKernel", "step", "mj_step_c", "RC_TRIP", "RC_CLIP", "RC_NAN", "RC_DRIVE_SAT", "RC_NOISE"]
+__all__ = ["RigKernel", "step", "step_table", "rig_of", "mj_step_c", "RC_TRIP", "RC_CLIP", "RC_NAN", "RC_DRIVE_SAT", "RC_NOISE"]
 
 
 def _libmujoco() -> str:
@@ -156,19 +157,19 @@ _ENABLED = 1 << 0
 class RigKernel(NamedTuple):
     """One simulated rig's constants and state as arrays (built by :class:`rig.sim.compiled.CompiledSimRig`)."""
 
-    f: np.ndarray          # float constants F_*
-    i: np.ndarray          # int constants I_*
-    s: np.ndarray          # float state S_*
-    n: np.ndarray          # int state N_*
-    line_f: np.ndarray     # delay lines of the two sensors
-    line_x: np.ndarray
-    noise_f: np.ndarray    # the current noise blocks (std already applied)
-    noise_x: np.ndarray
-    meas: np.ndarray       # (2,) [position, force] as measured
-    ctrl: np.ndarray       # MjData views
-    act: np.ndarray
-    qpos: np.ndarray
-    sensordata: np.ndarray
+    f: F1                  # float constants F_*
+    i: I1                  # int constants I_*
+    s: F1                  # float state S_*
+    n: I1                  # int state N_*
+    line_f: F1             # delay lines of the two sensors
+    line_x: F1
+    noise_f: F1            # the current noise blocks (std already applied)
+    noise_x: F1
+    meas: F1               # (2,) [position, force] as measured
+    ctrl: F1               # MjData views
+    act: F1
+    qpos: F1
+    sensordata: F1
 
 
 @njit(inline="always")
@@ -331,3 +332,16 @@ def step(k: RigKernel, u: float, enable: bool) -> int:
         n[N_TRIP] = 1 << 1
         rc |= RC_TRIP
     return rc
+
+
+#: ``rig_of(table) -> RigKernel``: the kernel of :func:`tickjit.views.table_of`'s table (compiled code only)
+rig_of = unpacker(RigKernel)
+
+
+@njit
+def step_table(table: np.ndarray, u: float, enable: bool) -> int:
+    """:func:`step` on the kernel ``table`` describes: the call Python makes every control period.
+
+    One array to unbox instead of the kernel's thirteen (tickjit.views).
+    """
+    return step(rig_of(table), u, enable)
