@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from rig.driver import Status
 from tickjit import njit
 
-__all__ = ["Limits", "limit_flags", "POSITION", "FORCE", "VELOCITY"]
+__all__ = ["Limits", "limit_flags", "limit_flags_py", "POSITION", "FORCE", "VELOCITY"]
 
 POSITION = 2     # Status.POSITION_LIMIT (plain ints: the compiled check reads them as constants)
 FORCE = 4        # Status.FORCE_LIMIT
@@ -42,6 +42,11 @@ def limit_flags(position: float, force: float, velocity: float, position_min: fl
     return flags
 
 
+#: :func:`limit_flags` for callers in Python: the same function, run by the interpreter (a call of the
+#: compiled one from Python boxes its seven arguments: 0.5 us on this machine, three times the check)
+limit_flags_py = getattr(limit_flags, "py_func", limit_flags)
+
+
 @dataclass(frozen=True)
 class Limits:
     """Bounds of one rig side (SI); ``inf`` means no limit."""
@@ -64,7 +69,7 @@ class Limits:
 
     def flags(self, position: float, force: float, velocity: float = 0.0) -> int:
         """:func:`limit_flags` of one sample against these bounds."""
-        return limit_flags(position, force, velocity, self.position_min, self.position_max, self.force_max,
+        return limit_flags_py(position, force, velocity, self.position_min, self.position_max, self.force_max,
                            self.velocity_max)
 
     def explain(self, flags: int, position: float, force: float, velocity: float = 0.0) -> str:

@@ -37,7 +37,7 @@ import numpy as np
 
 from controller.record import ADAPTATION, IDENTIFICATION, STOPPED
 from rig.driver import Command, DriverError, Episode, RigDriver, SafetyStop, Status, episode_samples
-from rig.limits import FORCE, POSITION, VELOCITY, limit_flags
+from rig.limits import FORCE, POSITION, VELOCITY, limit_flags_py
 from runner.build import build_controller, make_rig, p_gu_of, tick_fields, with_identification_error
 from runner.metrics import metrics_for, y_amp_vir
 from testconfig import TestConfig, dump_toml
@@ -558,7 +558,7 @@ def _service(ctrl, rows: _Rows, t: float) -> None:
 def _interlocks(m, ctrl, pos_lim, f_lim, v_lim, e_lim) -> None:
     """The host's interlocks: the rig's one limit check on y_exp, lambda and the gap rate, and E_in."""
     for x, f, v in zip(m.position.tolist(), m.force.tolist(), np.atleast_1d(ctrl.gap_rate).tolist()):
-        flags = limit_flags(x, f, v, -pos_lim, pos_lim, f_lim, v_lim)
+        flags = limit_flags_py(x, f, v, -pos_lim, pos_lim, f_lim, v_lim)
         if flags & POSITION:
             raise _Stop("safety", f"host interlock: |y_exp| = {np.max(np.abs(m.position)):.4g} m > "
                                   f"safety.position_m = {pos_lim} m at t = {m.t:.4f} s")

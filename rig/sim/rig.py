@@ -27,7 +27,7 @@ import numpy as np
 
 from models_mjcf import model_path
 from rig.driver import Command, DriverError, Measurement, RigDriver, SafetyStop, Status
-from rig.limits import Limits, limit_flags
+from rig.limits import Limits, limit_flags_py
 from rig.sim.drives import make_drive
 from rig.sim.events import ScenarioPlan, scenario_setter
 from rig.sim.sensors import SensorModel
@@ -209,7 +209,7 @@ class SimRig(RigDriver):
         if self._check_limits:
             L = self.limits
             v = sd.item(self._sid_vel) if self._sid_vel >= 0 else 0.0
-            flags = limit_flags(x, f, v, L.position_min, L.position_max, L.force_max, L.velocity_max)
+            flags = limit_flags_py(x, f, v, L.position_min, L.position_max, L.force_max, L.velocity_max)
             if flags:
                 self._trip(flags, x, f)
         elif x != x:

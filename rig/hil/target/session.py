@@ -44,7 +44,7 @@ from rig.driver import SafetyStop, Status
 from rig.hil import protocol as P
 from rig.hil.protocol import MsgType, ProtocolError, Result, TargetState, Trip
 from rig.hil.target.shaping import DemandFault, Ramp, Shaper, ramp_samples
-from rig.limits import FORCE, POSITION, Limits, limit_flags
+from rig.limits import FORCE, POSITION, Limits, limit_flags_py
 
 __all__ = ["Session", "SessionParams", "TargetLimits", "ANNOUNCE_EVERY", "ENABLED_STATES"]
 
@@ -414,7 +414,7 @@ class Session:
                 L = self.limits
                 flags = 0
                 for x, f in zip(pos, force):
-                    flags |= limit_flags(x, f, 0.0, L.position_min, L.position_max, L.force_max, math.inf)
+                    flags |= limit_flags_py(x, f, 0.0, L.position_min, L.position_max, L.force_max, math.inf)
                 if flags & POSITION:
                     bad = "position still outside its limits"
                 elif flags & FORCE:
@@ -536,7 +536,7 @@ class Session:
             for i, x in enumerate(pos):
                 f = force[i]
                 v = (x - prev[i]) / dt if prev is not None else 0.0
-                flags = limit_flags(x, f, v, lo, hi, fmax, vmax)
+                flags = limit_flags_py(x, f, v, lo, hi, fmax, vmax)
                 if flags:
                     if flags & POSITION:                 # also NaN
                         self.trip(Trip.POSITION, POSITION, f"position {x:.4g} m outside [{lo:g}, {hi:g}] m (DOF {i})",
