@@ -202,6 +202,16 @@ class CompiledController:
         self._kernel = k
         self.kernel_table = table_of(k)       # the addresses of k's arrays (tickjit.views): valid while k is
 
+    def __getstate__(self) -> dict:
+        """A copy or a pickle takes the kernel, never its table (addresses in this process's memory)."""
+        state = self.__dict__.copy()
+        state.pop("kernel_table", None)
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self.kernel = self._kernel            # a table of the copy's own arrays
+
     # -- phases (the reference's, then packed) --------------------------------------
     def start_identification(self, amplitude: float, settle_s: float, record_s: float, ramp_s: float = 1.0):
         ident = self.ref.start_identification(amplitude, settle_s, record_s, ramp_s)

@@ -116,3 +116,23 @@ def test_the_owners_make_a_new_table_with_every_new_kernel():
     else:
         assert t is rig.kernel
     rig.close()
+
+
+def test_a_copied_controller_ticks_on_its_own_arrays():
+    """A copy (or a pickle) gets a table of its own arrays, not the original's addresses."""
+    import copy
+    from runner.build import build_controller
+    from testconfig import load_config
+    cfg = load_config(pathlib.Path(__file__).resolve().parents[1] / "configs" / "validation.toml")
+    a = build_controller(cfg)
+    a.start_identification(1e-3, 0.1, 0.2)
+    b = copy.deepcopy(a)
+    if enabled() and hasattr(a, "kernel_table"):
+        assert b.kernel_table[0] == b.kernel.f.ctypes.data != a.kernel_table[0]
+    y, f = np.zeros(1), np.zeros(1)
+    for _ in range(50):
+        a.step(y, f)
+    assert a.k == 50 and b.k == 0             # b's state did not move with a's
+    for _ in range(50):
+        b.step(y, f)
+    assert np.array_equal(a.u, b.u) and b.k == 50

@@ -47,6 +47,16 @@ class CompiledSimRig(SimRig):
         self._kernel = k
         self.kernel_table = table_of(k)       # the addresses of k's arrays (tickjit.views): valid while k is
 
+    def __getstate__(self) -> dict:
+        """A copy or a pickle takes the kernel, never its table (addresses in this process's memory)."""
+        state = self.__dict__.copy()
+        state.pop("kernel_table", None)
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self.kernel = self._kernel            # a table of the copy's own arrays
+
     # -- packing ---------------------------------------------------------------
     def _pack(self) -> None:
         """Build the kernel from the reference objects (constants and state)."""
