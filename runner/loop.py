@@ -93,15 +93,23 @@ class _Stop(Exception):
 
 
 class _Rows:
-    """Tick rows in blocks: each full block goes to the log and to the metrics.
+    """Tick rows in blocks: every ``every`` rows go to the log and to the metrics.
 
-    Events go through :meth:`event`, which hands the pending rows over first,
-    so that the log stays in time order.
+    Headless ``every`` is the whole block. In real time it is
+    :data:`REALTIME_BLOCK_TICKS`, and the rows are handed over by
+    :meth:`commit`, i.e. right after the tick's command was written: in the
+    wait for the next sample, not between a HIL target's measurement and the
+    command that answers it (a hand-over of 2048 rows there cost the host a
+    millisecond, ten samples at 10 kHz). Events go through :meth:`event`,
+    which hands the pending rows over first, so that the log stays in time
+    order.
     """
 
-    def __init__(self, width: int, logger, metrics: RunMetrics, live=None, keep: dict | None = None):
+    def __init__(self, width: int, logger, metrics: RunMetrics, live=None, keep: dict | None = None,
+                 every: int = BLOCK_TICKS):
         self.block = np.zeros((BLOCK_TICKS, width))
         self.n = 0
+        self.every = min(int(every), BLOCK_TICKS)
         self.logger, self.metrics, self.live = logger, metrics, live
         self.keep = keep or {}                            # field -> its row index, kept in memory
         self.kept = {k: [] for k in self.keep}            # field -> its blocks
@@ -130,8 +138,10 @@ class _Rows:
         return self.block[self.n]
 
     def commit(self) -> None:
-        """Keep the row :meth:`next` gave (a tick whose write raised is not on record)."""
+        """Keep the row :meth:`next` gave (a tick whose write raised is not on record); hand over every ``every``."""
         self.n += 1
+        if self.n >= self.every:
+            self.flush()
 
     def flush(self) -> None:
         if self.n:
@@ -213,7 +223,7 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
                                               "realtime": str(realtime), "rig": json.dumps(rig.describe()),
                                               "y_amp_m": repr(y_amp),
                                               **{k: str(v) for k, v in (meta or {}).items()}}})
-    rows = _Rows(layout.width, logger, metrics, live, keep)
+    rows = _Rows(layout.width, logger, metrics, live, keep, every=REALTIME_BLOCK_TICKS if realtime else BLOCK_TICKS)
     if live is not None:
         live.start_run(tick_fields(layout), name, *_live_model(cfg, rig))
     pacer = None
@@ -427,7 +437,7 @@ def _run_phase_compiled(rig, ctrl, rows: _Rows, pacer, n_ticks, stats, cfg, prog
                 rig.after_steps(rc, j)
             if pacer is not None and j:
                 pacer.mark_done()
-                if rows.n >= REALTIME_BLOCK_TICKS:
+                if rows.n >= rows.every:
                     rows.flush()
             if why == RK.NOISE:
                 rig.refill()

@@ -179,6 +179,43 @@ def test_kept_series_are_the_logs_ticks_bit_for_bit(numerical_cfg, tmp_path, com
         run_hybrid_test(cfg, None, keep=("gap", "thetta"))
 
 
+def test_in_real_time_the_rows_go_over_right_after_the_ticks_command(numerical_cfg, numerical_p_gu, tmp_path,
+                                                                     monkeypatch):
+    """Real time: every REALTIME_BLOCK_TICKS rows go to the log and the metrics right after the tick's
+    command is written, in the wait for the next sample; never between a sample and the command that
+    answers it (the headless blocks of 2048 rows, handed over when the next row was taken, cost a HIL
+    host a millisecond there: ten samples at 10 kHz)."""
+    import runner.loop as L
+    from runlog import read_ticks
+    from rig.sim.rig import make_sim_rig
+    cfg = numerical_cfg("run.dt=1e-3", "run.duration_s=0.5", "run.name=rt_rows")
+    rig = make_sim_rig(cfg)
+    answered = {"last": True}                   # the last sample read has been answered by a write
+    real_read, real_write = rig.read, rig.write
+
+    def read():
+        answered["last"] = False
+        return real_read()
+
+    def write(cmd):
+        real_write(cmd)
+        answered["last"] = True
+    rig.read, rig.write = read, write
+    handed = []
+    real_flush = L._Rows.flush
+
+    def flush(self):
+        handed.append((self.n, answered["last"]))
+        real_flush(self)
+    monkeypatch.setattr(L._Rows, "flush", flush)
+    res = run_hybrid_test(cfg, tmp_path, p_gu=numerical_p_gu, rig=rig, realtime=True)
+    assert res.stop_reason == "completed", res.message
+    blocks = [a for n, a in handed if n == L.REALTIME_BLOCK_TICKS]
+    assert len(blocks) >= res.ticks // L.REALTIME_BLOCK_TICKS - 1
+    assert all(blocks), handed
+    assert len(read_ticks(res.log_path)["t"]) == res.ticks      # every tick on record
+
+
 def test_interrupt_leaves_a_readable_log(numerical_cfg, numerical_p_gu, tmp_path):
     """Ctrl-C inside the loop: the run stops safely, the rig is closed and the log is complete."""
     from runlog import read_json_channel, read_ticks
