@@ -38,7 +38,13 @@ __all__ = [
     "scale_response",
     "HarmonicIdentifier",
     "MAX_MISSING",
+    "IdentificationIncomplete",
 ]
+
+
+class IdentificationIncomplete(RuntimeError):
+    """More than :data:`MAX_MISSING` of the record samples did not come (a real-time link stalled):
+    the fit would say nothing; the identification is to be repeated."""
 
 
 def _design(t, omegas):
@@ -361,7 +367,7 @@ class HarmonicIdentifier:
         # uses the samples that came, at their own times, up to MAX_MISSING of them lost
         missing = int(self._seen.size - np.count_nonzero(self._seen))
         if missing > MAX_MISSING * self._seen.size:
-            raise RuntimeError(f"identification incomplete: {missing} of "
+            raise IdentificationIncomplete(f"identification incomplete: {missing} of "
                                f"{self._seen.size} record samples missing "
                                f"(at most {100 * MAX_MISSING:g} % may be)")
         n = self.n_iface

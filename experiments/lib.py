@@ -164,6 +164,10 @@ class RunSpec:
     keep : tick fields the run keeps in memory (``RunResult.series``, see :func:`runner.run_hybrid_test`),
         for its ``reduce`` to use instead of reading its log back; with a ``reduce`` they stay in the
         worker (only the reduced value comes back).
+    attempts : runs at most, for an identification that a stall of a real-time link can spoil: one
+        whose record missed too many samples (:class:`controller.identification.IdentificationIncomplete`)
+        is run again, as a lab repeats it, each repeat said on stderr and counted in ``RunResult.stats``
+        (``attempts``). Anything else ends the script at the first failure.
     """
 
     name: str
@@ -177,8 +181,11 @@ class RunSpec:
     tags: dict = field(default_factory=dict)
     reduce: Callable[[RunResult], Any] | None = None
     keep: tuple[str, ...] = ()
+    attempts: int = 1
 
     def __post_init__(self):
+        if not (isinstance(self.attempts, int) and self.attempts >= 1):
+            raise ValueError(f"RunSpec {self.name!r}: attempts must be an int >= 1, got {self.attempts!r}")
         if self.cfg.run.name != self.name:
             from testconfig import replace
             self.cfg = replace(self.cfg, **{"run.name": self.name})
@@ -194,11 +201,21 @@ class RunFailed(Exception):
 
 def _run_one(spec: RunSpec) -> tuple[str, RunResult, float, Any]:
     """A worker's job: one run (and its ``reduce``); any exception comes back as a :class:`RunFailed` line."""
+    from controller.identification import IdentificationIncomplete
     t0 = time.perf_counter()
     try:
-        res = run_hybrid_test(spec.cfg, spec.out, p_gu=spec.p_gu, realtime=spec.realtime,
-                              identify_only=spec.identify_only, meta=spec.meta, y_amp=spec.y_amp, live=_LIVE,
-                              keep=spec.keep)
+        for attempt in range(1, spec.attempts + 1):
+            try:
+                res = run_hybrid_test(spec.cfg, spec.out, p_gu=spec.p_gu, realtime=spec.realtime,
+                                      identify_only=spec.identify_only, meta=spec.meta, y_amp=spec.y_amp,
+                                      live=_LIVE, keep=spec.keep)
+                break
+            except IdentificationIncomplete as e:
+                if attempt == spec.attempts:
+                    raise
+                print(f"run {spec.name}: {' '.join(str(e).split())}: attempt {attempt + 1} of {spec.attempts}",
+                      file=sys.stderr, flush=True)
+        res.stats["attempts"] = attempt
         el = time.perf_counter() - t0
         reduced = None
         if spec.reduce is not None:

@@ -176,7 +176,8 @@ def identify(args, base: dict, cfg, out: pathlib.Path, progress: Progress) -> np
     """P_gu for every run: identified in one run of its own (or as ``identification.source`` gives it)."""
     if cfg.identification.source != "identify":
         return p_gu_of(cfg)
-    spec = RunSpec("identification", cfg, out, identify_only=True, realtime=args.realtime)
+    spec = RunSpec("identification", cfg, out, identify_only=True, realtime=args.realtime,
+                   attempts=3 if args.hil else 1)
     res = run_all([spec], 1, progress)["identification"]
     if res.p_gu is None:
         fail(f"identification stopped: {res.stop_reason}: {res.message}", 1)

@@ -310,7 +310,8 @@ def make_figures(out: pathlib.Path, data: dict, cases: list, extra: dict, n_jobs
 def identify(args, base: dict, cases: list[dict], out: pathlib.Path, n_jobs: int, progress) -> list[dict]:
     """P_gu per frequency (one identification run each, or as ``identification.source`` gives it)."""
     specs = [RunSpec(f"ident_{fhz(c['frequency_hz'])}", case_config(args, base, c, f"ident_{fhz(c['frequency_hz'])}"),
-                     out, identify_only=True, realtime=args.realtime, tags={"case": c}) for c in cases]
+                     out, identify_only=True, realtime=args.realtime, tags={"case": c},
+                     attempts=3 if args.hil else 1) for c in cases]
     todo = [s for s in specs if s.cfg.identification.source == "identify"]
     done = run_all(todo, n_jobs, progress)
     rows = []

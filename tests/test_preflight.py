@@ -135,3 +135,45 @@ def test_the_adaptation_of_a_run_that_never_ticked_is_empty(numerical_cfg, tmp_p
     d = lib.adaptation_ticks(path, ("gap", "theta", "mu"))
     assert set(d) == {"t", "gap", "theta", "mu"} and all(v.shape == (0,) for v in d.values()), \
         {k: v.shape for k, v in d.items()}
+
+
+def test_an_identification_a_stall_spoiled_is_run_again_and_only_that(monkeypatch, capsys):
+    """RunSpec.attempts: a run whose identification missed too many record samples (a real-time link's
+    stall) runs again, each repeat said on stderr and counted; it ends the script when the last attempt
+    fails too; any other failure is not repeated."""
+    from controller.identification import IdentificationIncomplete
+    from runner.loop import RunResult
+    cfg = load_config(ROOT / "configs" / "validation.toml")
+    calls = []
+
+    def fake_run(cfg, out, **kw):
+        calls.append(cfg.run.name)
+        if len(calls) < 3:
+            raise IdentificationIncomplete(f"identification incomplete: {2000 + len(calls)} of 20000 record "
+                                           "samples missing (at most 10 % may be)")
+        return RunResult(cfg.run.name, None, "completed", "", 10, 1.0)
+    monkeypatch.setattr(lib, "run_hybrid_test", fake_run)
+    name, res, _, _ = lib._run_one(lib.RunSpec("ident_10hz", cfg, identify_only=True, attempts=3))
+    assert (name, res.stop_reason, res.stats["attempts"], len(calls)) == ("ident_10hz", "completed", 3, 3)
+    err = capsys.readouterr().err
+    assert "run ident_10hz: identification incomplete: 2001 of 20000" in err and "attempt 2 of 3" in err
+    assert "attempt 3 of 3" in err
+    calls.clear()                                   # the last attempt fails too: the script's one line
+    with pytest.raises(lib.RunFailed, match="ident_10hz: IdentificationIncomplete: identification incomplete"):
+        lib._run_one(lib.RunSpec("ident_10hz", cfg, identify_only=True, attempts=2))
+    assert len(calls) == 2
+    calls.clear()
+    with pytest.raises(lib.RunFailed):             # one attempt (the default): no repeat
+        lib._run_one(lib.RunSpec("ident_10hz", cfg, identify_only=True))
+    assert len(calls) == 1
+
+    def other(cfg, out, **kw):
+        calls.append(cfg.run.name)
+        raise RuntimeError("the rig said no")
+    monkeypatch.setattr(lib, "run_hybrid_test", other)
+    calls.clear()
+    with pytest.raises(lib.RunFailed, match="the rig said no"):
+        lib._run_one(lib.RunSpec("ident_10hz", cfg, identify_only=True, attempts=3))
+    assert len(calls) == 1
+    with pytest.raises(ValueError, match="attempts must be an int >= 1"):
+        lib.RunSpec("x", cfg, attempts=0)
