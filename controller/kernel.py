@@ -28,7 +28,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from tickjit import njit
+from tickjit import key_cache_on, njit
 from tickjit.views import B2, F1, F2, F3, I1, unpacker
 
 __all__ = ["CtrlKernel", "tick", "tick_table", "ctrl_of", "skip", "hold", "restart"]
@@ -990,3 +990,7 @@ def tick_table(table: np.ndarray, y_exp: np.ndarray, force: np.ndarray, row: np.
     One array to unbox instead of the kernel's forty-one (tickjit.views): 0.3 us a call instead of 4.5-6.
     """
     tick(ctrl_of(table), y_exp, force, row)
+
+
+# numba keys a cache on this file only: the table's unpacking lives in tickjit/views.py
+key_cache_on((tick_table,), ["tickjit/views.py"])

@@ -15,7 +15,6 @@ and the metrics take (:class:`runner.loop._Rows`); the loop in Python
 """
 from __future__ import annotations
 
-import hashlib
 import pathlib
 
 import numpy as np
@@ -23,7 +22,7 @@ import numpy as np
 from controller import kernel as C
 from rig.limits import limit_flags
 from rig.sim import kernel as R
-from tickjit import monotonic_ns, njit
+from tickjit import key_cache_on, monotonic_ns, njit
 
 __all__ = ["run_block", "BLOCK_FULL", "PHASE_END", "EVENT_DUE", "NOISE", "RIG", "DIVERGED", "SAFETY", "CONTROLLER",
            "key_cache_on", "CALLEES"]
@@ -111,28 +110,6 @@ def run_block(ctable, rtable, rows, n_ticks, next_event_t, phase_f, offsets, lim
             why = CONTROLLER
             break
     return j, why, rc
-
-
-def key_cache_on(funcs, paths) -> None:
-    """Key numba's on-disk cache of ``funcs`` on the contents of ``paths`` too.
-
-    numba keys a cached function on its own source file only: a function that calls compiled
-    code in another file keeps running the old machine code after that file changed, as long as
-    the argument types stay the same (a controller kind added to controller/kernel.py, a rig step
-    changed, would not reach :func:`run_block`). This folds a hash of ``paths`` into the stamp
-    numba compares, so a change in any of them compiles anew. Without numba (``RTHT_NO_JIT=1``),
-    or a numba without this internal, it does nothing.
-    """
-    h = hashlib.sha256()
-    for p in paths:
-        p = pathlib.Path(p)
-        h.update(str(p.name).encode())
-        h.update(p.read_bytes() if p.is_file() else b"")
-    for f in funcs:
-        cache_file = getattr(getattr(f, "_cache", None), "_cache_file", None)
-        stamp = getattr(cache_file, "_source_stamp", None)
-        if stamp is not None:
-            cache_file._source_stamp = hashlib.sha256(repr(stamp).encode() + h.digest()).digest()
 
 
 key_cache_on((run_block, _needs_noise), [pathlib.Path(__file__).resolve().parents[1] / c for c in CALLEES])

@@ -1,4 +1,4 @@
-"""numba's cache of the compiled loop sees the files it calls into (runner.kernel.key_cache_on)."""
+"""numba's cache of the compiled loop sees the files it calls into (tickjit.key_cache_on)."""
 from __future__ import annotations
 
 import os
@@ -9,13 +9,13 @@ from tests.conftest import ROOT
 
 
 def test_the_compiled_loop_recompiles_when_a_file_it_calls_changes(tmp_path):
-    """numba keys a cached function on its own file; runner.kernel.key_cache_on adds the files it calls into.
+    """numba keys a cached function on its own file; tickjit.key_cache_on adds the files it calls into.
 
     Without it, a kind added to controller/kernel.py would not reach the cached run_block (same types).
     """
     (tmp_path / "callee.py").write_text("from tickjit import njit\n\n@njit\ndef f(x):\n    return x + 1\n")
     (tmp_path / "caller.py").write_text(
-        "import pathlib\nfrom tickjit import njit\nimport callee\nfrom runner.kernel import key_cache_on\n\n"
+        "import pathlib\nfrom tickjit import njit\nimport callee\nfrom tickjit import key_cache_on\n\n"
         "@njit\ndef g(x):\n    return callee.f(x) * 10\n\n"
         "key_cache_on([g], [pathlib.Path(__file__).parent / 'callee.py'])\n")
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(tmp_path), str(ROOT)]))

@@ -15,9 +15,11 @@ This module imports nothing of the project.
 """
 from __future__ import annotations
 
+import hashlib
 import os
+import pathlib
 
-__all__ = ["njit", "enabled", "JitError", "ENV", "compiled"]
+__all__ = ["njit", "enabled", "JitError", "ENV", "compiled", "key_cache_on"]
 
 #: the environment variable that switches the compiled tick off
 ENV = "RTHT_NO_JIT"
@@ -67,6 +69,31 @@ def compiled(what: str, call, *args):
             raise JitError(f"numba could not compile {what}: {type(e).__name__}: {msg} "
                            f"(set {ENV}=1 to run the readable reference instead)") from None
         raise
+
+
+def key_cache_on(funcs, paths) -> None:
+    """Key numba's on-disk cache of ``funcs`` on the contents of ``paths`` too.
+
+    numba keys a cached function on its own source file only: a function that calls compiled
+    code in another file keeps running the old machine code after that file changed, as long as
+    the argument types stay the same (a controller kind added to controller/kernel.py, a rig step
+    changed, would not reach :func:`runner.kernel.run_block`). This folds a hash of ``paths`` into the stamp
+    numba compares, so a change in any of them compiles anew. Without numba (``RTHT_NO_JIT=1``),
+    or a numba without this internal, it does nothing. A relative path is one from the project's
+    root (``"tickjit/views.py"``: a module of ``controller/`` names its callees without ``pathlib``).
+    """
+    h = hashlib.sha256()
+    for p in paths:
+        p = pathlib.Path(p)
+        if not p.is_absolute():
+            p = pathlib.Path(__file__).resolve().parents[1] / p
+        h.update(str(p.name).encode())
+        h.update(p.read_bytes() if p.is_file() else b"")
+    for f in funcs:
+        cache_file = getattr(getattr(f, "_cache", None), "_cache_file", None)
+        stamp = getattr(cache_file, "_source_stamp", None)
+        if stamp is not None:
+            cache_file._source_stamp = hashlib.sha256(repr(stamp).encode() + h.digest()).digest()
 
 
 def _monotonic():

@@ -25,11 +25,12 @@ from typing import NamedTuple
 
 import numpy as np
 
-from tickjit import enabled, njit
+from tickjit import enabled, key_cache_on, njit
 from tickjit.views import F1, I1, unpacker
 from rig.limits import limit_flags
 
-__all__ = ["RigKernel", "step", "step_table", "rig_of", "mj_step_c", "RC_TRIP", "RC_CLIP", "RC_NAN", "RC_DRIVE_SAT", "RC_NOISE"]
+__all__ = ["RigKernel", "step", "step_table", "rig_of", "mj_step_c", "RC_TRIP", "RC_CLIP", "RC_NAN", "RC_DRIVE_SAT",
+           "RC_NOISE"]
 
 
 def _libmujoco() -> str:
@@ -345,3 +346,7 @@ def step_table(table: np.ndarray, u: float, enable: bool) -> int:
     One array to unbox instead of the kernel's thirteen (tickjit.views).
     """
     return step(rig_of(table), u, enable)
+
+
+# numba keys a cache on this file only: the table's unpacking and the limit check live in other files
+key_cache_on((step, step_table), ["tickjit/views.py", "rig/limits.py"])
