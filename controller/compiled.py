@@ -18,7 +18,7 @@ import numpy as np
 from controller import kernel as K
 from controller.hybrid import HybridController
 from tickjit import compiled
-from tickjit.views import table_of
+from tickjit.views import KernelOwner, table_of
 from controller.record import ADAPTATION, IDENTIFICATION
 
 __all__ = ["CompiledController", "kernel_of"]
@@ -171,7 +171,7 @@ class _SupervisorView:
     grace_violations = property(lambda self: int(self._k.n[K.N_GRACE_VIOL]))
 
 
-class CompiledController:
+class CompiledController(KernelOwner):
     """:class:`HybridController`'s interface with the tick compiled.
 
     Parameters
@@ -191,26 +191,6 @@ class CompiledController:
     def _pack(self) -> None:
         self.kernel = k = kernel_of(self.ref)
         self.supervisor = _SupervisorView(k, self.ref.supervisor.enabled, self.ref.params)
-
-    @property
-    def kernel(self) -> K.CtrlKernel:
-        """The kernel (set it only whole: :attr:`kernel_table` is made anew with it)."""
-        return self._kernel
-
-    @kernel.setter
-    def kernel(self, k: K.CtrlKernel) -> None:
-        self._kernel = k
-        self.kernel_table = table_of(k)       # the addresses of k's arrays (tickjit.views): valid while k is
-
-    def __getstate__(self) -> dict:
-        """A copy or a pickle takes the kernel, never its table (addresses in this process's memory)."""
-        state = self.__dict__.copy()
-        state.pop("kernel_table", None)
-        return state
-
-    def __setstate__(self, state: dict) -> None:
-        self.__dict__.update(state)
-        self.kernel = self._kernel            # a table of the copy's own arrays
 
     # -- phases (the reference's, then packed) --------------------------------------
     def start_identification(self, amplitude: float, settle_s: float, record_s: float, ramp_s: float = 1.0):

@@ -19,7 +19,7 @@ the wrong elements) and raises a ``TypeError`` naming the field.
 The table holds bare addresses: it is only valid while the kernel it was made
 from is alive and its arrays are the same objects. Its owner keeps both and
 makes a new table whenever it replaces the kernel (the controller and the
-simulated rig: a ``kernel`` property). With ``RTHT_NO_JIT=1`` the table is
+simulated rig: :class:`KernelOwner`). With ``RTHT_NO_JIT=1`` the table is
 the kernel itself and the unpacker the identity.
 """
 from __future__ import annotations
@@ -30,7 +30,7 @@ import numpy as np
 
 from tickjit import enabled
 
-__all__ = ["F1", "F2", "F3", "I1", "B2", "fields_of", "table_of", "unpacker", "SLOT"]
+__all__ = ["F1", "F2", "F3", "I1", "B2", "fields_of", "table_of", "unpacker", "SLOT", "KernelOwner"]
 
 F1 = typing.Annotated[np.ndarray, "float64", 1]
 F2 = typing.Annotated[np.ndarray, "float64", 2]
@@ -85,6 +85,34 @@ def table_of(kernel) -> np.ndarray:
 
 _SPECS: dict = {}
 
+
+
+class KernelOwner:
+    """What holds a kernel for compiled code: :attr:`kernel`, and its :attr:`kernel_table` made with it.
+
+    Set the kernel only whole (``self.kernel = ...``): every new kernel gets its table. A copy or a
+    pickle takes the kernel and never its table (addresses in this process's memory); the copy makes
+    a table of its own arrays.
+    """
+
+    @property
+    def kernel(self):
+        """The kernel (a named tuple of arrays annotated for :func:`table_of`)."""
+        return self._kernel
+
+    @kernel.setter
+    def kernel(self, k) -> None:
+        self._kernel = k
+        self.kernel_table = table_of(k)       # valid while k is
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state.pop("kernel_table", None)
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self.kernel = self._kernel
 
 def unpacker(cls):
     """A compiled ``f(table) -> cls`` rebuilding a kernel of class ``cls`` from :func:`table_of`'s table.

@@ -23,39 +23,19 @@ from rig.sim import kernel as K
 from rig.sim.drives.cascaded import CascadedDrive
 from rig.sim.rig import SimRig
 from tickjit import compiled
-from tickjit.views import table_of
+from tickjit.views import KernelOwner, table_of
 
 __all__ = ["CompiledSimRig"]
 
 _NOISE_BLOCK = 4096      # SensorModel draws its noise 4096 samples at a time
 
 
-class CompiledSimRig(SimRig):
+class CompiledSimRig(KernelOwner, SimRig):
     """A :class:`SimRig` whose control period is compiled (see the module docstring)."""
 
     def _reset_state(self) -> None:
         super()._reset_state()
         self._pack()
-
-    @property
-    def kernel(self) -> K.RigKernel:
-        """The kernel (set it only whole: :attr:`kernel_table` is made anew with it)."""
-        return self._kernel
-
-    @kernel.setter
-    def kernel(self, k: K.RigKernel) -> None:
-        self._kernel = k
-        self.kernel_table = table_of(k)       # the addresses of k's arrays (tickjit.views): valid while k is
-
-    def __getstate__(self) -> dict:
-        """A copy or a pickle takes the kernel, never its table (addresses in this process's memory)."""
-        state = self.__dict__.copy()
-        state.pop("kernel_table", None)
-        return state
-
-    def __setstate__(self, state: dict) -> None:
-        self.__dict__.update(state)
-        self.kernel = self._kernel            # a table of the copy's own arrays
 
     # -- packing ---------------------------------------------------------------
     def _pack(self) -> None:
