@@ -28,7 +28,7 @@ import tickjit
 from rig.driver import Command
 from rig.sim import kernel as R
 from testconfig.schema import RigConfig, RigLimits, ScenarioEvent, SensorParams, Sensors
-from tickjit import njit
+from tickjit import key_cache_on, njit
 
 __all__ = ["Replay", "apply_sensor", "sensor_lowpass"]
 
@@ -49,6 +49,10 @@ def _replay_block(rk, u, x, f, j0):
         if rc:
             break
     return j, rc
+
+
+# numba keys a cache on this file only: the rig's step compiled into it lives in rig/sim/kernel.py (with rig/limits.py)
+key_cache_on((_replay_block,), ["rig/sim/kernel.py", "rig/limits.py"])
 
 
 class Replay:
