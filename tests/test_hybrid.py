@@ -210,9 +210,12 @@ def test_in_real_time_the_rows_go_over_right_after_the_ticks_command(numerical_c
     monkeypatch.setattr(L._Rows, "flush", flush)
     res = run_hybrid_test(cfg, tmp_path, p_gu=numerical_p_gu, rig=rig, realtime=True)
     assert res.stop_reason == "completed", res.message
+    # never more than a real-time block at once (the headless 2048, or the run's whole 500, before); an
+    # event hands the pending rows over early, so on a loaded machine (an overrun event per skip) the
+    # blocks of exactly 64 may be few, but each of them went over after its tick's write
+    assert max(n for n, _ in handed) <= L.REALTIME_BLOCK_TICKS, handed
     blocks = [a for n, a in handed if n == L.REALTIME_BLOCK_TICKS]
-    assert len(blocks) >= res.ticks // L.REALTIME_BLOCK_TICKS - 1
-    assert all(blocks), handed
+    assert blocks and all(blocks), handed
     assert len(read_ticks(res.log_path)["t"]) == res.ticks      # every tick on record
 
 
