@@ -303,6 +303,13 @@ def _unbounded_projection(self, demand, current):
     return Shaper.limit(self, demand, current)
 
 
+def _late_as_it_is(self, answering):
+    """The rule before R4 said otherwise: a command late beyond the horizon is applied as it is."""
+    d = Shaper.select(self, answering)
+    self.stale = False
+    return d
+
+
 def _command_of(data):
     """The datagram decoded if it is a valid COMMAND, else None (the broken targets below act on
     datagrams, the session's entry point, not on its internals)."""
@@ -510,6 +517,8 @@ BROKEN: dict[str, Broken] = {b_name: b for b_name, b in {
                             _with_shaper(_shaper(offer=_repeat_is_new))),
     "projection-unbounded": Broken("projection-reach", "a projection may step up to the demand-rate limit",
                                    _with_shaper(_shaper(limit=_unbounded_projection))),
+    "late-as-it-is": Broken("late-beyond-horizon", "a command late beyond the horizon steps back as it is",
+                            _with_shaper(_shaper(select=_late_as_it_is))),
     "horizon-plus-one": Broken("projection", "the projection runs one sample beyond the horizon",
                                _init(lambda self: setattr(self.shaper, "horizon", self.shaper.horizon + 1))),
     "future-accepted": Broken("command-future", "a COMMAND from the future is taken (issue 11, 7)",

@@ -549,6 +549,40 @@ def test_session_timeout_shutdown_and_rig_failures():
     assert ack.result == Result.REFUSED and "not resettable" in ack.reason
 
 
+def test_a_command_late_beyond_the_horizon_comes_within_the_reach_once_the_target_projected():
+    """R4: a host that stalls between a measurement and its answer sends a command for a sample the
+    projection has long passed (at 10 kHz, 5 ms of projection at 0.4 m/s is 2 mm); applied as it is, that
+    step back tripped the target (demand_rate). Taken within the reach it does not; without a projection
+    before it (one command in the history, or no horizon) the command is applied as it is."""
+    dt, rate = 1e-4, 10.0                                      # 1 mm per sample, reach 0.5 mm
+    sh = Shaper(dt, -0.05, 0.05, rate, extrapolate_s=0.005)     # H = 50
+    assert sh.horizon == 50
+    cur = [0.0]
+    for k in range(10):                                        # 0.04 mm per sample, on time
+        sh.offer(k, [4e-5 * k], True)
+        cur, _ = sh.limit(sh.select(k), cur)
+    for k in range(10, 70):                                    # the host is silent: projected, then held
+        d = sh.select(k)
+        if d is not None:
+            cur, _ = sh.limit(d, cur)
+    assert cur == pytest.approx([4e-5 * 59])                   # 50 samples projected: 2.36 mm
+    sh.offer(10, [4e-5 * 10], True)                            # the answer to sample 10, 59 samples late
+    d = sh.select(70)
+    assert sh.stale and not sh.projected
+    out, _ = sh.limit(d, cur)                                  # 1.96 mm back as it is: 19.6 m/s, a trip
+    assert out == pytest.approx([4e-5 * 59 - 5e-4])            # within the reach: 0.5 mm back
+    assert sh.select(71) is None                               # then held (the host rejoins from it)
+
+    for extrapolate_s, before in ((0.005, 1), (0.0, 2)):       # no projection could come before it
+        sh = Shaper(dt, -0.05, 0.05, rate, extrapolate_s=extrapolate_s)
+        for k in range(before):
+            sh.offer(k, [0.0], True)
+            sh.select(k)
+        sh.offer(before, [9e-4], True)
+        d = sh.select(before + 80)                             # late beyond any horizon
+        assert not sh.stale and sh.limit(d, [0.0]) == ([9e-4], False)
+
+
 def test_shaper_selects_projects_clips_and_checks_the_rate():
     sh = Shaper(1e-3, -0.05, 0.05, 10.0, extrapolate_s=0.002)
     assert sh.horizon == 2 and sh.select(0) is None               # nothing yet: hold
@@ -562,8 +596,11 @@ def test_shaper_selects_projects_clips_and_checks_the_rate():
     assert sh.select(5) is None                                   # beyond the horizon: hold
     sh.offer(4, [4e-3], True)                                     # late (answers 4, due 5): projected too
     assert sh.select(6) == pytest.approx([6e-3])
-    sh.offer(6, [6e-3], True)                                     # late beyond the horizon: as it is
-    assert sh.select(10) == [6e-3]
+    sh.offer(6, [6e-3], True)                                     # late beyond the horizon: as it is,
+    assert sh.select(10) == [6e-3] and sh.stale and not sh.projected
+    assert sh.limit([6e-3], [20e-3]) == (pytest.approx([15e-3]), False)   # but within the reach (5 mm),
+    # not the step of 14 mm back (> 10 mm, a trip) to a sample the projection had passed
+    assert sh.select(11) is None and not sh.stale                 # then held
     sh.offer(11, [0.0], False)                                    # no ENABLE flag: history cleared, hold
     assert sh.select(11) is None and sh.select(12) is None
     assert sh.limit([0.06], [0.045]) == ([0.05], True)            # clipped, within the rate

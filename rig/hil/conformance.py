@@ -1612,6 +1612,53 @@ def _projection_reach(ctx: Context) -> str:
                       "COMMAND was never echoed (host too slow?)")
 
 
+def _late_beyond_horizon(ctx: Context) -> str:
+    rate = min(ctx.info.demand_rate_max)
+    H = int(math.floor(ctx.opt.extrapolate_s / ctx.dt + 1e-9))
+    if not math.isfinite(rate):
+        return "no demand-rate limit: a late command has no reach to keep"
+    if H < 4 or H + 8 >= ctx.wd:
+        return f"horizon {H} samples: too short to project past a sample, or the watchdog trips first"
+    m_step = rate * ctx.dt                         # the limit's step per sample [m]
+    s = min(0.45, 1.2 / (H - 1)) * m_step          # projected H samples, the late answer is (H - 1) s >= 1.2
+    if (6 + H) * s >= 0.8 * ctx.span():            # limit's steps behind: as it is, a trip
+        return "the position limits are too close for the slope this check projects"
+    late_of = {}
+
+    def after(i, m, j1, d1):
+        # silent until the target has projected H samples past j1 and held two, then the answer to j1 + 1
+        if i == 6:
+            late_of.clear()                        # (a new attempt of the slope)
+        if "late" not in late_of and m.sample >= j1 + H + 3:
+            late_of["late"] = p.command(j1 + 1, [x + s for x in d1])
+            late_of["want"] = [x + s for x in d1]
+    for attempt in range(5):
+        p, ack, m0 = ctx.enabled()
+        late_of.clear()
+        j1, d1 = _slope_then(ctx, p, list(m0.demand), s, H, after)
+        f = _first_echo(p, late_of.get("late", -1)) if "late" in late_of else None
+        if f is not None:
+            p.pump(ctx.opt.timeout_s, lambda: p.last().sample >= f + 1)
+        if f is None or f - 1 - (j1 + 1) <= H or p.by_sample(f + 1) is None:
+            p.bye()                                # off time (the late one came early, or never): again
+            continue
+        cur, got = p.by_sample(f), p.by_sample(f + 1)
+        reach = [0.5 * r * ctx.dt for r in ctx.info.demand_rate_max]
+        want = [min(max(x, c - r), c + r) for x, c, r in zip(late_of["want"], cur.demand, reach)]
+        ahead = f - 1 - (j1 + 1)
+        expect(got.state == TargetState.ENABLED,
+               lambda: f"a command {ahead} samples late, {H} of them projected past it, was applied as it is "
+                       f"and tripped the target (state {TargetState(got.state).name}; R4: after a projection "
+                       f"a command late beyond the horizon moves the demand by at most half the limit's step)")
+        expect(all(abs(a - b) <= 1e-9 * max(1.0, abs(b)) for a, b in zip(got.demand, want)),
+               lambda: f"a command {ahead} samples late after {H} projected moved the demand {list(cur.demand)} "
+                       f"-> {list(got.demand)}; R4: within half the demand-rate limit's step, to {want}")
+        p.request("disable")
+        p.bye()
+        return f"a command {ahead} samples late after {H} projected: within half the limit's step, no trip"
+    raise CheckFailed("the commands did not come at the times the check needs in 5 attempts (host too slow?)")
+
+
 def _command_no_enable(ctx: Context) -> str:
     for attempt in range(3):
         p, ack, m0 = ctx.enabled()
@@ -1877,6 +1924,8 @@ CHECKS: tuple[Check, ...] = (
           _projection),
     Check("projection-reach", "R4", "1", "a projection moves the demand by at most half the demand-rate limit "
           "per sample", _projection_reach),
+    Check("late-beyond-horizon", "R4", "1", "after a projection, a command late beyond the horizon moves the "
+          "demand by at most half the demand-rate limit", _late_beyond_horizon),
     Check("command-repeat", "R3", "1", "a repeat of the last command is no new command: the projection goes on",
           _command_repeat),
     Check("command-future", "R5", "1", "a command from the future: malformed, ignored, takes no seq",

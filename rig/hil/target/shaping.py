@@ -5,7 +5,8 @@ nothing else: no packets, no clock, no rig.
 
 * :class:`Shaper` - the newest command of the period, the projection of a
   late or missing command along the slope of the last two (within the
-  ``extrapolate_s`` horizon), the clip to the position limits and the
+  ``extrapolate_s`` horizon), the reach that bounds a projected demand and a
+  command late beyond the horizon, the clip to the position limits and the
   demand-rate check (:meth:`Shaper.limit`, which raises :class:`DemandFault`).
 * :class:`Ramp` - the linear ramp from the current demand to the hold
   position (DISABLE, BYE, trips), never faster than the demand-rate limit;
@@ -24,9 +25,11 @@ from rig.hil.protocol import Trip
 __all__ = ["Shaper", "Ramp", "DemandFault", "ramp_samples"]
 
 _INF = math.inf
-#: a projected demand (R4) moves at most this share of the demand-rate limit per sample from the demand
-#: applied: the projection of a step (the host's command jumped, then a late or missing one) must not
-#: trip the target on a demand the host never sent
+#: a projected demand (R4), and a command late beyond the horizon, moves at most this share of the
+#: demand-rate limit per sample from the demand applied: the projection of a step (the host's command
+#: jumped, then a late or missing one) must not trip the target on a demand the host never sent, nor must
+#: a command for a sample the projection has long passed (a host that stalled between a measurement and
+#: its answer: stepping back to it is a step the host never asked for)
 PROJECTION_RATE_SHARE = 0.5
 
 
@@ -62,7 +65,7 @@ class Shaper:
     """
 
     __slots__ = ("dt", "position_min", "position_max", "demand_rate_max", "horizon", "_max_step",
-                 "_reach", "pending", "projected", "_sample", "_enable", "_demand", "_hist")
+                 "_reach", "pending", "projected", "stale", "_sample", "_enable", "_demand", "_hist")
 
     def __init__(self, dt: float, position_min: float, position_max: float, demand_rate_max: float,
                  extrapolate_s: float = 0.0):
@@ -80,6 +83,7 @@ class Shaper:
         """Forget every command (ENABLE): the next one is applied as it is, projection needs a second."""
         self.pending = False         # a command was offered since the last select()
         self.projected = False       # what the last select() returned is a projection
+        self.stale = False           # ... or a command late beyond the horizon
         self._sample = -1
         self._enable = True
         self._demand: list = []
@@ -114,13 +118,16 @@ class Shaper:
         The newest command's demand when it answers ``answering`` or later (on
         time), its projection along the slope of the last two commands (per
         sample they answer) when it answers an older sample by at most the
-        horizon, the newest command as it is when it came late beyond the
-        horizon, else None (no new command: hold the demand). A command
-        without the ENABLE flag clears the history and holds.
+        horizon (:attr:`projected`), the newest command as it is when it came
+        late beyond the horizon (:attr:`stale` when the periods before it may
+        have been projected: :meth:`limit` then takes it within the reach),
+        else None (no new command: hold the demand). A command without the
+        ENABLE flag clears the history and holds.
         """
         new, self.pending = self.pending, False
-        self.projected = False
+        self.projected = self.stale = False
         h = self._hist
+        projecting = len(h) == 2 and self.horizon > 0   # the periods before this one could be projected
         if new:
             if not self._enable:
                 h.clear()
@@ -136,15 +143,19 @@ class Shaper:
             r = ahead / (j1 - j0)
             self.projected = True
             return [b + (b - a) * r for a, b in zip(d0, d1)]
-        return d1 if new else None
+        if not new:
+            return None
+        self.stale = projecting and ahead > self.horizon
+        return d1
 
     def limit(self, demand: list, current: list) -> tuple[list, bool]:
         """``demand`` clipped to the position limits, checked against the rate limit.
 
         Parameters
         ----------
-        demand : the raw demand [m]; a projection (:attr:`projected`) is first brought within
-            :data:`PROJECTION_RATE_SHARE` of the rate limit's step from ``current``.
+        demand : the raw demand [m]; a projection (:attr:`projected`) or a command late beyond the
+            horizon (:attr:`stale`) is first brought within :data:`PROJECTION_RATE_SHARE` of the rate
+            limit's step from ``current``.
         current : the demand applied over the period now ending [m].
 
         Returns
@@ -161,7 +172,7 @@ class Shaper:
         lo, hi, max_step = self.position_min, self.position_max, self._max_step
         out = []
         sat = False
-        reach = self._reach if self.projected else _INF
+        reach = self._reach if self.projected or self.stale else _INF
         for i, x in enumerate(demand):
             if x != x or x == _INF or x == -_INF:
                 raise DemandFault(Trip.FAULT, int(Status.FAULT), f"non-finite position demand {x} (DOF {i})")
