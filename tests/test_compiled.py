@@ -145,6 +145,40 @@ def test_the_rig_step_alone_equals_simrig_with_its_own_interlock():
     np.testing.assert_array_equal(a.data.qpos, b.data.qpos)      # the same ramp to rest
 
 
+def test_the_sensors_noise_block_sets_when_the_noise_is_drawn_not_what_it_is(monkeypatch):
+    """The noise is drawn NOISE_BLOCK samples at a time (small, so that no draw costs a 10 kHz period on a
+    HIL target); the readings are the same, bit for bit, as with blocks of 4096, in the reference and
+    in the compiled rig."""
+    import rig.sim.compiled as RC
+    import rig.sim.sensors as RS
+
+    cfg = _validation_cfg("rig.sensors.position.noise_std=1e-6")   # both sensors noisy
+    assert cfg.rig.sensors.force.noise_std > 0 and cfg.rig.sensors.position.noise_std > 0
+    cmd = Command(position_demand=np.zeros(1))
+
+    def readings(block):
+        monkeypatch.setattr(RS, "NOISE_BLOCK", block)
+        monkeypatch.setattr(RC, "_NOISE_BLOCK", block)
+        out = []
+        for r in (SimRig(cfg.rig, cfg.run.dt, seed=9), CompiledSimRig(cfg.rig, cfg.run.dt, seed=9)):
+            r.configure()
+            r.activate()
+            rows = []
+            for k in range(3 * 4096 + 17):
+                cmd.position_demand[0] = 0.002 * math.sin(2 * math.pi * 10 * k * cfg.run.dt)
+                r.write(cmd)
+                m = r.read()
+                rows.append((m.position[0], m.force[0]))
+            out.append(np.array(rows))
+        return out
+    block = RS.NOISE_BLOCK
+    assert block < 4096 and RC._NOISE_BLOCK == block
+    small, large = readings(block), readings(4096)
+    for a, b in zip(small, large):
+        np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(small[0], small[1])
+
+
 @pytest.mark.parametrize("dims", [(1, 1, 1), (1, 1, 3), (2, 2, 1), (3, 2, 2), (1, 2, 9)])
 def test_a_multi_dof_controller_with_skips_and_holds(dims):
     """n_dof, n_iface, n_harmonics: every path of the LMS and of the basis; skips and holds on the way."""

@@ -22,12 +22,13 @@ from rig.driver import Command, Measurement, SafetyStop, Status
 from rig.sim import kernel as K
 from rig.sim.drives.cascaded import CascadedDrive
 from rig.sim.rig import SimRig
+from rig.sim.sensors import NOISE_BLOCK
 from tickjit import compiled
 from tickjit.views import KernelOwner, table_of
 
 __all__ = ["CompiledSimRig"]
 
-_NOISE_BLOCK = 4096      # SensorModel draws its noise 4096 samples at a time
+_NOISE_BLOCK = NOISE_BLOCK    # SensorModel draws its noise this many samples at a time
 
 
 class CompiledSimRig(KernelOwner, SimRig):

@@ -16,7 +16,13 @@ import numpy as np
 
 from testconfig.schema import SensorParams   # the parameter record; its ranges are written there once
 
-__all__ = ["SensorParams", "SensorModel"]
+__all__ = ["SensorParams", "SensorModel", "NOISE_BLOCK"]
+
+#: a sensor draws its noise this many samples at a time. The stream is the same whatever the block
+#: (numpy's Generator draws variate after variate), so this only sets when the draw is paid: 4096 at
+#: once cost 100-120 us on this VM, a whole 10 kHz period and a late sample every 0.4 s on the
+#: HIL target; 256 cost 5-9 us.
+NOISE_BLOCK = 256
 
 
 class SensorModel:
@@ -39,7 +45,7 @@ class SensorModel:
         self._alpha = (1.0 - math.exp(-2 * math.pi * params.bandwidth_hz * dt)
                        if params.bandwidth_hz > 0 else 1.0)
         self.delay_steps = int(round(params.delay_s / dt))
-        self._noise_block = 4096
+        self._noise_block = NOISE_BLOCK
         self.reset()
 
     def reset(self, value: float = 0.0) -> None:
