@@ -145,6 +145,24 @@ def test_the_rig_step_alone_equals_simrig_with_its_own_interlock():
     np.testing.assert_array_equal(a.data.qpos, b.data.qpos)      # the same ramp to rest
 
 
+@pytest.mark.parametrize("kind", [SimRig, CompiledSimRig])
+def test_a_mujoco_warning_stops_the_rig_within_256_steps_and_is_named(kind):
+    import mujoco
+
+    from rig.driver import DriverError
+    cfg = _validation_cfg()
+    r = kind(cfg.rig, cfg.run.dt, seed=1)
+    r.configure()
+    r.activate()
+    cmd = Command(position_demand=np.zeros(1))
+    for _ in range(300):                                     # no warning: no error
+        r.write(cmd)
+    r.data.warning[int(mujoco.mjtWarning.mjWARN_BADQACC)].number = 1
+    with pytest.raises(DriverError, match="MuJoCo warning mjWARN_BADQACC"):
+        for _ in range(257):
+            r.write(cmd)
+
+
 def test_the_sensors_noise_block_sets_when_the_noise_is_drawn_not_what_it_is(monkeypatch):
     """The noise is drawn NOISE_BLOCK samples at a time (small, so that no draw costs a 10 kHz period on a
     HIL target); the readings are the same, bit for bit, as with blocks of 4096, in the reference and
