@@ -21,7 +21,7 @@ import numpy as np
 from rig.driver import Command, Measurement, SafetyStop, Status
 from rig.sim import kernel as K
 from rig.sim.drives.cascaded import CascadedDrive
-from rig.sim.rig import SimRig
+from rig.sim.rig import WARNING_PHASE, SimRig
 from rig.sim.sensors import NOISE_BLOCK
 from tickjit import compiled
 from tickjit.views import KernelOwner, table_of
@@ -202,7 +202,8 @@ class CompiledSimRig(KernelOwner, SimRig):
     def after_steps(self, rc: int, steps: int) -> None:
         """After ``steps`` compiled steps, the last of which returned ``rc``: events, a trip, the measurement."""
         before = int(self.kernel.n[K.N_TICKS]) - steps
-        self._after_step(rc, (int(self.kernel.n[K.N_TICKS]) >> 8) != (before >> 8))
+        n = int(self.kernel.n[K.N_TICKS]) - WARNING_PHASE
+        self._after_step(rc, (n >> 8) != ((before - WARNING_PHASE) >> 8))
 
     def _after_step(self, rc: int, check_warnings: bool) -> None:
         """What a step reported, as the reference does it: events, a trip; the measurement."""

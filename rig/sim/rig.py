@@ -33,7 +33,12 @@ from rig.sim.events import ScenarioPlan, scenario_setter
 from rig.sim.sensors import SensorModel
 from testconfig.schema import RigConfig
 
-__all__ = ["SimRig", "make_sim_rig", "mjcf_files"]
+__all__ = ["SimRig", "make_sim_rig", "mjcf_files", "WARNING_PHASE"]
+
+#: MuJoCo's warnings are checked every 256 steps, at the step count = this mod 256: half a block
+#: away from the sensors' noise draws (every NOISE_BLOCK = 256 samples, from 0), so that the two
+#: never fall in one 10 kHz period
+WARNING_PHASE = 128
 
 
 def mjcf_files(path: str | pathlib.Path) -> dict[str, bytes]:
@@ -214,7 +219,7 @@ class SimRig(RigDriver):
                 self._trip(flags, x, f)
         elif x != x:
             self._trip(int(Status.POSITION_LIMIT), x, f)
-        if self._ticks & 255 == 0:
+        if self._ticks & 255 == WARNING_PHASE:
             self._check_warnings()
 
     def _clip_demand(self, u: float) -> float:
