@@ -253,7 +253,7 @@ class SimRig(RigDriver):
         self._demand = 0.0
 
     def _check_warnings(self) -> None:
-        if not self.data.warning.number.any():   # (a view on mjData: 1.5 us; the loop below costs 25)
+        if not any(self.data.warning.number.tolist()):   # 1 us (with ndarray.any 4 us; the loop below 25)
             return
         for name, w in mujoco.mjtWarning.__members__.items():
             if name == "mjNWARNING":
