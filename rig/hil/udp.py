@@ -760,24 +760,25 @@ class UdpRigDriver(RigDriver):
 
     def _rejoin_demand(self, d: np.ndarray) -> np.ndarray:
         """``d`` within the step of :data:`REJOIN_RATE_SHARE` from the target's demand (first) or the last sent."""
-        ref = self.applied_demand if self._rejoin_first else self._last_sent
+        ref = (self.applied_demand if self._rejoin_first else self._last_sent).tolist()
         self._rejoin_first = False
-        step = self._rejoin_step
+        step = self._rejoin_step.tolist()     # (plain floats: numpy on n <= 16 values cost 18 us a command here)
         left = self._rejoin_left
-        if left <= 0 or bool(np.all(np.abs(d - ref) <= step)):
+        want = d.tolist()
+        if left <= 0 or all(abs(x - r) <= s for x, r, s in zip(want, ref, step)):
             if self._rejoin_slewed:
                 self._event("hil.rejoin", f"the demand rejoined the host's after {self._rejoin_slewed} slewed "
                                           f"command(s)" + ("" if left > 0 else " (the rejoin's budget is spent)"))
             self._rejoin, self._rejoin_left, self._rejoin_slewed = False, 0, 0
             return d
         if not self._rejoin_slewed:
-            far = float(np.max(np.abs(d - ref)))
+            far = max(abs(x - r) for x, r in zip(want, ref))
             self._event("hil.rejoin", f"after a gap the host's demand is {far * 1e3:.3g} mm from the target's: "
                                       f"slewed at {REJOIN_RATE_SHARE:g} x the demand-rate limit until it rejoins")
         self._rejoin_left = left - 1
         self._rejoin_slewed += 1
         self.counters["rejoin_slewed"] += 1
-        return np.clip(d, ref - step, ref + step)
+        return np.array([r - s if x < r - s else (r + s if x > r + s else x) for x, r, s in zip(want, ref, step)])
 
     # -- facts and figures -------------------------------------------------------------
     def describe(self) -> dict:
