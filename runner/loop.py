@@ -526,7 +526,7 @@ def _run_phase_python(rig, cmd, ctrl, rows: _Rows, pacer, n_ticks, stats, cfg: T
             rows.commit()
             if ctrl.needs_service:
                 _service(ctrl, rows, m.t)
-            if not float(np.max(np.abs(ctrl.gap))) <= div:     # also catches NaN; the tick is on record
+            if not all(abs(g) <= div for g in _values(ctrl.gap)):   # also NaN; the tick is on record
                 raise _diverged(ctrl, m.t, div)
             if check_safety:
                 _interlocks(m, ctrl, pos_lim, f_lim, v_lim, e_lim)
@@ -565,9 +565,19 @@ def _service(ctrl, rows: _Rows, t: float) -> None:
         rows.event(t, kind, message, **data)
 
 
+def _values(a) -> list:
+    """The values of a signal (an array of any shape, or a scalar) as a list of floats.
+
+    The tick's checks are on a few values: numpy's calls on them cost 15-25 us a tick on this VM,
+    which a HIL host at 10 kHz cannot spare; the same checks on Python floats cost 1-2 us.
+    """
+    v = a.tolist() if type(a) is np.ndarray else np.asarray(a, dtype=float).tolist()
+    return v if type(v) is list and (not v or type(v[0]) is not list) else np.ravel(a).tolist()
+
+
 def _interlocks(m, ctrl, pos_lim, f_lim, v_lim, e_lim) -> None:
     """The host's interlocks: the rig's one limit check on y_exp, lambda and the gap rate, and E_in."""
-    for x, f, v in zip(m.position.tolist(), m.force.tolist(), np.atleast_1d(ctrl.gap_rate).tolist()):
+    for x, f, v in zip(m.position.tolist(), m.force.tolist(), _values(ctrl.gap_rate)):
         flags = limit_flags_py(x, f, v, -pos_lim, pos_lim, f_lim, v_lim)
         if flags & POSITION:
             raise _Stop("safety", f"host interlock: |y_exp| = {np.max(np.abs(m.position)):.4g} m > "
