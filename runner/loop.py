@@ -414,15 +414,20 @@ def _run_phase_compiled(rig, ctrl, rows: _Rows, pacer, n_ticks, stats, cfg, prog
     k0 = ctrl.k
     report_every = max(1, n_ticks // 200)
     next_report = 0
+    lateness = 0.0
+    due = True                               # (real time) the next block waits for the next deadline
     try:
         while ctrl.k < n_ticks:
             if rig.tripped:                  # as tick by tick: the controller steps, the write raises SafetyStop
                 m = rig.read()
                 ctrl.step(m.position, m.force, rows.next())
                 rig.write(Command(position_demand=np.array(ctrl.u, dtype=float)))
-            lateness = 0.0
             free = rows.free()
-            if pacer is not None:
+            if pacer is None:
+                lateness = 0.0
+            elif not due:                    # the block before stopped without a tick (a noise block, an
+                free = free[:1]              # event due): this deadline's tick is still to come
+            else:
                 timing = pacer.wait()
                 lateness = timing.lateness_s
                 if timing.skipped:
@@ -432,6 +437,7 @@ def _run_phase_compiled(rig, ctrl, rows: _Rows, pacer, n_ticks, stats, cfg, prog
                 free = rows.free()[:1]
             j, why, rc = RK.run_block(ctrl.kernel_table, rig.kernel_table, free, n_ticks, rig.scenario.next_t,
                                       phase_f, offsets, limits, lateness, ts)
+            due = j > 0
             rows.n += j
             if j:
                 rig.after_steps(rc, j)

@@ -163,6 +163,18 @@ def test_a_mujoco_warning_stops_the_rig_within_256_steps_and_is_named(kind):
             r.write(cmd)
 
 
+def test_in_real_time_every_deadline_has_its_tick_through_noise_blocks_and_events(tmp_path):
+    """The compiled loop in real time stops for what needs Python (a sensor's next noise block, every
+    256 samples, a scenario event) without a tick; that tick is still the deadline's: the pacer waits
+    once per tick logged, not once more per stop (before, a period went by without a tick at each)."""
+    cfg = _validation_cfg("run.dt=1e-4", "rig.sensors.position.noise_std=1e-6",
+                          'rig.events=[{t_s=0.35, target="sensor.force.noise_std", value=0.03}]')
+    r = run_hybrid_test(cfg, tmp_path, realtime=True)
+    assert r.stop_reason == "completed", r.message
+    logged = len(read_ticks(r.log_path)["t"])
+    assert logged > 4 * 256 and r.stats["pacing"]["ticks"] == logged
+
+
 def test_the_sensors_noise_block_sets_when_the_noise_is_drawn_not_what_it_is(monkeypatch):
     """The noise is drawn NOISE_BLOCK samples at a time (small, so that no draw costs a 10 kHz period on a
     HIL target); the readings are the same, bit for bit, as with blocks of 4096, in the reference and
