@@ -90,10 +90,28 @@ def tick(d: UdpRigDriver, n: int, amp: float = 1e-3, f_hz: float = 5.0, k0: int 
     return m
 
 
+_DRIVERS: list = []      # the drivers a test made with driver(): closed after it, whatever it did
+
+
 def driver(url, **kw):
     kw.setdefault("max_outage_s", 0.5)
     kw.setdefault("max_lost", 500)
-    return UdpRigDriver(url, **kw)
+    d = UdpRigDriver(url, **kw)
+    _DRIVERS.append(d)
+    return d
+
+
+@pytest.fixture(autouse=True)
+def _close_drivers():
+    """A test that fails before its own ``close()`` leaves no socket open behind it (a ResourceWarning
+    in every test after it): its drivers are closed here, best effort (the test's failure is the news)."""
+    yield
+    while _DRIVERS:
+        d = _DRIVERS.pop()
+        try:
+            d.close()
+        except Exception:                                   # noqa: BLE001 - the target may be gone
+            pass
 
 
 def kinds(events):
