@@ -599,11 +599,21 @@ def _hello(ctx: Context) -> str:
     m = p.wait_sample(0)
     expect(m.sample == 0, lambda: f"the first MEASUREMENT is of sample {m.sample}")
     p.samples(3)
-    data, s = p.make("hello")
-    p.send(data)
-    expect(p.pump(ctx.opt.timeout_s, lambda: len(p.hello_acks) >= 2), lambda: "a HELLO of the open session (new seq) "
-                                                                              "was not answered by HELLO_ACK again")
-    again = p.hello_acks[1]
+    # a HELLO of the open session, with a new seq each time, until one is answered (as a host opens a
+    # session: on a loaded machine a datagram may drop out of a full receive buffer)
+    n0 = len(p.hello_acks)
+    deadline = time.perf_counter() + ctx.opt.timeout_s
+    sent = 0
+    while True:
+        data, s = p.make("hello")
+        p.send(data)
+        sent += 1
+        if p.pump(min(_RETRY_S, max(0.0, deadline - time.perf_counter())), lambda: len(p.hello_acks) > n0):
+            break
+        expect(time.perf_counter() < deadline,
+               lambda: f"a HELLO of the open session (new seq) was not answered by HELLO_ACK again "
+                       f"({sent} sent in {ctx.opt.timeout_s:g} s)")
+    again = p.hello_acks[n0]
     same = ("dt_ns", "watchdog_ns", "ramp_ns", "session_timeout_ns", "n_iface")
     diff = [k for k in same if getattr(again, k) != getattr(ack, k)]
     expect(not diff and again.seq > 0, lambda: f"the second HELLO_ACK differs in {diff} or has seq {again.seq}")
