@@ -383,6 +383,11 @@ class Context:
         """The default watchdog [samples]."""
         return int(self.info.watchdog_ns // self.info.dt_ns)
 
+    @property
+    def horizon(self) -> int:
+        """The target's projection horizon H (R4) [samples]: ``floor(extrapolate_s / dt)`` (told, not on the wire)."""
+        return int(math.floor(self.opt.extrapolate_s / self.dt + 1e-9))
+
     def ramp_samples(self, ramp_ns: int, d0) -> int:
         """R26: the length of a ramp of ``ramp_ns`` [ns] (0: the default) from the demand ``d0`` [m]."""
         t = ramp_ns or self.info.ramp_ns
@@ -1551,7 +1556,7 @@ def _off_the_projection(p: Probe, j1: int, d1: list, step: float, n: int, H: int
 
 
 def _command_repeat(ctx: Context) -> str:
-    H = int(math.floor(ctx.opt.extrapolate_s / ctx.dt + 1e-9))
+    H = ctx.horizon
     R = min(4, H - 1)
     if R < 1 or H + 3 >= ctx.wd:
         return f"horizon {H} samples: a repeat within it cannot be told from a projection"
@@ -1573,7 +1578,7 @@ def _command_repeat(ctx: Context) -> str:
 
 def _projection_reach(ctx: Context) -> str:
     rate = min(ctx.info.demand_rate_max)
-    H = int(math.floor(ctx.opt.extrapolate_s / ctx.dt + 1e-9))
+    H = ctx.horizon
     if not math.isfinite(rate):
         return "no demand-rate limit: a projection has no reach to keep"
     if H < 4 or H + 6 >= ctx.wd:
@@ -1624,7 +1629,7 @@ def _projection_reach(ctx: Context) -> str:
 
 def _late_beyond_horizon(ctx: Context) -> str:
     rate = min(ctx.info.demand_rate_max)
-    H = int(math.floor(ctx.opt.extrapolate_s / ctx.dt + 1e-9))
+    H = ctx.horizon
     if not math.isfinite(rate):
         return "no demand-rate limit: a late command has no reach to keep"
     if H < 4 or H + 8 >= ctx.wd:
@@ -1644,9 +1649,8 @@ def _late_beyond_horizon(ctx: Context) -> str:
             late_of["want"] = [x + s for x in d1]
     for attempt in range(5):
         p, ack, m0 = ctx.enabled()
-        late_of.clear()
         j1, d1 = _slope_then(ctx, p, list(m0.demand), s, H, after)
-        f = _first_echo(p, late_of.get("late", -1)) if "late" in late_of else None
+        f = _first_echo(p, late_of.get("late", -1))
         if f is not None:
             p.pump(ctx.opt.timeout_s, lambda: p.last().sample >= f + 1)
         if f is None or f - 1 - (j1 + 1) <= H or p.by_sample(f + 1) is None:
@@ -1713,7 +1717,7 @@ def _command_no_enable(ctx: Context) -> str:
 
 
 def _projection(ctx: Context) -> str:
-    H = int(math.floor(ctx.opt.extrapolate_s / ctx.dt + 1e-9))
+    H = ctx.horizon
     w = ctx.wd
     if H + 3 >= w:
         return f"horizon {H} samples >= watchdog {w}: cannot be seen without a trip"
