@@ -179,7 +179,6 @@ def test_the_sensors_noise_block_sets_when_the_noise_is_drawn_not_what_it_is(mon
     """The noise is drawn NOISE_BLOCK samples at a time (small, so that no draw costs a 10 kHz period on a
     HIL target); the readings are the same, bit for bit, as with blocks of 4096, in the reference and
     in the compiled rig."""
-    import rig.sim.compiled as RC
     import rig.sim.sensors as RS
 
     cfg = _validation_cfg("rig.sensors.position.noise_std=1e-6")   # both sensors noisy
@@ -188,11 +187,12 @@ def test_the_sensors_noise_block_sets_when_the_noise_is_drawn_not_what_it_is(mon
 
     def readings(block):
         monkeypatch.setattr(RS, "NOISE_BLOCK", block)
-        monkeypatch.setattr(RC, "_NOISE_BLOCK", block)
         out = []
         for r in (SimRig(cfg.rig, cfg.run.dt, seed=9), CompiledSimRig(cfg.rig, cfg.run.dt, seed=9)):
             r.configure()
             r.activate()
+            if isinstance(r, CompiledSimRig):            # its noise buffers are its sensors' blocks
+                assert r.kernel.noise_f.size == r.kernel.noise_x.size == block
             rows = []
             for k in range(3 * 4096 + 17):
                 cmd.position_demand[0] = 0.002 * math.sin(2 * math.pi * 10 * k * cfg.run.dt)
@@ -202,7 +202,7 @@ def test_the_sensors_noise_block_sets_when_the_noise_is_drawn_not_what_it_is(mon
             out.append(np.array(rows))
         return out
     block = RS.NOISE_BLOCK
-    assert block < 4096 and RC._NOISE_BLOCK == block
+    assert block < 4096
     small, large = readings(block), readings(4096)
     for a, b in zip(small, large):
         np.testing.assert_array_equal(a, b)

@@ -22,13 +22,10 @@ from rig.driver import Command, Measurement, SafetyStop, Status
 from rig.sim import kernel as K
 from rig.sim.drives.cascaded import CascadedDrive
 from rig.sim.rig import WARNING_PHASE, SimRig
-from rig.sim.sensors import NOISE_BLOCK
 from tickjit import compiled
 from tickjit.views import KernelOwner, table_of
 
 __all__ = ["CompiledSimRig"]
-
-_NOISE_BLOCK = NOISE_BLOCK    # SensorModel draws its noise this many samples at a time
 
 
 class CompiledSimRig(KernelOwner, SimRig):
@@ -46,7 +43,8 @@ class CompiledSimRig(KernelOwner, SimRig):
         s = np.zeros(K.S_SIZE)
         n = np.zeros(K.N_SIZE, dtype=np.int64)
         self.kernel = K.RigKernel(f=f, i=i, s=s, n=n, line_f=np.zeros(1), line_x=np.zeros(1),
-                                  noise_f=np.zeros(_NOISE_BLOCK), noise_x=np.zeros(_NOISE_BLOCK), meas=np.zeros(2),
+                                  noise_f=np.zeros(self._sensors["force"]._noise_block),     # a sensor's block
+                                  noise_x=np.zeros(self._sensors["position"]._noise_block), meas=np.zeros(2),
                                   ctrl=self.data.ctrl, act=self.data.act, qpos=self.data.qpos,
                                   sensordata=self.data.sensordata)
         self._pack_constants()
@@ -112,7 +110,7 @@ class CompiledSimRig(KernelOwner, SimRig):
             lines[which] = np.array(sm._line, dtype=float)
             m = sm._noise.size
             noise[:m] = sm._noise
-            k.n[ni_at] = sm._ni if m else _NOISE_BLOCK        # an empty block is a used-up one
+            k.n[ni_at] = sm._ni if m else noise.size        # an empty block is a used-up one
         self.kernel = k._replace(line_f=lines["force"], line_x=lines["position"])
 
     def _to_reference(self) -> None:
@@ -194,9 +192,9 @@ class CompiledSimRig(KernelOwner, SimRig):
     def refill(self) -> None:
         """The next noise block of every sensor that has used its block up."""
         k = self.kernel
-        if k.n[K.N_SF_NI] >= _NOISE_BLOCK and not k.i[K.I_SF_IDEAL] and k.f[K.F_SF_NOISE] > 0:
+        if k.n[K.N_SF_NI] >= k.noise_f.size and not k.i[K.I_SF_IDEAL] and k.f[K.F_SF_NOISE] > 0:
             self._refill("force")
-        if k.n[K.N_SX_NI] >= _NOISE_BLOCK and not k.i[K.I_SX_IDEAL] and k.f[K.F_SX_NOISE] > 0:
+        if k.n[K.N_SX_NI] >= k.noise_x.size and not k.i[K.I_SX_IDEAL] and k.f[K.F_SX_NOISE] > 0:
             self._refill("position")
 
     def after_steps(self, rc: int, steps: int) -> None:
