@@ -25,7 +25,7 @@ from rig.sim import kernel as R
 from tickjit import key_cache_on, monotonic_ns, njit
 
 __all__ = ["run_block", "BLOCK_FULL", "PHASE_END", "EVENT_DUE", "NOISE", "RIG", "DIVERGED", "SAFETY", "CONTROLLER",
-           "key_cache_on", "CALLEES"]
+           "CALLEES"]
 
 #: the files whose compiled functions run_block calls (and inlines), relative to the project root
 CALLEES = ("controller/kernel.py", "rig/sim/kernel.py", "rig/limits.py", "tickjit/__init__.py",

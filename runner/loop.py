@@ -577,8 +577,7 @@ def _values(a) -> list:
     The tick's checks are on a few values: numpy's calls on them cost 15-25 us a tick on this VM,
     which a HIL host at 10 kHz cannot spare; the same checks on Python floats cost 1-2 us.
     """
-    v = a.tolist() if type(a) is np.ndarray else np.asarray(a, dtype=float).tolist()
-    return v if type(v) is list and (not v or type(v[0]) is not list) else np.ravel(a).tolist()
+    return a.tolist() if type(a) is np.ndarray and a.ndim == 1 else np.ravel(a).tolist()
 
 
 def _interlocks(m, ctrl, pos_lim, f_lim, v_lim, e_lim) -> None:

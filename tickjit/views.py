@@ -86,7 +86,6 @@ def table_of(kernel) -> np.ndarray:
 _SPECS: dict = {}
 
 
-
 class KernelOwner:
     """What holds a kernel for compiled code: :attr:`kernel`, and its :attr:`kernel_table` made with it.
 
@@ -113,6 +112,7 @@ class KernelOwner:
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
         self.kernel = self._kernel
+
 
 def unpacker(cls):
     """A compiled ``f(table) -> cls`` rebuilding a kernel of class ``cls`` from :func:`table_of`'s table.
