@@ -166,9 +166,12 @@ def test_a_mujoco_warning_stops_the_rig_within_256_steps_and_is_named(kind):
 def test_in_real_time_every_deadline_has_its_tick_through_noise_blocks_and_events(tmp_path):
     """The compiled loop in real time stops for what needs Python (a sensor's next noise block, every
     256 samples, a scenario event) without a tick; that tick is still the deadline's: the pacer waits
-    once per tick logged, not once more per stop (before, a period went by without a tick at each)."""
+    once per tick logged, not once more per stop (before, a period went by without a tick at each).
+    The count holds whether or not the ticks are in time, so a busy CI machine (late ticks in a row)
+    does not stop the run: the pacer's overrun limit is lifted."""
     cfg = _validation_cfg("run.dt=1e-4", "rig.sensors.position.noise_std=1e-6",
-                          'rig.events=[{t_s=0.35, target="sensor.force.noise_std", value=0.03}]')
+                          'rig.events=[{t_s=0.35, target="sensor.force.noise_std", value=0.03}]',
+                          "realtime.max_consecutive_overruns=1000000000")
     r = run_hybrid_test(cfg, tmp_path, realtime=True)
     assert r.stop_reason == "completed", r.message
     logged = len(read_ticks(r.log_path)["t"])

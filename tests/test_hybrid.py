@@ -188,8 +188,9 @@ def test_in_real_time_the_rows_go_over_right_after_the_ticks_command(numerical_c
     import runner.loop as L
     from runlog import read_ticks
     from rig.sim.rig import make_sim_rig
-    cfg = numerical_cfg("run.dt=1e-3", "run.duration_s=0.5", "run.name=rt_rows")
-    rig = make_sim_rig(cfg)
+    cfg = numerical_cfg("run.dt=1e-3", "run.duration_s=0.5", "run.name=rt_rows",
+                        "realtime.max_consecutive_overruns=1000000000")   # late ticks on a busy CI machine
+    rig = make_sim_rig(cfg)                                                # do not change the order checked
     answered = {"last": True}                   # the last sample read has been answered by a write
     real_read, real_write = rig.read, rig.write
 
