@@ -37,7 +37,7 @@ from tickjit import JitError
 
 __all__ = ["experiment_parser", "experiment_setup", "make_config", "RunSpec", "run_all", "Progress",
            "write_summary", "md_table", "report", "fail", "n_jobs_for", "adaptation_ticks", "block_reduce",
-           "period_ticks", "save_figure", "render_figures", "rel"]
+           "period_ticks", "save_figure", "prepare_figures", "render_figures", "rel"]
 
 
 # --------------------------------------------------------------------------- command line and configuration
@@ -231,10 +231,13 @@ def _run_one(spec: RunSpec) -> tuple[str, RunResult, float, Any]:
 
 
 def run_all(specs: list[RunSpec], n_jobs: int, progress: "Progress | None" = None,
-            reduced: dict | None = None) -> dict[str, RunResult]:
+            reduced: dict | None = None, meanwhile=None) -> dict[str, RunResult]:
     """Run ``specs`` (in worker processes when ``n_jobs > 1``); return ``{name: RunResult}``.
 
     ``reduced``: a dict that receives ``{name: value}`` of each spec with a ``reduce`` (see :class:`RunSpec`).
+    ``meanwhile``: a callable without arguments that this process calls once the worker processes are
+    forked and every run is queued (it would otherwise only wait for them), e.g.
+    :func:`prepare_figures`; with one worker or one run it is not called.
 
     Every distinct configuration passes :func:`runner.build.preflight` here, in
     this process, before any run starts; a failure exits with its one line and
@@ -273,7 +276,10 @@ def run_all(specs: list[RunSpec], n_jobs: int, progress: "Progress | None" = Non
         if n_jobs > 1 and len(specs) > 1 and _LIVE is None:
             pool = cf.ProcessPoolExecutor(min(n_jobs, len(specs)), mp_context=mp.get_context("fork"))
             try:
-                for fut in cf.as_completed([pool.submit(_run_one, s) for s in specs]):
+                futures = [pool.submit(_run_one, s) for s in specs]   # a fork pool starts its workers here
+                if meanwhile is not None:
+                    meanwhile()
+                for fut in cf.as_completed(futures):
                     done(*fut.result())
             except BaseException:
                 # stop now: queued runs are cancelled, running ones killed (their logs close on their own)
@@ -412,6 +418,18 @@ def _set_figure_jobs(jobs) -> None:
 
 def _render_one(i: int) -> list[pathlib.Path]:
     return list(_figure_jobs[i]())
+
+
+def prepare_figures() -> None:
+    """Import matplotlib (Agg) and build its mathtext parser, ~1 s on this project's VM: work for a
+    parent that waits for its runs (``run_all(..., meanwhile=prepare_figures)``), so that the figure
+    processes :func:`render_figures` forks inherit both and each starts drawing at once (every
+    figure of the studies has math in its labels or log axes; the parser is built once per process)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot  # noqa: F401
+    from matplotlib.mathtext import MathTextParser
+    MathTextParser("agg").parse(r"$10^{-6}$", dpi=100)
 
 
 def render_figures(jobs, n_jobs: int) -> list[pathlib.Path]:

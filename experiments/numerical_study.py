@@ -34,8 +34,8 @@ from controller.identification import response_from_p_gu  # noqa: E402
 from controller.plants import lumped_mass_gap_response  # noqa: E402
 from controller.reference import reference_metrics_joined  # noqa: E402
 from experiments.lib import (Progress, RunSpec, block_reduce, experiment_parser, experiment_setup,  # noqa: E402
-                             fail, make_config, n_jobs_for, period_ticks, render_figures, report, run_all,
-                             save_figure, write_summary)
+                             fail, make_config, n_jobs_for, period_ticks, prepare_figures, render_figures, report,
+                             run_all, save_figure, write_summary)
 from runner.build import p_gu_of, save_p_gu  # noqa: E402
 from runner.metrics import FINAL_PERIODS  # noqa: E402
 
@@ -217,7 +217,7 @@ def main(argv=None) -> int:
                                                       e_max=ref.e_max, y_amp=ref.y_amp),
                              keep=SERIES_FIELDS))
     series: dict = {}
-    results = run_all(specs, n_jobs_for(args), progress, reduced=series)
+    results = run_all(specs, n_jobs_for(args), progress, reduced=series, meanwhile=prepare_figures)
 
     # 3. summary and figures
     rows = []

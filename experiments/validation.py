@@ -37,8 +37,8 @@ if str(ROOT) not in sys.path:
 import numpy as np  # noqa: E402
 
 from experiments.lib import (Progress, RunSpec, block_reduce, experiment_parser, experiment_setup,  # noqa: E402
-                             fail, make_config, md_table, n_jobs_for, period_ticks, render_figures, report,
-                             run_all, save_figure, write_summary)
+                             fail, make_config, md_table, n_jobs_for, period_ticks, prepare_figures, render_figures,
+                             report, run_all, save_figure, write_summary)
 from experiments.lib import adaptation_ticks as _adaptation_ticks  # noqa: E402
 from runner.build import save_p_gu  # noqa: E402
 from runner.metrics import FINAL_PERIODS, GROWTH_FACTOR, STABLE_TAIL_S, demand_limit, y_amp_vir  # noqa: E402
@@ -527,7 +527,7 @@ def main(argv=None) -> int:
 
     ident_rows = identify(args, base, cases, out, n_jobs, progress)
     specs = plan(args, base, cases, out, sweep, unsup_mu, sweep_s)
-    results = run_all(specs, n_jobs, progress)
+    results = run_all(specs, n_jobs, progress, meanwhile=prepare_figures)
 
     t = tables(specs, results, out)
     data = {s.name: (adaptation_ticks(results[s.name].log_path), s.cfg) for s in specs

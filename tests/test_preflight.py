@@ -177,3 +177,29 @@ def test_an_identification_a_stall_spoiled_is_run_again_and_only_that(monkeypatc
     assert len(calls) == 1
     with pytest.raises(ValueError, match="attempts must be an int >= 1"):
         lib.RunSpec("x", cfg, attempts=0)
+
+
+def test_meanwhile_runs_in_the_parent_once_the_workers_run_and_what_it_imports_the_figures_inherit(numerical_cfg,
+                                                                                                  monkeypatch):
+    """run_all(meanwhile=...) is called once, in this process, while the runs run in their workers (not at
+    all without workers); prepare_figures so called leaves matplotlib's mathtext parser built here, so
+    that a figure process forked by render_figures finds it built and does not build its own."""
+    import functools
+    from matplotlib.mathtext import MathTextParser
+
+    monkeypatch.setattr(MathTextParser, "_parser", None)          # as in a fresh process
+    specs = [lib.RunSpec(s.name, s.cfg, None, p_gu=s.p_gu, reduce=functools.partial(_where, tag=s.name), keep=("t",))
+             for s in (_spec(numerical_cfg, "a"), _spec(numerical_cfg, "b"))]
+    calls = []
+
+    def meanwhile():
+        calls.append(os.getpid())
+        lib.prepare_figures()
+    got: dict = {}
+    lib.run_all(specs, n_jobs=2, reduced=got, meanwhile=meanwhile)
+    assert calls == [os.getpid()] and set(got) == {"a", "b"}
+    assert MathTextParser._parser is not None
+    built = lib.render_figures([lambda: [MathTextParser._parser is not None]] * 2, n_jobs=2)
+    assert built == [True, True]
+    lib.run_all(specs[:1], n_jobs=1, meanwhile=meanwhile)
+    assert calls == [os.getpid()]
