@@ -46,8 +46,11 @@ __all__ = ["RunResult", "run_hybrid_test", "BLOCK_TICKS"]
 
 #: rows per block handed to the log and the metrics (headless)
 BLOCK_TICKS = 2048
-#: ... and in real time, where a hand-over must fit in one period's slack
-REALTIME_BLOCK_TICKS = 64
+#: ... and in real time, where a hand-over must fit in one period's slack; the log's pipe takes each
+#: block at once (the logger's batch): on this project's VM a pipe write of 16 rows (3.5 kB) took
+#: 2.6-3.4 us p50 and 19-21 us p99, of 256 rows (55 kB, the headless batch) 22-46 / 63-95 us, so the
+#: 64-row blocks of 256-row writes made a 10 kHz tick late every 25.6 ms
+REALTIME_BLOCK_TICKS = 16
 #: ... and a log chunk small enough that its end (the last compressed block, the chunk's write) costs
 #: the writer little, and a writer killed in a long run loses at most 128 KiB of ticks
 REALTIME_LOG_CHUNK_BYTES = 128 << 10
@@ -219,6 +222,7 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
                             attachments=rig.attachments(),
                             backlog_max_bytes=(cfg.log.backlog_mb << 20) if realtime else 0,
                             chunk_size=REALTIME_LOG_CHUNK_BYTES if realtime else 1 << 20,
+                            **({"batch": REALTIME_BLOCK_TICKS} if realtime else {}),
                             metadata={"run": {"name": name, "rig_kind": cfg.rig.kind, "rig_url": cfg.rig.url,
                                               "realtime": str(realtime), "rig": json.dumps(rig.describe()),
                                               "y_amp_m": repr(y_amp),
