@@ -187,6 +187,8 @@ _BOOT = "import runpy, sys; f = sys.argv.pop(1); sys.argv[0] = f; runpy.run_path
 #: per core doubled the CPU of the child's start, ~0.1 s of it per run on a 2-core machine)
 _CHILD_ENV = {k: "1" for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
 _BLOCK_SIGINT = hasattr(signal, "pthread_sigmask")
+#: a pipe write of at most this many bytes is atomic (POSIX: PIPE_BUF, at least 512; 4096 on Linux)
+_PIPE_BUF = getattr(select, "PIPE_BUF", 512)
 _SIGINT_SET = {signal.SIGINT}
 
 
@@ -649,6 +651,21 @@ class McapLogger:
         until everything held is handed over."""
         if self._fd < 0:
             raise McapWriterError(f"MCAP logger for {self._path} is closed")
+        if self._backlog_max and not self._backlog and not last:
+            # one write of at most PIPE_BUF bytes to a non-blocking pipe is all or nothing and never
+            # waits, so no signal can cut it: the real-time blocks skip the two sigmask calls below
+            # (4 us each on this project's VM, a third of such a block's hand-over)
+            n = 0
+            for p in parts:
+                n += memoryview(p).nbytes
+            if n <= _PIPE_BUF:
+                try:
+                    os.writev(self._fd, parts)
+                    return
+                except BlockingIOError:
+                    pass                     # the pipe is full: held below, as any write
+                except BrokenPipeError:
+                    raise self._gone() from None
         # SIGINT is held during the write so a Ctrl-C cannot cut a frame in two
         old = signal.pthread_sigmask(signal.SIG_BLOCK, _SIGINT_SET) if _BLOCK_SIGINT else None
         try:
@@ -669,13 +686,14 @@ class McapLogger:
                     if done:
                         views[0] = views[0][done:]
         except BrokenPipeError:
-            code = self._proc.poll() if self._proc is not None else None
-            raise McapWriterError(
-                f"the MCAP writer process for {self._path} is gone (exit code {code}); see its stderr"
-            ) from None
+            raise self._gone() from None
         finally:
             if old is not None:
                 signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+    def _gone(self) -> McapWriterError:
+        code = self._proc.poll() if self._proc is not None else None
+        return McapWriterError(f"the MCAP writer process for {self._path} is gone (exit code {code}); see its stderr")
 
     def _write_or_hold(self, parts) -> None:
         """Write what the non-blocking pipe takes now; hold the rest (copied), in order, behind the backlog."""

@@ -622,6 +622,38 @@ def test_a_logger_with_a_backlog_never_waits_for_a_stopped_writer_and_loses_noth
     assert [m["message"] for _, m in log.json["/events"] if m["kind"] == "marker"] == [f"block {i}" for i in range(150)]
 
 
+def test_real_time_blocks_of_at_most_pipe_buf_skip_the_sigint_mask_and_a_full_pipe_still_holds_them(tmp_path,
+                                                                                                        monkeypatch):
+    """A block that fits in PIPE_BUF goes to the non-blocking pipe in one all-or-nothing write, without
+    the two sigmask calls (no signal can cut it); once the pipe is full (writer stopped) the blocks are
+    held in order as any write, and every row is in the file, bit for bit."""
+    import select
+
+    path = tmp_path / "small.mcap"
+    rows = _rows(75_000, seed=6)
+    lg = McapLogger(path, FIELDS, backlog_max_bytes=64 << 20, batch=16)
+    assert 8 + 16 * 8 * WIDTH <= select.PIPE_BUF
+    calls = []
+    real = signal.pthread_sigmask
+    monkeypatch.setattr(signal, "pthread_sigmask", lambda *a: (calls.append(a), real(*a))[1])
+    for i in range(0, 1600, 16):
+        lg.record_rows(rows[i:i + 16])
+    assert calls == [] and lg.backlog_peak_bytes == 0
+    os.kill(lg._proc.pid, signal.SIGSTOP)
+    try:
+        for i in range(1600, len(rows), 16):
+            lg.record_rows(rows[i:i + 16])
+        held = lg.backlog_peak_bytes
+    finally:
+        os.kill(lg._proc.pid, signal.SIGCONT)
+    assert held > 3 << 20 and calls                    # the full pipe: held, through the masked write
+    lg.close()
+    log = read_log(path)
+    assert log.complete and log.metadata["end"]["status"] == "closed"
+    got = np.column_stack([log.ticks["t"], log.ticks["gap"], log.ticks["mu"], log.ticks["theta"]])
+    np.testing.assert_array_equal(_bits(got), _bits(rows))
+
+
 def test_the_writer_offers_its_core_every_yield_rows(monkeypatch, tmp_path):
     """At SCHED_IDLE a writer that got a core keeps it until the next scheduler tick (milliseconds of
     a paced loop or a HIL target); it offers it back (sched_yield) after every YIELD_ROWS rows it built
