@@ -111,7 +111,11 @@ def main() -> int:
         for _ in range(args.slices):
             fc, fl = floor(1 / args.dt, slice_s, cfg.realtime.spin_s)
             lc, ll, lcomp = loop(cfg, p_gu, tmp)
-            floors.append(fc), loops.append(lc), f_lat.append(fl), l_lat.append(ll), l_comp.append(lcomp)
+            floors.append(fc)
+            loops.append(lc)
+            f_lat.append(fl)
+            l_lat.append(ll)
+            l_comp.append(lcomp)
             fp, lp = _pct(fl), _pct(ll)
             per_slice.append({"floor_p99_us": fp["p99_us"], "loop_p99_us": lp["p99_us"],
                               "floor_p99_9_us": fp["p99_9_us"], "loop_p99_9_us": lp["p99_9_us"],

@@ -48,7 +48,7 @@ __all__ = ["RunResult", "run_hybrid_test", "BLOCK_TICKS"]
 BLOCK_TICKS = 2048
 #: ... and in real time, where a hand-over must fit in one period's slack; the log's pipe takes each
 #: block at once (the logger's batch): on this project's VM a pipe write of 16 rows (3.5 kB) took
-#: 2.6-3.4 us p50 and 19-21 us p99, of 256 rows (55 kB, the headless batch) 22-46 / 63-95 us, so the
+#: 2.4-3.4 us p50 and 13-21 us p99, of 256 rows (55 kB, the headless batch) 22-46 / 63-182 us, so the
 #: 64-row blocks of 256-row writes made a 10 kHz tick late every 25.6 ms
 REALTIME_BLOCK_TICKS = 16
 #: ... and a log chunk small enough that its end (the last compressed block, the chunk's write) costs
