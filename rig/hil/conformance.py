@@ -263,27 +263,33 @@ class Probe:
     # -- handshakes ----------------------------------------------------------------------
     def hello(self, dt_ns: int = 0, watchdog_ns: int = 0, n_iface: int = 0,
               seconds: float | None = None) -> P.HelloAckMsg:
-        """Open the session: HELLO until HELLO_ACK (a BUSY target is asked again until ``seconds``)."""
+        """Open the session: HELLO until HELLO_ACK (a BUSY target is asked again until ``seconds``).
+
+        In an open session, a HELLO (a new seq each time) until a new HELLO_ACK answers it; that one is
+        returned, :attr:`info` stays the first."""
         seconds = self.timeout_s if seconds is None else seconds
         deadline = time.perf_counter() + seconds
+        n0 = len(self.hello_acks)
         seqs: list[int] = []
         while True:
             data, s = self.make("hello", dt_ns=dt_ns, watchdog_ns=watchdog_ns, n_iface=n_iface)
             seqs.append(s)
             i0 = len(self.statuses)
             self.send(data)
-            got = self.pump(_RETRY_S, lambda: bool(self.hello_acks) or any(
+            got = self.pump(_RETRY_S, lambda: len(self.hello_acks) > n0 or any(
                 st.ack_type == MsgType.HELLO and st.result != Result.OK for st in self.status_after(i0)))
-            if self.hello_acks:
-                self.info = self.hello_acks[0]
-                self.open = True
-                return self.info
+            if len(self.hello_acks) > n0:
+                if not self.open:
+                    self.info = self.hello_acks[n0]
+                    self.open = True
+                return self.hello_acks[n0]
             if got:
                 st = [st for st in self.status_after(i0) if st.ack_type == MsgType.HELLO][-1]
                 if st.result != Result.BUSY:
                     raise CheckFailed(f"HELLO answered {Result(st.result).name}: {st.reason!r}")
             if time.perf_counter() > deadline:
-                raise CheckFailed(f"no HELLO_ACK in {seconds:g} s ({len(seqs)} HELLOs sent)")
+                raise CheckFailed(f"no {'new ' if self.open else ''}HELLO_ACK in {seconds:g} s "
+                                  f"({len(seqs)} HELLOs sent)")
 
     def request(self, name: str, *args, attempts: int | None = None, **kw) -> P.StatusMsg:
         """Send request ``name`` (``enable``, ``disable``, ``reset``, ``estop``, ``bye``) until its STATUS comes."""
@@ -604,21 +610,9 @@ def _hello(ctx: Context) -> str:
     m = p.wait_sample(0)
     expect(m.sample == 0, lambda: f"the first MEASUREMENT is of sample {m.sample}")
     p.samples(3)
-    # a HELLO of the open session, with a new seq each time, until one is answered (as a host opens a
-    # session: on a loaded machine a datagram may drop out of a full receive buffer)
-    n0 = len(p.hello_acks)
-    deadline = time.perf_counter() + ctx.opt.timeout_s
-    sent = 0
-    while True:
-        data, s = p.make("hello")
-        p.send(data)
-        sent += 1
-        if p.pump(min(_RETRY_S, max(0.0, deadline - time.perf_counter())), lambda: len(p.hello_acks) > n0):
-            break
-        expect(time.perf_counter() < deadline,
-               lambda: f"a HELLO of the open session (new seq) was not answered by HELLO_ACK again "
-                       f"({sent} sent in {ctx.opt.timeout_s:g} s)")
-    again = p.hello_acks[n0]
+    # a HELLO of the open session is answered again (sent until it is, as a host opens a session: on a
+    # loaded machine a datagram may drop out of a full receive buffer)
+    again = p.hello()
     same = ("dt_ns", "watchdog_ns", "ramp_ns", "session_timeout_ns", "n_iface")
     diff = [k for k in same if getattr(again, k) != getattr(ack, k)]
     expect(not diff and again.seq > 0, lambda: f"the second HELLO_ACK differs in {diff} or has seq {again.seq}")
