@@ -427,11 +427,7 @@ def _run_phase_compiled(rig, ctrl, rows: _Rows, pacer, n_ticks, stats, cfg, prog
                 ctrl.step(m.position, m.force, rows.next())
                 rig.write(Command(position_demand=np.array(ctrl.u, dtype=float)))
             free = rows.free()
-            if pacer is None:
-                lateness = 0.0
-            elif not due:                    # the block before stopped without a tick (a noise block, an
-                free = free[:1]              # event due): this deadline's tick is still to come
-            else:
+            if pacer is not None and due:
                 timing = pacer.wait()
                 lateness = timing.lateness_s
                 if timing.skipped:
@@ -439,6 +435,8 @@ def _run_phase_compiled(rig, ctrl, rows: _Rows, pacer, n_ticks, stats, cfg, prog
                                f"{timing.skipped} deadline(s) skipped, no catch-up burst",
                                skipped=timing.skipped, lateness_s=lateness)
                 free = rows.free()[:1]
+            elif pacer is not None:          # the block before stopped without a tick (a noise block, an
+                free = free[:1]              # event due): this deadline's tick, and its lateness, are still to come
             j, why, rc = RK.run_block(ctrl.kernel_table, rig.kernel_table, free, n_ticks, rig.scenario.next_t,
                                       phase_f, offsets, limits, lateness, ts)
             due = j > 0
