@@ -372,6 +372,39 @@ def test_session_projects_a_missing_command_along_the_last_two():
     assert s.last_cmd_k == 5                                      # it fed the watchdog
 
 
+def test_measure_queues_the_measurement_and_shape_then_sets_the_demand_as_sample_does():
+    """``rig serve`` sends a sample's MEASUREMENT between :meth:`Session.measure` and
+    :meth:`Session.shape`: the packet is complete before the demand is shaped, and the pair decides
+    what :meth:`Session.sample` decides, packet for packet, projections, late commands and a trip."""
+    runs = []
+    for split in (False, True):
+        s, h = opened()
+        tick(s, 0)
+        s.datagram(h.enable(0), HOST, 10)
+        take(s)
+        log = []
+        for k in range(1, 40):
+            now = k * MS
+            if split:
+                before = list(s.demand)
+                s.measure([1e-5 * k], [0.5], 0, now, now)
+                types = [P.peek_header(d).msg_type for d, _, _ in s.outbox]
+                assert types.count(MsgType.MEASUREMENT) == 1 and types[-1] == MsgType.MEASUREMENT
+                assert k == 1 or s.demand == before     # (ENABLE's bumpless start: the first sample's position)
+                enable = s.shape(now)
+            else:
+                enable = s.sample([1e-5 * k], [0.5], 0, now, now)
+            s.end_sample(now)
+            log.append((enable, list(s.demand), s.state, [bytes(d) for d, _, _ in s.outbox]))
+            s.outbox.clear()
+            if k % 5 != 3:                          # every fifth answer missing: projected
+                late = 1 if k % 7 == 0 else 0       # now and then one late
+                s.datagram(h.command(0, k - late, [1e-4 * k if k < 30 else 0.04]), HOST, now + 10)  # a step at 30
+        assert log[-1][2] == TargetState.TRIPPED    # the step to 40 mm tripped the rate limit (ramped)
+        runs.append(log)
+    assert runs[0] == runs[1]
+
+
 def test_a_repeated_command_never_sets_the_demand_back_along_the_trajectory():
     """R3: a host that repeats its last command while it has no new measurement (the command answers
     the sample its last one answered) leaves the projection running: before, the repeat cleared the

@@ -282,14 +282,15 @@ class Emulator:
         link.flush(now)
         rig = self.rig
         m = rig.read()
-        enable = s.sample(m.position.tolist(), m.force.tolist(), int(m.status), int(round(m.t * 1e9)), now)
-        out = s.outbox                       # the MEASUREMENT goes out before the rig steps
-        for data, addr, reply in out:
+        s.measure(m.position.tolist(), m.force.tolist(), int(m.status), int(round(m.t * 1e9)), now)
+        out = s.outbox                       # the MEASUREMENT goes out before the demand is shaped
+        for data, addr, reply in out:        # and the rig steps: the host's answer is due one period on
             if reply:
                 link.reply(data, addr)
             else:
                 link.send(data, addr)
         out.clear()
+        enable = s.shape(now)
         if not s.rig_stopped:
             cmd = self.cmd
             cmd.t = m.t

@@ -13,7 +13,9 @@ which the caller reads; the session never does):
   address (:meth:`Session.receive` for one already decoded, :meth:`Session.reject`
   for one the codec refused);
 * :meth:`Session.sample` - each sample's measured position [m], force [N],
-  the rig's status flags and the sample time [ns]; then :meth:`Session.end_sample`
+  the rig's status flags and the sample time [ns] (or its two halves,
+  :meth:`Session.measure`, which queues the MEASUREMENT, and
+  :meth:`Session.shape`, for a caller that sends in between); then :meth:`Session.end_sample`
   once the drive has been written, :meth:`Session.rig_failed` if that failed,
   :meth:`Session.rig_event` for the rig's own events, :meth:`Session.trip`
   for the caller's own trips (the pacer's overruns).
@@ -24,7 +26,7 @@ Outputs:
   ``(data, address, reply)`` tuples; ``reply`` is True for an answer outside
   the session (a refused, busy or wrong-version HELLO, section 4.8), False for
   the session's own traffic to its host. The caller sends and clears it.
-* :meth:`Session.sample` returns the drive's enable for the coming period,
+* :meth:`Session.sample` (:meth:`Session.shape`) returns the drive's enable for the coming period,
   and :attr:`Session.demand` holds its position demand [m].
 * :meth:`Session.check` says when the session is over, :meth:`Session.close`
   returns its summary.
@@ -566,7 +568,16 @@ class Session:
 
     # -- the sample ------------------------------------------------------------------
     def sample(self, position: list, force: list, rig_status: int, t_sample_ns: int, now_ns: int) -> bool:
-        """Sample k = :attr:`k_sent` + 1 was taken: check it, send its MEASUREMENT, shape the demand.
+        """Sample k = :attr:`k_sent` + 1 was taken: :meth:`measure` it, then :meth:`shape` the demand.
+
+        The same arguments and result as :meth:`measure` then :meth:`shape`; a target that sends the
+        MEASUREMENT between the two (``rig serve``) gives the host the time shaping takes.
+        """
+        self.measure(position, force, rig_status, t_sample_ns, now_ns)
+        return self.shape(now_ns)
+
+    def measure(self, position: list, force: list, rig_status: int, t_sample_ns: int, now_ns: int) -> None:
+        """Sample k = :attr:`k_sent` + 1 was taken: check it, put its MEASUREMENT in the outbox.
 
         Parameters
         ----------
@@ -575,9 +586,7 @@ class Session:
         t_sample_ns : the rig's time of the sample [ns].
         now_ns : the target's clock now [ns] (the MEASUREMENT's send time, the command's dwell).
 
-        Returns
-        -------
-        The drive's enable for the coming period; :attr:`demand` holds its position demand [m].
+        Then :meth:`shape` the demand for the coming period.
         """
         if self._bumpless:
             self._bumpless = False
@@ -610,6 +619,12 @@ class Session:
         self._send(data)
         self.k_sent = k
         self.prev_pos, self.prev_force = position, force
+
+    def shape(self, now_ns: int) -> bool:
+        """After :meth:`measure`: set :attr:`demand` for the coming period [m]; return the drive's enable.
+
+        ``now_ns``: the target's clock [ns] (that of the sample, or later), for a trip's STATUS.
+        """
         return self._shape(now_ns)
 
     def _shape(self, now: int) -> bool:
