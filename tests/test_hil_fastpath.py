@@ -233,3 +233,49 @@ def test_the_host_accepts_the_target_s_own_stream_after_a_long_silence():
                                 force=[0.0], demand=[0.0])
     d._datagram(forged, 1_000 + 8 * 10**9 + 100_000)
     assert d._rx_sample == 80_000 and d.counters["seq_jump"] == 1
+
+
+class _QueueSock:
+    """A non-blocking socket's receive side over a list of datagrams; counts the reads."""
+
+    def __init__(self):
+        self.queue: list[bytes] = []
+        self.reads = 0
+
+    def recv_into(self, buf):
+        self.reads += 1
+        if not self.queue:
+            raise BlockingIOError
+        data = self.queue.pop(0)
+        buf[:len(data)] = data
+        return len(data)
+
+
+def _meas(k: int) -> bytes:
+    return P.pack_measurement(SID, k, 0, sample=k, t_sample_ns=k * MS, echo_t_ns=0, echo_dwell_ns=0, echo_seq=0,
+                              state=TargetState.ENABLED, status=int(Status.ENABLED), commands_late=0,
+                              position=[1e-4 * k], force=[0.1], demand=[1e-4 * k])
+
+
+def test_the_host_takes_a_punctual_sample_at_once_and_reads_a_backlog_to_its_newest():
+    """The wait for the next sample ends when it is read, on time and in order (no read of an empty
+    socket after it); a sample that came late may have newer ones queued behind it: they are read
+    to the newest (superseded), as before."""
+    d = _host()
+    d.sock = q = _QueueSock()
+    now = [0]
+    d.clock = lambda: now[0]
+    d._spin_ns = 0
+    used = d._used_sample = 0
+    d._rx_sample = 0
+    q.queue = [_meas(1), _meas(2)]              # (2 is not due yet; it stays queued)
+    now[0] = MS + MS // 4                      # sample 1 is due at 1 ms (+ 0.5 ms tolerance): on time
+    assert d._pump(10 * MS, lambda: d._rx_sample > used, MS)
+    assert d._rx_sample == 1 and q.reads == 1 and len(q.queue) == 1
+    used = d._used_sample = 1
+    d._anchor_t, d._anchor_s = now[0], 1
+    q.queue += [_meas(3), _meas(4)]
+    now[0] += 5 * MS                           # 2, 3, 4 came late: all are read, and the empty socket
+    assert d._pump(now[0] + 10 * MS, lambda: d._rx_sample > used, now[0])
+    assert d._rx_sample == 4 and q.reads == 1 + 4 and not q.queue
+    assert d.counters["late"] >= 1 and d.counters["rx_measurements"] == 4

@@ -185,6 +185,7 @@ class UdpRigDriver(RigDriver):
         self._dt_ns = 0                            # the target's period [ns] (known after HELLO_ACK)
         self._rx_sample = -1
         self._new_since_tick = 0                   # measurements received since the last tick used one
+        self._punctual = False                     # the last measurement was the next sample, on time
         self._used_sample = -1                     # sample whose values are in self._meas
         self._t_last_rx = 0                        # last valid packet of the session [ns]
         self._last_echo = None
@@ -275,6 +276,7 @@ class UdpRigDriver(RigDriver):
     def _fast_measurement(self, buf, nbytes: int, t_rx: int) -> bool:
         """A MEASUREMENT of the session read in place (the codec's checks); False: not one, see _datagram."""
         v = self._read_meas(buf, nbytes)
+        self._punctual = False
         if v is None or v[P.M_SESSION] != self.sid:
             return False
         if self._admit(_MEASUREMENT, v[P.M_SEQ], t_rx):
@@ -313,10 +315,12 @@ class UdpRigDriver(RigDriver):
             self._event("hil.reordered", f"dropped measurement of sample {s}: sample {self._rx_sample} already in")
             return
         c["rx_measurements"] += 1
+        punctual = False
         if self._rx_sample >= 0 and s > self._rx_sample + 1:
             c["gaps"] += s - self._rx_sample - 1
         if self._enabled_from is not None and self.state is Lifecycle.ACTIVE and not self.stepped:
             due = self._anchor_t + (s - self._anchor_s) * self._dt_ns + self._tol_ns
+            punctual = t_rx <= due and s == self._rx_sample + 1
             if t_rx > due:                           # an episode of late ones: its first, then its sum
                 c["late"] += 1
                 if self._late.hit(s, t_rx - due):
@@ -344,6 +348,7 @@ class UdpRigDriver(RigDriver):
         rx.status, rx.state, rx.commands_late = status, state, commands_late
         self._rx, self._rx_t, self._rx_sample = rx, t_rx, s
         self._new_since_tick += 1
+        self._punctual = punctual
 
     def _on_status(self, msg: P.StatusMsg) -> None:
         self._status = msg
@@ -406,6 +411,11 @@ class UdpRigDriver(RigDriver):
             t_rx = clock()
             if not (read_fast and fast(buf, m, t_rx)):
                 handle(bytes(view[:m]), t_rx)
+            elif self._punctual and done is not None and done():
+                # the sample due, on time: nothing newer can be queued behind it (the next one is a
+                # period away), so the read that would find the socket empty (~4 us here) is skipped
+                self._punctual = False
+                return True
             n_handled += 1
             # a flood must not hold the tick; a backlog (the host was descheduled) is read to its end, so
             # that the tick uses the newest sample and the target's current demand: at 32 a 20 ms stall
@@ -753,7 +763,8 @@ class UdpRigDriver(RigDriver):
             d = self._last_sent
         elif self._rejoin:
             d = self._rejoin_demand(d)
-        self._send(self._cpack.pack(self._seq(), self.clock(), self._used_sample, d, command.enable))
+        self._send(self._cpack.pack(self._seq(), self.clock(), self._used_sample,
+                                    d.tolist() if type(d) is np.ndarray else d, command.enable))  # (floats pack faster)
         self._last_sent[:] = d
         self.counters["tx_commands"] += 1
         self._fresh = True
