@@ -92,7 +92,7 @@ def kernel_of(c: HybridController) -> K.CtrlKernel:
     if pc is not None:
         s[K.S_PC_E], s[K.S_PC_ALPHA] = pc.energy, pc.alpha
     n = np.zeros(K.N_SIZE, dtype=np.int64)
-    n[K.N_K], n[K.N_PRIMED], n[K.N_VIOLATED], n[K.N_HELD] = c.k, rate._primed, sup.violated, sup.held
+    n[K.N_K], n[K.N_PRIMED], n[K.N_VIOLATED], n[K.N_HELD] = c.k, rate.span, sup.violated, sup.held
     n[K.N_VIOLATIONS], n[K.N_HELD_TICKS] = sup.violations, sup.held_ticks
     n[K.N_HELD_VIOLATIONS], n[K.N_HOLDS_CUT], n[K.N_HOLD_LEFT] = sup.held_violations, sup.holds_cut, sup._hold_left
     n[K.N_GRACE_LEFT], n[K.N_GRACE_VIOL], n[K.N_GRACE_END] = sup.grace_left, sup.grace_violations, sup.grace_end

@@ -422,7 +422,9 @@ class Differentiator:
     -----
     ``v[k] = (x[k] - x[k-1]) / dt``; the first call after construction or
     :meth:`reset` has no history and returns 0 (and primes the low pass
-    with 0). For a sine, the backward difference equals
+    with 0). After :meth:`skip` of ``n`` samples the next difference spans
+    them, ``(x[k] - x[k-n-1]) / ((n + 1) dt)``, and the low pass holds its
+    state over them. For a sine, the backward difference equals
     ``(2 / dt) sin(omega dt / 2)`` times the derivative delayed by ``dt / 2``.
     """
 
@@ -438,15 +440,31 @@ class Differentiator:
         self._prevv = np.zeros(self.n_ch)
         self._out = np.zeros(self.n_ch)
         self._primed = False
+        self._span = 1
 
     def __repr__(self):
         return f"Differentiator(dt={self.dt!r}, cutoff_hz={self.cutoff_hz!r}, n_ch={self.n_ch})"
 
+    @property
+    def span(self) -> int:
+        """Samples the next difference spans: 1, ``n + 1`` after :meth:`skip`, 0 without a history."""
+        return self._span if self._primed else 0
+
     def reset(self):
         """Forget the history (the next call returns 0)."""
         self._primed = False
+        self._span = 1
         if self._lp is not None:
             self._lp.reset()
+
+    def skip(self, n: int) -> None:
+        """``n`` samples went by unseen: the next difference is the mean rate over them and the one after.
+
+        Without a history (after construction or :meth:`reset`) there is nothing to span: the next
+        call still returns 0.
+        """
+        if self._primed and n > 0:
+            self._span += int(n)
 
     def step(self, x):
         """Differentiate one sample (float, or array ``(n_ch,)``), in units of x per s."""
@@ -454,7 +472,8 @@ class Differentiator:
             arr = isinstance(x, np.ndarray)
             xs = float(x[0]) if arr else x
             if self._primed:
-                v = (xs - self._prev) * self._inv_dt
+                v = (xs - self._prev) * self._inv_dt / self._span
+                self._span = 1
             else:
                 v = 0.0
                 self._primed = True
@@ -469,9 +488,10 @@ class Differentiator:
         if self._loop:
             xl = _as_list(x, self.n_ch)
             if self._primed:
-                inv = self._inv_dt
+                inv, span = self._inv_dt, self._span
                 for i, (xi, pi) in enumerate(zip(xl, self._prevl)):
-                    out[i] = (xi - pi) * inv
+                    out[i] = (xi - pi) * inv / span
+                self._span = 1
             else:
                 out[:] = 0.0
                 self._primed = True
@@ -482,6 +502,9 @@ class Differentiator:
         if self._primed:
             np.subtract(x, self._prevv, out=out)
             out *= self._inv_dt
+            if self._span != 1:            # (x / 1 is x: the common case spares the division)
+                out /= self._span
+                self._span = 1
         else:
             out[:] = 0.0
             self._primed = True

@@ -274,8 +274,12 @@ class HybridController:
         ``theta`` on each tick's basis; during identification the probe), so
         it stays phase-locked to the rig instead of lagging a sample per miss;
         the tick counter moves on, so basis and excitation stay locked too.
-        The gap-rate estimate restarts (its next value is 0: no false power
-        spike). LMS and supervisor do not act on ticks without a measurement,
+        The gap-rate estimate spans the missed ticks: its next difference is
+        the mean rate since the last measured gap (no false power spike), and
+        its low pass holds its state over them (a restart from 0 took the
+        rate, and P_in with it, towards 0 for the filter's time constant after
+        every skip, hiding power outflow from Algorithm 1). LMS and supervisor
+        do not act on ticks without a measurement,
         and the adaptation then holds for ``hold_after_glitch_s`` (the rig held
         its demand meanwhile; the transient that follows is the link's).
         The demands computed for the missed ticks are never applied (the
@@ -297,7 +301,7 @@ class HybridController:
                 peak.step(self.identifier.demand(k))
             self.virtual.step(f_b, f_ext)
             self.k = k + 1
-        self.rate.reset()
+        self.rate.skip(int(n))
         if n > 0:
             self.hold_adaptation()
 

@@ -142,7 +142,7 @@ S_SIZE = 17
 
 # Indices of the int state ``k.n`` (numba reads module-level ints as constants)
 N_K = 0
-N_PRIMED = 1
+N_PRIMED = 1    # ticks the next gap difference spans: 1, more after a skip, 0 before the first gap
 N_VIOLATED = 2
 N_HELD = 3
 N_VIOLATIONS = 4
@@ -797,10 +797,10 @@ def tick(k: CtrlKernel, y_exp: np.ndarray, force: np.ndarray, row: np.ndarray) -
         k.y_vir[r] = yv
         gap[r] = yv - y_exp[r]
     # 2. gap rate: backward difference, optional first-order low pass
-    primed = n[N_PRIMED] != 0
+    span = n[N_PRIMED]                     # ticks since the last gap (1; more after a skip; 0: none yet)
     for r in range(ni):
-        if primed:
-            v = (gap[r] - k.prev[r]) * f[F_INV_DT]
+        if span:
+            v = (gap[r] - k.prev[r]) * f[F_INV_DT] / span
         else:
             v = 0.0
         k.prev[r] = gap[r]
@@ -971,10 +971,8 @@ def skip(k: CtrlKernel, count: int, force: np.ndarray, hold_ticks: int) -> None:
                     k.u_ff[r] = k.tmp_in[r]
         _virtual(k, force, False)
         n[N_K] = kk + 1
-    n[N_PRIMED] = 0
-    if i[I_HAS_LP]:
-        for r in range(i[I_NI]):
-            k.lp[r] = 0.0
+    if n[N_PRIMED] and count > 0:          # the next difference spans the missed ticks (its mean rate);
+        n[N_PRIMED] += count               # the low pass holds its state over them
     if count > 0 and hold_ticks:
         hold(k, hold_ticks)
 

@@ -188,6 +188,30 @@ def test_differentiator_ramp_and_sine(n_ch):
                                rtol=0, atol=0.03 * w * slopes.max())
 
 
+@pytest.mark.parametrize("n_ch", [1, 3, 20])
+@pytest.mark.parametrize("cutoff_hz", [None, 200.0])
+def test_differentiator_spans_skipped_samples_with_its_low_pass_held(n_ch, cutoff_hz):
+    """After skip(n) the next rate is the mean over the n + 1 samples since the last one seen, and
+    the low pass holds its state over the skipped ones (a ramp reads its slope straight through)."""
+    dt = 1e-4
+    d = Differentiator(dt, cutoff_hz=cutoff_hz, n_ch=n_ch)
+    slopes = np.arange(1, n_ch + 1) * 0.7
+    x = lambda k: 0.2 + k * dt * slopes if n_ch > 1 else 0.2 + k * dt * slopes[0]  # noqa: E731
+    for k in range(400):                   # settled on the ramp
+        v_before = np.atleast_1d(np.array(d.step(x(k)), dtype=float))
+    assert d.span == 1
+    d.skip(3)
+    d.skip(2)                              # two skips in a row add up
+    assert d.span == 6
+    v = np.atleast_1d(np.array(d.step(x(405)), dtype=float))
+    np.testing.assert_allclose(v, v_before, rtol=1e-9)           # no spike, no restart from 0
+    np.testing.assert_allclose(v, np.broadcast_to(slopes, v.shape), rtol=1e-6 if cutoff_hz else 1e-9)
+    assert d.span == 1
+    d.reset()
+    d.skip(3)                              # without a history nothing is spanned
+    assert d.span == 0 and np.all(np.array(d.step(x(0))) == 0.0)
+
+
 def test_differentiator_with_lowpass():
     dt, fc = 1e-4, 200.0
     d = Differentiator(dt, cutoff_hz=fc)

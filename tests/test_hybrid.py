@@ -368,11 +368,17 @@ def test_skip_keeps_the_virtual_time_locked_to_the_rig(numerical_cfg):
     for _ in range(3):                 # a: three ticks with the same measurement; b: skips them
         a.virtual.step(-f, a.f_ext_amp * math.cos(a.omega0 * a.k * a.dt))
         a.k += 1
+    g1, v1 = float(b.gap[0]), float(b.gap_rate[0])
     b.skip(3, f)
     assert b.k == a.k == 13
     np.testing.assert_allclose(b.virtual.x, a.virtual.x, rtol=1e-12, atol=1e-18)
     b.step(y, f)
-    assert b.gap_rate[0] == 0.0        # the rate estimate restarted: no false power spike
+    # the rate spans the skip: the mean rate since the last gap (no false power spike, no restart
+    # from 0), through the low pass that held its state over the missed ticks
+    mean = (float(b.gap[0]) - g1) / (4 * b.dt)
+    lp = b.rate._lp
+    expected = mean if lp is None else lp.alpha * v1 + (1 - lp.alpha) * mean
+    assert b.gap_rate[0] == pytest.approx(expected, rel=1e-12) and abs(b.gap_rate[0]) > 0
 
 
 def test_skip_keeps_the_peak_filter_locked_to_the_rig(numerical_cfg):
