@@ -369,7 +369,8 @@ class UdpRigDriver(RigDriver):
                 self._event(kind, f"target {TargetState(msg.state).name.lower()}: {msg.reason}")
 
     def _pump(self, deadline_ns: int, done=None, due_ns: int | None = None) -> bool:
-        """Handle datagrams until ``done()`` is true (after draining the socket) or the deadline.
+        """Handle datagrams until ``done()`` is true (after draining the socket, unless the measurement
+        that made it true came on time and in order: nothing newer is queued behind it) or the deadline.
 
         Waiting sleeps on the socket, except within ``spin_s`` of ``due_ns`` (when the next
         measurement is due; None: never), where it spins on it. Every datagram is read into one
