@@ -40,14 +40,14 @@ import numpy as np  # noqa: E402
 
 from controller.identification import p_gu_from_response  # noqa: E402
 from controller.plants import lumped_mass_gap_response  # noqa: E402
-from rig.pacing import Pacer  # noqa: E402
+from rig.pacing import Pacer, summary_us  # noqa: E402
 from runlog import read_json_channel, read_ticks  # noqa: E402
 from runner.loop import run_hybrid_test  # noqa: E402
 from testconfig import load_config  # noqa: E402
 
 
 def floor(rate: float, seconds: float, spin_s: float) -> tuple[dict, np.ndarray]:
-    """The bare pacer alone: the counts of a loop that does nothing, and its lateness per tick [us]."""
+    """The bare pacer alone: the counts of a loop that does nothing, and its lateness per tick [ns]."""
     n = max(1, int(round(seconds * rate)))
     p = Pacer(rate, spin_s=spin_s, max_consecutive_overruns=n + 1)
     cpu0, t0 = time.process_time(), time.perf_counter()
@@ -59,11 +59,11 @@ def floor(rate: float, seconds: float, spin_s: float) -> tuple[dict, np.ndarray]
             break
     wall = time.perf_counter() - t0
     return ({"ticks": p.ticks, "overruns": p.overruns, "skipped_deadlines": p.skipped_total,
-             "cpu_s": time.process_time() - cpu0, "wall_s": wall}, p.lateness_ns() * 1e-3)
+             "cpu_s": time.process_time() - cpu0, "wall_s": wall}, p.lateness_ns())
 
 
 def loop(cfg, p_gu, tmp: str) -> tuple[dict, np.ndarray, np.ndarray]:
-    """One paced run: its counts, and the lateness and compute time [us] of its logged ticks."""
+    """One paced run: its counts, and the lateness and compute time [ns] of its logged ticks."""
     cpu0, t0 = time.process_time(), time.perf_counter()
     res = run_hybrid_test(cfg, tmp, p_gu=p_gu, realtime=True)
     cpu, wall = time.process_time() - cpu0, time.perf_counter() - t0
@@ -76,13 +76,7 @@ def loop(cfg, p_gu, tmp: str) -> tuple[dict, np.ndarray, np.ndarray]:
               "skip_ahead_events_logged": len(skips),
               "deadlines_skipped_in_log": int(sum(m["data"]["skipped"] for m in skips)),
               "cpu_s": cpu, "wall_s": wall}
-    return counts, d["lateness"][ph] * 1e6, d["compute_time"][ph] * 1e6
-
-
-def _pct(v: np.ndarray) -> dict:
-    p50, p99, p999 = np.percentile(v, [50.0, 99.0, 99.9])
-    return {"p50_us": round(float(p50), 3), "p99_us": round(float(p99), 3), "p99_9_us": round(float(p999), 3),
-            "max_us": round(float(v.max()), 3)}
+    return counts, d["lateness"][ph] * 1e9, d["compute_time"][ph] * 1e9
 
 
 def _ratio(a: float, b: float):
@@ -116,11 +110,11 @@ def main() -> int:
             f_lat.append(fl)
             l_lat.append(ll)
             l_comp.append(lcomp)
-            fp, lp = _pct(fl), _pct(ll)
+            fp, lp = summary_us(fl), summary_us(ll)
             per_slice.append({"floor_p99_us": fp["p99_us"], "loop_p99_us": lp["p99_us"],
                               "floor_p99_9_us": fp["p99_9_us"], "loop_p99_9_us": lp["p99_9_us"],
                               "stop_reason": lc["stop_reason"]})
-    fl, lo = _pct(np.concatenate(f_lat)), _pct(np.concatenate(l_lat))
+    fl, lo = summary_us(np.concatenate(f_lat)), summary_us(np.concatenate(l_lat))
 
     def total(rows, key):
         return sum(r[key] for r in rows)
@@ -133,7 +127,7 @@ def main() -> int:
         "loop": {"stop_reasons": sorted({r["stop_reason"] for r in loops}),
                  "ticks_logged": total(loops, "ticks_logged"), "ticks_expected": expected,
                  "deadlines_skipped": total(loops, "deadlines_skipped"), "overruns": total(loops, "overruns"),
-                 "lateness_us": lo, "compute_us": _pct(np.concatenate(l_comp)),
+                 "lateness_us": lo, "compute_us": summary_us(np.concatenate(l_comp)),
                  "cpu_per_wall_s": round(total(loops, "cpu_s") / total(loops, "wall_s"), 3),
                  "skip_ahead_events_logged": total(loops, "skip_ahead_events_logged"),
                  "deadlines_skipped_in_log": total(loops, "deadlines_skipped_in_log")},

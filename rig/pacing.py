@@ -42,7 +42,7 @@ import numpy as np
 
 from rig.driver import SafetyStop
 
-__all__ = ["Pacer", "TickTiming", "OverrunStop", "BlockArray"]
+__all__ = ["Pacer", "TickTiming", "OverrunStop", "BlockArray", "summary_us"]
 
 
 class OverrunStop(SafetyStop):
@@ -111,7 +111,8 @@ class BlockArray:
         return self.n
 
 
-def _summary_us(values_ns: np.ndarray) -> dict:
+def summary_us(values_ns: np.ndarray) -> dict:
+    """p50, p99, p99.9, max and mean of ``values_ns`` [ns], in us (``*_us`` keys; None when empty)."""
     if values_ns.size == 0:
         return {"p50_us": None, "p99_us": None, "p99_9_us": None, "max_us": None, "mean_us": None}
     v = values_ns.astype(np.float64) * 1e-3
@@ -311,6 +312,6 @@ class Pacer:
             "max_consecutive_overruns": self.max_consecutive,
             "tolerance_us": round(self.tolerance_s * 1e6, 3),
             "spin_us": round(self.spin_s * 1e6, 3),
-            "lateness": _summary_us(lat),
-            "compute": _summary_us(comp),
+            "lateness": summary_us(lat),
+            "compute": summary_us(comp),
         }
