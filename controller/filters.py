@@ -439,8 +439,7 @@ class Differentiator:
         self._prevl = [0.0] * self.n_ch
         self._prevv = np.zeros(self.n_ch)
         self._out = np.zeros(self.n_ch)
-        self._primed = False
-        self._span = 1
+        self._span = 0                     # samples the next difference spans (0: no history yet)
 
     def __repr__(self):
         return f"Differentiator(dt={self.dt!r}, cutoff_hz={self.cutoff_hz!r}, n_ch={self.n_ch})"
@@ -448,12 +447,11 @@ class Differentiator:
     @property
     def span(self) -> int:
         """Samples the next difference spans: 1, ``n + 1`` after :meth:`skip`, 0 without a history."""
-        return self._span if self._primed else 0
+        return self._span
 
     def reset(self):
         """Forget the history (the next call returns 0)."""
-        self._primed = False
-        self._span = 1
+        self._span = 0
         if self._lp is not None:
             self._lp.reset()
 
@@ -463,7 +461,7 @@ class Differentiator:
         Without a history (after construction or :meth:`reset`) there is nothing to span: the next
         call still returns 0.
         """
-        if self._primed and n > 0:
+        if self._span and n > 0:
             self._span += int(n)
 
     def step(self, x):
@@ -471,12 +469,8 @@ class Differentiator:
         if self.n_ch == 1:
             arr = isinstance(x, np.ndarray)
             xs = float(x[0]) if arr else x
-            if self._primed:
-                v = (xs - self._prev) * self._inv_dt / self._span
-                self._span = 1
-            else:
-                v = 0.0
-                self._primed = True
+            v = (xs - self._prev) * self._inv_dt / self._span if self._span else 0.0
+            self._span = 1
             self._prev = xs
             if self._lp is not None:
                 v = self._lp.step(v)
@@ -487,27 +481,25 @@ class Differentiator:
         out = self._out
         if self._loop:
             xl = _as_list(x, self.n_ch)
-            if self._primed:
+            if self._span:
                 inv, span = self._inv_dt, self._span
                 for i, (xi, pi) in enumerate(zip(xl, self._prevl)):
                     out[i] = (xi - pi) * inv / span
-                self._span = 1
             else:
                 out[:] = 0.0
-                self._primed = True
+            self._span = 1
             self._prevl = xl
             if self._lp is not None:
                 return self._lp.step(out)
             return out
-        if self._primed:
+        if self._span:
             np.subtract(x, self._prevv, out=out)
             out *= self._inv_dt
             if self._span != 1:            # (x / 1 is x: the common case spares the division)
                 out /= self._span
-                self._span = 1
         else:
             out[:] = 0.0
-            self._primed = True
+        self._span = 1
         self._prevv[:] = x
         if self._lp is not None:
             return self._lp.step(out)
