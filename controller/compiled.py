@@ -133,7 +133,8 @@ def kernel_of(c: HybridController) -> K.CtrlKernel:
         cf=np.ascontiguousarray(cf, dtype=float), ci=np.ascontiguousarray(ci, dtype=np.int64), cs=cs, cb=cb,
         coef=coef, ydot=np.array(c.ydot, dtype=float).reshape(ni),
         fseq=c.f_ext_seq if c.f_ext_seq is not None else np.zeros((1, nd)),
-        rec_y=ident._rec_y if ident is not None else np.zeros((1, 1, 1)))
+        rec_y=ident._rec_y if ident is not None else np.zeros((1, 1, 1)),
+        force=c._f_last, f_skip=np.zeros(ni))
 
 
 def _reid_to_kernel(reid, s: np.ndarray, n: np.ndarray) -> None:

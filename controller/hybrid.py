@@ -154,6 +154,7 @@ class HybridController:
         self.k = 0
         self._y_exp = np.zeros(n)
         self._force = np.zeros(n)
+        self._f_last = np.zeros(n)           # the last measured force, kept (skip interpolates from it) [N]
         self._f_b = np.zeros(n)
         self._no_coef = np.zeros(3 * n)
         self.ydot = np.zeros(n)
@@ -268,8 +269,13 @@ class HybridController:
 
         On a real-time target the rig keeps sampling when the host misses
         samples. Every state that runs on the rig's clock moves on with it:
-        the virtual substructure integrates over the missed ticks with the last
-        interface force held (ZOH) and the external force of each tick; the
+        the virtual substructure integrates over the missed ticks with the
+        interface force on the line from the last measured one to ``force``
+        (the measurement after them) and the external force of each tick;
+        holding either end instead (ZOH) is an impulse error of half the force's
+        change times the miss, which the virtual substructure then rings with
+        at its natural frequency (after a 4.5 ms host stall at 10 Hz, 0.2 mm
+        for seconds over a link, 6 % of y_amp^VIR); the
         peak filter is fed the feedforward it would have had (the current
         ``theta`` on each tick's basis; during identification the probe), so
         it stays phase-locked to the rig instead of lagging a sample per miss;
@@ -285,10 +291,12 @@ class HybridController:
         The demands computed for the missed ticks are never applied (the
         target held its last demand); ``u`` is left at the last one sent.
         """
-        f_b = -np.atleast_1d(np.asarray(force, dtype=float))
+        f_new = np.atleast_1d(np.asarray(force, dtype=float))
+        f_last = self._f_last
         f_ext = np.zeros(self.virtual.n_dof)
         peak = self.peak
-        for _ in range(int(n)):
+        count = int(n)
+        for j in range(count):
             k = self.k
             t = k * self.dt
             if self.phase == ADAPTATION:
@@ -299,10 +307,11 @@ class HybridController:
                     peak.step(self.basis.output(t, self.lms.theta, out=self._u_ff))
             elif peak is not None:
                 peak.step(self.identifier.demand(k))
-            self.virtual.step(f_b, f_ext)
+            w = (j + 1) / (count + 1)
+            self.virtual.step(-(f_last + (f_new - f_last) * w), f_ext)
             self.k = k + 1
-        self.rate.skip(int(n))
-        if n > 0:
+        self.rate.skip(count)
+        if count > 0:
             self.hold_adaptation()
 
     def hold_adaptation(self) -> None:
@@ -376,6 +385,7 @@ class HybridController:
         else:
             vir.step(-force, self.f_ext)
         self._y_exp, self._force = y_exp, force
+        self._f_last[:] = force
         self.k = k + 1
         if row is not None:
             self._fill(row)

@@ -221,6 +221,8 @@ class CtrlKernel(NamedTuple):
     ydot: F1               # (n_iface,) virtual interface velocity G q' of the tick
     fseq: F2               # (n, n_dof) the excitation sequence of a non-harmonic excitation
     rec_y: F3              # (n_iface, n_record, n_iface) identification record of y_exp
+    force: F1              # (n_iface,) the last measured interface force [N] (skip() interpolates from it)
+    f_skip: F1             # (n_iface,) scratch of skip(): the interpolated force of a missed tick
 
 
 @njit(inline="always")
@@ -869,6 +871,8 @@ def tick(k: CtrlKernel, y_exp: np.ndarray, force: np.ndarray, row: np.ndarray) -
             _ydot(k)
         _passivity(k, p_in)
     _virtual(k, force, pc)
+    for r in range(ni):
+        k.force[r] = force[r]
     n[N_K] = kk + 1
     _fill(k, y_exp, force, row)
 
@@ -937,10 +941,10 @@ def restart(k: CtrlKernel) -> None:
 
 @njit
 def skip(k: CtrlKernel, count: int, force: np.ndarray, hold_ticks: int) -> None:
-    """Advance ``count`` ticks without a measurement (HybridController.skip)."""
+    """Advance ``count`` ticks without a measurement up to the one of ``force`` (HybridController.skip)."""
     f, i, n = k.f, k.i, k.n
     nd = i[I_ND]
-    for _ in range(count):
+    for j in range(count):
         kk = n[N_K]
         t = kk * f[F_DT]
         if i[I_PHASE] == ADAPTATION:
@@ -969,7 +973,10 @@ def skip(k: CtrlKernel, count: int, force: np.ndarray, hold_ticks: int) -> None:
                 _peak(k, k.u_ff, k.tmp_out)
                 for r in range(i[I_NI]):
                     k.u_ff[r] = k.tmp_in[r]
-        _virtual(k, force, False)
+        w = (j + 1) / (count + 1)            # the force of the missed tick: on the line from the last
+        for r in range(i[I_NI]):             # measured one to the new measurement's
+            k.f_skip[r] = k.force[r] + (force[r] - k.force[r]) * w
+        _virtual(k, k.f_skip, False)
         n[N_K] = kk + 1
     if n[N_PRIMED] and count > 0:          # the next difference spans the missed ticks (its mean rate);
         n[N_PRIMED] += count               # the low pass holds its state over them

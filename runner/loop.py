@@ -513,7 +513,7 @@ def _run_phase_python(rig, cmd, ctrl, rows: _Rows, pacer, n_ticks, stats, cfg: T
                 held = ctrl.hold_ticks if ctrl.phase == ADAPTATION else 0
                 if skips.hit(ctrl.k, missed):
                     rows.event(m.t, "skip", f"{missed} rig sample(s) without a measurement: virtual "
-                               "substructure advanced with the last force held"
+                               "substructure advanced with the force interpolated between the measurements around them"
                                + (f"; adaptation held for {held} tick(s)" if held else ""),
                                missed=missed, hold_ticks=held)
             elif skips.n and skips.over(ctrl.k, quiet, span):
@@ -563,8 +563,8 @@ def _sum_skips(skips: Episode, rows: _Rows, t: float) -> None:
     n, a, b, worst, total, _, _ = skips.take()
     if n > 1:
         rows.event(t, "skip", f"{n} skips between ticks {a} and {b} of the phase: {total} rig sample(s) without "
-                   f"a measurement in all, at most {worst} at once; virtual substructure advanced with the last "
-                   "force held each time", skips=n, missed=total, worst=worst, from_tick=a, to_tick=b)
+                   f"a measurement in all, at most {worst} at once; virtual substructure advanced with the force "
+                   "interpolated each time", skips=n, missed=total, worst=worst, from_tick=a, to_tick=b)
 
 
 def _service(ctrl, rows: _Rows, t: float) -> None:

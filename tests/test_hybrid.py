@@ -355,20 +355,29 @@ def test_scenario_change_during_a_run_is_logged(numerical_cfg, numerical_p_gu, t
 
 
 def test_skip_keeps_the_virtual_time_locked_to_the_rig(numerical_cfg):
-    """Missed samples: the virtual component integrates on, the tick counter follows the rig's clock."""
+    """Missed samples: the virtual component integrates on, the tick counter follows the rig's clock.
+
+    The interface force of the missed ticks is the line from the last measured one to the new
+    measurement's: exact for a force that changes linearly (here a ramp), where holding either end
+    (ZOH) puts an impulse error into the virtual substructure that rings at its natural frequency.
+    """
     cfg = numerical_cfg()
     a, b = build_controller(cfg, compiled=False), build_controller(cfg, compiled=False)
     P = np.eye(2) * 0.01
     a.start_adaptation(P)
     b.start_adaptation(P)
-    y, f = np.zeros(1), np.full(1, 0.2)
-    for _ in range(10):
-        a.step(y, f)
-        b.step(y, f)
-    for _ in range(3):                 # a: three ticks with the same measurement; b: skips them
-        a.virtual.step(-f, a.f_ext_amp * math.cos(a.omega0 * a.k * a.dt))
+    y = np.zeros(1)
+
+    def force(k):
+        return np.full(1, 0.2 + 0.05 * k)
+    for k in range(10):
+        a.step(y, force(k))
+        b.step(y, force(k))
+    for k in range(10, 13):            # a: the missed ticks with their forces; b: skips them
+        a.virtual.step(-force(k), a.f_ext_amp * math.cos(a.omega0 * a.k * a.dt))
         a.k += 1
     g1, v1 = float(b.gap[0]), float(b.gap_rate[0])
+    f = force(13)                      # the measurement after the missed ticks
     b.skip(3, f)
     assert b.k == a.k == 13
     np.testing.assert_allclose(b.virtual.x, a.virtual.x, rtol=1e-12, atol=1e-18)
