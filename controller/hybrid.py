@@ -284,10 +284,12 @@ class HybridController:
         the mean rate since the last measured gap (no false power spike), and
         its low pass holds its state over them (a restart from 0 took the
         rate, and P_in with it, towards 0 for the filter's time constant after
-        every skip, hiding power outflow from Algorithm 1). LMS and supervisor
-        do not act on ticks without a measurement,
-        and the adaptation then holds for ``hold_after_glitch_s`` (the rig held
-        its demand meanwhile; the transient that follows is the link's).
+        every skip, hiding power outflow from Algorithm 1). The LMS does not
+        act on ticks without a measurement; their power goes into E_in and
+        Algorithm 1 with the next measurement, which tells what they were
+        (:meth:`_missed_power`). The adaptation then holds over the missed
+        ticks and for ``hold_after_glitch_s`` after them (the rig projected or
+        held its demand meanwhile; the transient that follows is the link's).
         The demands computed for the missed ticks are never applied (the
         target held its last demand); ``u`` is left at the last one sent.
         """
@@ -311,15 +313,15 @@ class HybridController:
             self.virtual.step(-(f_last + (f_new - f_last) * w), f_ext)
             self.k = k + 1
         self.rate.skip(count)
-        if count > 0:
-            self.hold_adaptation()
+        if count > 0 and self.phase == ADAPTATION and self.hold_ticks:
+            self.supervisor.hold(self.hold_ticks + count)   # the missed ticks, then hold_ticks
 
     def hold_adaptation(self) -> None:
         """Hold ``theta`` and Algorithm 1 for ``hold_after_glitch_s`` from the next tick.
 
         For a glitch of the link the rig reports without a missing sample: a
         HIL target that held its last demand because no new command came in
-        time (``Status.DEMAND_HELD``). :meth:`skip` calls it too.
+        time (``Status.DEMAND_HELD``). :meth:`skip` holds the same way, over its missed ticks first.
         """
         if self.phase == ADAPTATION and self.hold_ticks:
             self.supervisor.hold(self.hold_ticks)
@@ -345,7 +347,10 @@ class HybridController:
         gap = self.gap
         np.subtract(y_vir, y_exp, out=gap)
         self.y_vir = y_vir
+        span = self.rate.span
         self.gap_rate = gr = self.rate.step(gap)
+        if span > 1:
+            self._missed_power(span, force, gr)
         self.p_in, self.e_in = self.monitor.step(force, gr)
         comp = self.comp
         if self.phase == ADAPTATION and comp is not None:       # another kind of compensator
@@ -390,6 +395,26 @@ class HybridController:
         if row is not None:
             self._fill(row)
         return self.u
+
+    def _missed_power(self, span: int, force: np.ndarray, gap_rate: np.ndarray) -> None:
+        """The power of the ``span - 1`` ticks a skip passed over, into E_in and Algorithm 1.
+
+        The rig ran them without a measurement; the first measurement after them
+        tells what they were: the interface force on the line of :meth:`skip`
+        and the gap rate over the span. Each adds its ``P_in`` to ``E_in`` (the
+        energy interlock sees the whole run) and, in the adaptation phase, is a
+        tick of Algorithm 1: a violation the host missed still lowers mu.
+        Without this, every miss during the start-up's power outflow was a
+        violation uncounted, and mu ended higher than in the run without misses
+        (two-shell 10 kHz at 30 Hz: 124 violating ticks and mu = 289 /s
+        against 133 and 224 embedded, and the adaptation swung).
+        """
+        f_last = self._f_last
+        adapting = self.phase == ADAPTATION
+        for j in range(1, span):
+            p, _ = self.monitor.step(f_last + (force - f_last) * (j / span), gap_rate)
+            if adapting:
+                self.supervisor.step(p)
 
     def _excite(self, k: int, t: float, out: np.ndarray) -> None:
         """The external force of tick ``k`` (time ``t``) into ``out``: Eq. (6), or the sequence, with the ramp."""

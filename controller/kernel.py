@@ -811,6 +811,17 @@ def tick(k: CtrlKernel, y_exp: np.ndarray, force: np.ndarray, row: np.ndarray) -
             k.lp[r] = v
         gr[r] = v
     n[N_PRIMED] = 1
+    # 2b. after a skip, the ticks the rig ran without a measurement: their power (the interpolated force
+    # of skip() times the rate over the span) into E_in and, adapting, Algorithm 1, tick by tick
+    if span > 1:
+        for j in range(1, span):
+            w = j / span
+            p = 0.0
+            for r in range(ni):
+                p += (k.force[r] + (force[r] - k.force[r]) * w) * gr[r]
+            s[S_E_IN] += p * dt
+            if i[I_PHASE] == ADAPTATION:
+                _supervisor(k, p)
     # 3. P_in = lambda . g' (Eq. 12) and its integral
     if ni == 1:
         p_in = force[0] * gr[0]
@@ -980,8 +991,8 @@ def skip(k: CtrlKernel, count: int, force: np.ndarray, hold_ticks: int) -> None:
         n[N_K] = kk + 1
     if n[N_PRIMED] and count > 0:          # the next difference spans the missed ticks (its mean rate);
         n[N_PRIMED] += count               # the low pass holds its state over them
-    if count > 0 and hold_ticks:
-        hold(k, hold_ticks)
+    if count > 0 and hold_ticks:           # held over the missed ticks (their Algorithm 1 comes with the
+        hold(k, hold_ticks + count)        # next measurement), then for hold_ticks
 
 
 #: ``ctrl_of(table) -> CtrlKernel``: the kernel of :func:`tickjit.views.table_of`'s table (compiled code only)

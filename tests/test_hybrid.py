@@ -390,6 +390,29 @@ def test_skip_keeps_the_virtual_time_locked_to_the_rig(numerical_cfg):
     assert b.gap_rate[0] == pytest.approx(expected, rel=1e-12) and abs(b.gap_rate[0]) > 0
 
 
+@pytest.mark.parametrize("compiled", [False, True], ids=["reference", "compiled"])
+def test_the_missed_ticks_count_in_e_in_and_in_algorithm_1(numerical_cfg, compiled):
+    """The ticks a skip passed over are ticks of E_in and of Algorithm 1, once the next measurement
+    tells what they were: each adds (its interpolated force) . (the rate over the span) dt to E_in and
+    counts as a violation when that power is below P_lim. A host that misses samples while the
+    transfer system puts power out must still lower mu for them, and the energy interlock must see
+    the energy of the whole run."""
+    c = build_controller(numerical_cfg("supervisor.p_lim=-1e-9", "gap_rate.cutoff_hz=0"), compiled=compiled)
+    c.start_adaptation(np.eye(2) * 0.01)
+    f0, f1 = 2.0, 4.0
+    for _ in range(10):
+        c.step(np.zeros(1), np.full(1, f0))
+    e0, v0, a0 = c.e_in, c.supervisor.violations, c.supervisor.a_mu
+    c.skip(3, np.full(1, f1))
+    c.step(np.full(1, 1e-3), np.full(1, f1))       # y_exp jumps up: the gap falls, the rate is negative
+    gr = float(c.gap_rate[0])
+    assert f1 * gr < -1.0                           # far below P_lim on each of the four ticks
+    lam = [f0 + (f1 - f0) * j / 4 for j in (1, 2, 3, 4)]
+    assert c.e_in == pytest.approx(e0 + c.dt * sum(x * gr for x in lam), rel=1e-12)
+    assert c.supervisor.violations == v0 + 4
+    assert c.supervisor.a_mu == pytest.approx(max(0.0, a0 - 4 * c.params.da_mu_down), rel=1e-12)
+
+
 def test_skip_keeps_the_peak_filter_locked_to_the_rig(numerical_cfg):
     """Missed samples do not shift the demand: the peak filter runs on through them.
 
@@ -452,7 +475,7 @@ def test_a_glitch_holds_theta_and_the_supervisor(numerical_cfg):
     assert not c.supervisor.held and c.mu_bar > 0.0 and np.any(c.theta != tc)
     c.hold_adaptation()                                       # Status.DEMAND_HELD from a HIL target
     tick(c, 523)
-    assert c.supervisor.held and c.supervisor.held_ticks == 21
+    assert c.supervisor.held and c.supervisor.held_ticks == 2 + 20 + 1     # the missed ticks are held too
 
 
 def test_no_hold_during_identification(numerical_cfg):
