@@ -545,8 +545,9 @@ class Target(Section):
     ramp_s: float = param(0.1, "ramp time to the hold position (DISABLE, BYE, trips)", unit="s", gt=0)
     session_timeout_s: float = param(5.0, "end a session after this long without a packet from the host",
                                      unit="s", gt=0)
-    extrapolate_s: float = param(0.005, "project a late or missing command along the slope of the last two "
-                                        "for at most this long (0: never)", unit="s", ge=0)
+    extrapolate_s: float = param(0.005, "project a late or missing command (the parabola through three "
+                                        "recent commands, else the slope of the last two; "
+                                        "docs/hil-protocol.md R4) for at most this long (0: never)", unit="s", ge=0)
     timing: Literal["realtime", "stepped"] = param(
         "realtime", "'realtime': sample every dt on the target's clock (the clock master); 'stepped': while "
                     "enabled, take each sample once the host has answered the last one, within the watchdog "

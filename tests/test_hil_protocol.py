@@ -616,6 +616,35 @@ def test_a_command_late_beyond_the_horizon_comes_within_the_reach_once_the_targe
         assert not sh.stale and sh.limit(d, [0.0]) == ([9e-4], False)
 
 
+def test_a_projection_goes_through_a_parabola_when_the_history_holds_one():
+    """R4: with 2 S + 1 commands answering consecutive samples, a missing command is projected on the
+    parabola through the newest and those S and 2 S samples before it (S = projection_spacing(H), 10
+    at 10 kHz), so a demand with curvature (a harmonic one) is followed through a host stall; with a
+    gap in that history, along the slope of the last two."""
+    dt = 1e-4
+    sh = Shaper(dt, -0.05, 0.05, 1e3, extrapolate_s=0.005)      # H = 50, S = 10
+    assert (sh.horizon, sh.spacing) == (50, P.projection_spacing(50)) == (50, 10)
+
+    def parab(k):
+        return [1e-3 + 2e-5 * k - 3e-7 * k * k, -4e-4 + 1e-7 * k * k]
+    for k in range(30):
+        sh.offer(k, parab(k), True)
+        assert sh.select(k) == parab(k)
+    for k in range(30, 80):                                      # the host is silent: 50 samples
+        assert sh.select(k) == pytest.approx(parab(k), rel=1e-12, abs=1e-15) and sh.projected
+    assert sh.select(80) is None                                 # beyond the horizon: held
+
+    sh = Shaper(dt, -0.05, 0.05, 1e3, extrapolate_s=0.005)
+    for k in range(30):
+        if k != 25:                                              # one command lost: no parabola
+            sh.offer(k, parab(k), True)
+        sh.select(k)
+    d28, d29 = parab(28), parab(29)
+    for k in range(30, 35):
+        want = [b + (b - a) * (k - 29) for a, b in zip(d28, d29)]
+        assert sh.select(k) == pytest.approx(want, rel=1e-12, abs=1e-15)
+
+
 def test_shaper_selects_projects_clips_and_checks_the_rate():
     sh = Shaper(1e-3, -0.05, 0.05, 10.0, extrapolate_s=0.002)
     assert sh.horizon == 2 and sh.select(0) is None               # nothing yet: hold

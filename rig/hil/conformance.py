@@ -394,6 +394,12 @@ class Context:
         """The target's projection horizon H (R4) [samples]: ``floor(extrapolate_s / dt)`` (told, not on the wire)."""
         return int(math.floor(self.opt.extrapolate_s / self.dt + 1e-9))
 
+    @property
+    def slope_n(self) -> int:
+        """Commands a check's slope has: six, and at least the 2 S + 1 of R4's parabola (S: its spacing),
+        so that every projection of the slope is through commands on it."""
+        return max(6, 2 * P.projection_spacing(self.horizon) + 1)
+
     def ramp_samples(self, ramp_ns: int, d0) -> int:
         """R26: the length of a ramp of ``ramp_ns`` [ns] (0: the default) from the demand ``d0`` [m]."""
         t = ramp_ns or self.info.ramp_ns
@@ -1512,21 +1518,23 @@ def _command_late(ctx: Context) -> str:
 
 
 def _slope_then(ctx: Context, p: Probe, base: list, step: float, H: int, after) -> tuple[int, list]:
-    """Six commands on a slope of ``step`` per sample from ``base``, the last on time and one before it
-    taken; ``after(i, m, j1, d1)`` answers the samples that follow (i >= 6) until i = 6 + H + 8. Five
-    attempts, each from the demand the last left. Returns (j1, d1): the slope's last command."""
+    """``n = ctx.slope_n`` commands on a slope of ``step`` per sample from ``base``, the last on time and
+    one before it taken; ``after(i, m, j1, d1)`` answers the samples that follow (i >= n) until
+    i = n + H + 8. Five attempts, each from the demand the last left. Returns (j1, d1): the slope's
+    last command."""
+    n = ctx.slope_n
     for attempt in range(5):
         box = {"i": 0, "seqs": {}}
 
         def answer(m):
             i = box["i"]
             box["i"] += 1
-            if i < 6:
+            if i < n:
                 box["j1"], box["d1"] = m.sample, [x + step * i for x in base]
                 box["seqs"][m.sample] = p.command(m.sample, box["d1"])
             else:
                 after(i, m, box["j1"], box["d1"])
-        p.pump(ctx.opt.timeout_s + (H + 12) * ctx.dt * 3, lambda: box["i"] >= 6 + H + 8, answer)
+        p.pump(ctx.opt.timeout_s + (n + H + 6) * ctx.dt * 3, lambda: box["i"] >= n + H + 8, answer)
         j1, d1 = box["j1"], box["d1"]
         # the last slope command on time, and one before it taken (the slope is the same per sample
         # between any two of them)
@@ -1557,10 +1565,12 @@ def _command_repeat(ctx: Context) -> str:
     p, ack, m0 = ctx.enabled()
     step = 0.1 * ctx.step()
 
+    n = ctx.slope_n
+
     def after(i, m, j1, d1):
-        if i < 6 + R:                              # no new measurement at the host: it repeats its last
+        if i < n + R:                              # no new measurement at the host: it repeats its last
             p.command(j1, d1)
-        elif i >= 6 + H + 2:
+        elif i >= n + H + 2:
             p.command(m.sample, d1)
     j1, d1 = _slope_then(ctx, p, list(m0.demand), step, H, after)
     bad = _off_the_projection(p, j1, d1, step, R + 2, H)
@@ -1630,13 +1640,14 @@ def _late_beyond_horizon(ctx: Context) -> str:
         return f"horizon {H} samples: too short to project past a sample, or the watchdog trips first"
     m_step = rate * ctx.dt                         # the limit's step per sample [m]
     s = min(0.45, 1.2 / (H - 1)) * m_step          # projected H samples, the late answer is (H - 1) s >= 1.2
-    if (6 + H) * s >= 0.8 * ctx.span():            # limit's steps behind: as it is, a trip
+    n = ctx.slope_n
+    if (n + H) * s >= 0.8 * ctx.span():            # limit's steps behind: as it is, a trip
         return "the position limits are too close for the slope this check projects"
     late_of = {}
 
     def after(i, m, j1, d1):
         # silent until the target has projected H samples past j1 and held two, then the answer to j1 + 1
-        if i == 6:
+        if i == n:
             late_of.clear()                        # (a new attempt of the slope)
         if "late" not in late_of and m.sample >= j1 + H + 3:
             late_of["late"] = p.command(j1 + 1, [x + s for x in d1])
@@ -1717,9 +1728,10 @@ def _projection(ctx: Context) -> str:
         return f"horizon {H} samples >= watchdog {w}: cannot be seen without a trip"
     p, ack, m0 = ctx.enabled()
     step = 0.1 * ctx.step()
+    n = ctx.slope_n
 
     def after(i, m, j1, d1):
-        if i >= 6 + H + 2:
+        if i >= n + H + 2:
             p.command(m.sample, d1)
     j1, d1 = _slope_then(ctx, p, list(m0.demand), step, H, after)
     bad = _off_the_projection(p, j1, d1, step, H + 2, H)

@@ -37,7 +37,7 @@ __all__ = [
     "pack_hello", "pack_hello_ack", "pack_enable", "pack_disable", "pack_estop", "pack_reset",
     "pack_bye", "pack_command", "pack_measurement", "pack_status", "unpack", "peek_header",
     "pack_reply", "seq_newer", "seq_diff", "packet_size", "SeqWindow", "MAX_SIZE", "MAX_SEQ_JUMP",
-    "TIMING_REALTIME", "TIMING_STEPPED", "TIMINGS", "TIMING_NAMES",
+    "TIMING_REALTIME", "TIMING_STEPPED", "TIMINGS", "TIMING_NAMES", "projection_spacing",
 ]
 
 MAGIC = b"RHIL"
@@ -326,6 +326,17 @@ class StatusMsg:
 
     def counter_dict(self) -> dict:
         return dict(zip(COUNTER_NAMES, self.counters))
+
+
+# -- the demand's projection (R4) ------------------------------------------------
+def projection_spacing(horizon: int) -> int:
+    """The spacing S [samples] of R4's quadratic projection for the horizon ``horizon`` [samples].
+
+    ``max(1, horizon // 5)``: the three commands the projection goes through answer samples ``S``
+    apart, so a projection ``H`` samples ahead of the newest reaches at most 2.5 times the span they
+    cover (1 ms apart at 10 kHz with the 5 ms horizon of ``rig serve``; consecutive at 1 kHz).
+    """
+    return max(1, int(horizon) // 5)
 
 
 # -- sequence arithmetic -----------------------------------------------------

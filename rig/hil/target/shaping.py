@@ -4,8 +4,9 @@ What docs/hil-protocol.md (sections 1, 7.3 and 8.3) asks of the demand, and
 nothing else: no packets, no clock, no rig.
 
 * :class:`Shaper` - the newest command of the period, the projection of a
-  late or missing command along the slope of the last two (within the
-  ``extrapolate_s`` horizon), the reach that bounds a projected demand and a
+  late or missing command (within the ``extrapolate_s`` horizon): the
+  parabola through three commands ``S`` samples apart when the history holds
+  them, else the slope of the last two; the reach that bounds a projected demand and a
   command late beyond the horizon, the clip to the position limits and the
   demand-rate check (:meth:`Shaper.limit`, which raises :class:`DemandFault`).
 * :class:`Ramp` - the linear ramp from the current demand to the hold
@@ -20,7 +21,7 @@ from __future__ import annotations
 import math
 
 from rig.driver import Status
-from rig.hil.protocol import Trip
+from rig.hil.protocol import Trip, projection_spacing
 
 __all__ = ["Shaper", "Ramp", "DemandFault", "ramp_samples"]
 
@@ -57,15 +58,16 @@ class Shaper:
     position_min, position_max : a demand outside is clipped to them [m].
     demand_rate_max : largest |demand step| / dt [m/s]; beyond it :meth:`limit` raises.
     extrapolate_s : horizon of the projection [s] (0: never project); it is
-        taken in whole samples, ``floor(extrapolate_s / dt)``.
+        taken in whole samples, ``H = floor(extrapolate_s / dt)``; the quadratic
+        projection's spacing is ``S = projection_spacing(H)``.
 
     Use: :meth:`offer` each valid command as it is read (the last one read
     before a sample wins), :meth:`select` once per sample to take it,
     :meth:`limit` on what :meth:`select` returns, :meth:`reset` on ENABLE.
     """
 
-    __slots__ = ("dt", "position_min", "position_max", "demand_rate_max", "horizon", "_max_step",
-                 "_reach", "pending", "projected", "stale", "_sample", "_enable", "_demand", "_hist")
+    __slots__ = ("dt", "position_min", "position_max", "demand_rate_max", "horizon", "spacing", "_keep",
+                 "_max_step", "_reach", "pending", "projected", "stale", "_sample", "_enable", "_demand", "_hist")
 
     def __init__(self, dt: float, position_min: float, position_max: float, demand_rate_max: float,
                  extrapolate_s: float = 0.0):
@@ -75,6 +77,8 @@ class Shaper:
         self.position_min, self.position_max = float(position_min), float(position_max)
         self.demand_rate_max = float(demand_rate_max)
         self.horizon = int(math.floor(extrapolate_s / self.dt + 1e-9))   # [samples]
+        self.spacing = projection_spacing(self.horizon)                    # S [samples]
+        self._keep = 2 * self.spacing + 1                                  # commands the history holds
         self._max_step = self.demand_rate_max * self.dt * (1 + 1e-9)     # [m] per sample
         self._reach = PROJECTION_RATE_SHARE * self.demand_rate_max * self.dt  # [m] per projected sample
         self.reset()
@@ -87,7 +91,7 @@ class Shaper:
         self._sample = -1
         self._enable = True
         self._demand: list = []
-        self._hist: list = []        # [(sample answered, demand)] of the last two commands taken
+        self._hist: list = []        # [(sample answered, demand)] of the last 2 S + 1 commands taken
 
     def offer(self, sample: int, demand: list, enable: bool) -> bool:
         """A valid command was read: it answers ``sample``; ``enable`` is its ENABLE flag.
@@ -116,9 +120,8 @@ class Shaper:
         Returns
         -------
         The newest command's demand when it answers ``answering`` or later (on
-        time), its projection along the slope of the last two commands (per
-        sample they answer) when it answers an older sample by at most the
-        horizon (:attr:`projected`), the newest command as it is when it came
+        time), its projection (:meth:`_project`) when it answers an older
+        sample by at most the horizon (:attr:`projected`), the newest command as it is when it came
         late beyond the horizon (:attr:`stale` when the periods before it may
         have been projected: :meth:`limit` then takes it within the reach),
         else None (no new command: hold the demand). A command without the
@@ -127,26 +130,48 @@ class Shaper:
         new, self.pending = self.pending, False
         self.projected = self.stale = False
         h = self._hist
-        projecting = len(h) == 2 and self.horizon > 0   # the periods before this one could be projected
+        projecting = len(h) >= 2 and self.horizon > 0   # the periods before this one could be projected
         if new:
             if not self._enable:
                 h.clear()
                 return None
             h.append((self._sample, self._demand))
-            del h[:-2]
+            if len(h) > self._keep:
+                del h[0]
         elif not h:
             return None
         j1, d1 = h[-1]
         ahead = answering - j1
-        if len(h) == 2 and 0 < ahead <= self.horizon:
-            j0, d0 = h[0]
-            r = ahead / (j1 - j0)
+        if len(h) >= 2 and 0 < ahead <= self.horizon:
             self.projected = True
-            return [b + (b - a) * r for a, b in zip(d0, d1)]
+            return self._project(answering)
         if not new:
             return None
         self.stale = projecting and ahead > self.horizon
         return d1
+
+    def _project(self, x: int) -> list:
+        """The history's projection to the sample ``x`` (R4): the demand of a command answering ``x``.
+
+        With ``2 S + 1`` commands answering consecutive samples (no gap since ENABLE or the last
+        miss), the parabola through the newest (``j2``) and those answering ``j2 - S`` and
+        ``j2 - 2 S``, in Newton's form; else the line through the last two. A harmonic demand has
+        curvature: at 30 Hz and 10 kHz (S = 10) the line's worst error is 12 % of the amplitude
+        2.5 ms ahead and 45 % 5 ms ahead (at a crest), the parabola's 4 % and 23 % (at a zero
+        crossing).
+        """
+        h = self._hist
+        j2, d2 = h[-1]
+        if len(h) == self._keep and j2 - h[0][0] == self._keep - 1:
+            s = self.spacing
+            j0, d0 = h[0]
+            j1, d1 = h[s]
+            a = (x - j2) / s                          # ahead of j2, in spacings
+            b = a * (x - j1) / (2 * s)
+            return [z + (z - y) * a + ((z - y) - (y - w)) * b for w, y, z in zip(d0, d1, d2)]
+        j1, d1 = h[-2]
+        r = (x - j2) / (j2 - j1)
+        return [b + (b - a) * r for a, b in zip(d1, d2)]
 
     def limit(self, demand: list, current: list) -> tuple[list, bool]:
         """``demand`` clipped to the position limits, checked against the rate limit.
