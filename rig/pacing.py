@@ -34,6 +34,8 @@ allocation on the hot path except one block every ``block`` ticks);
 """
 from __future__ import annotations
 
+import contextlib
+import os
 import time
 from dataclasses import dataclass
 from typing import Callable
@@ -42,7 +44,7 @@ import numpy as np
 
 from rig.driver import SafetyStop
 
-__all__ = ["Pacer", "TickTiming", "OverrunStop", "BlockArray", "summary_us"]
+__all__ = ["Pacer", "TickTiming", "OverrunStop", "BlockArray", "summary_us", "pin_cpu", "unpin", "pinned"]
 
 
 class OverrunStop(SafetyStop):
@@ -109,6 +111,51 @@ class BlockArray:
 
     def __len__(self) -> int:
         return self.n
+
+
+def pin_cpu(cpu: int) -> tuple[set | None, str]:
+    """Pin this process to ``cpu`` (-1: leave it where it is); return (the CPUs it had, what was done).
+
+    Two processes that spin to their deadlines (a HIL target and its host, each at 10 kHz) and share
+    one core are time-sliced at the scheduler's tick: on this project's 2-vCPU VM the host then lost
+    the core to the target for 4 ms at a time, 40 samples without an answer. Each pinned to a core of
+    its own, they never share one. A CPU this process may not use, or a system without
+    ``os.sched_setaffinity``, leaves it unpinned and says why (pinning is a placement, not a
+    condition of the test).
+
+    Returns
+    -------
+    (previous, note): ``previous`` the affinity to restore (None: nothing was changed); ``note`` one line.
+    """
+    cpu = int(cpu)
+    if cpu < 0:
+        return None, "not pinned"
+    if not hasattr(os, "sched_setaffinity"):
+        return None, f"not pinned to CPU {cpu}: this system cannot pin a process"
+    allowed = os.sched_getaffinity(0)
+    if cpu not in allowed:
+        return None, f"not pinned to CPU {cpu}: this process may run on CPUs {sorted(allowed)} only"
+    try:
+        os.sched_setaffinity(0, {cpu})
+    except OSError as e:
+        return None, f"not pinned to CPU {cpu}: {e}"
+    return allowed, f"pinned to CPU {cpu}"
+
+
+def unpin(previous: set | None) -> None:
+    """Give this process back the CPUs :func:`pin_cpu` returned (None: it changed nothing)."""
+    if previous is not None:
+        os.sched_setaffinity(0, previous)
+
+
+@contextlib.contextmanager
+def pinned(cpu: int):
+    """:func:`pin_cpu` for the ``with`` block, the process's CPUs back after it; yields the note."""
+    previous, note = pin_cpu(cpu)
+    try:
+        yield note
+    finally:
+        unpin(previous)
 
 
 def summary_us(values_ns: np.ndarray) -> dict:

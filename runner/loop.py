@@ -38,6 +38,7 @@ import numpy as np
 from controller.record import ADAPTATION, IDENTIFICATION, STOPPED
 from rig.driver import Command, DriverError, Episode, RigDriver, SafetyStop, Status, episode_samples
 from rig.limits import FORCE, POSITION, VELOCITY, limit_flags_py
+from rig.pacing import pin_cpu, unpin
 from runner.build import build_controller, make_rig, p_gu_of, tick_fields, with_identification_error
 from runner.metrics import metrics_for, y_amp_vir
 from testconfig import TestConfig, dump_toml
@@ -240,8 +241,11 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
     gc_was_on = gc.isenabled()
     if realtime:
         gc.disable()          # a collection is tens of microseconds at any tick: none while the test runs
+    cpus, pin_note = pin_cpu(cfg.realtime.cpu if realtime else -1)
     try:
         try:
+            if realtime and cfg.realtime.cpu >= 0:
+                rows.event(0.0, "realtime", f"the run is {pin_note} (realtime.cpu)")
             rig.configure()
             if abs(rig.dt - dt) > 1e-12 * dt:
                 raise DriverError(f"the rig runs at dt = {rig.dt} s, the configuration asks run.dt = {dt} s")
@@ -300,6 +304,7 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
             except Exception as e:                    # a lost target cannot be told
                 result.message += f"; closing the rig failed: {e}"
     finally:
+        unpin(cpus)
         if gc_was_on:
             gc.enable()
         result.ticks = controller.k

@@ -496,6 +496,8 @@ class Safety(Section):
 class Realtime(Section):
     spin_s: float = param(200e-6, "spin this long before each deadline", unit="s", ge=0)
     max_consecutive_overruns: int = param(50, "stop safely after this many late ticks in a row", ge=1)
+    cpu: int = param(-1, "pin the real-time run to this CPU (-1: no pinning; a CPU the process may not use "
+                         "leaves it unpinned, and the log says so)", ge=-1)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -553,6 +555,8 @@ class Target(Section):
                     "enabled, take each sample once the host has answered the last one, within the watchdog "
                     "(docs/hil-protocol.md R35: the link and its delay without the machine's timing)")
     spin_s: float = param(200e-6, "pacer spin before each deadline", unit="s", ge=0)
+    cpu: int = param(-1, "pin rig serve to this CPU (-1: no pinning; a CPU it may not use leaves it "
+                         "unpinned, and it says so)", ge=-1)
     max_consecutive_overruns: int = param(100, "trip after this many late samples in a row", ge=1)
     position_m: float = param(0.05, "|position| limit", unit="m", gt=0, inf_ok=True)
     velocity_m_s: float = param(5.0, "|velocity| limit (differenced position)", unit="m/s", gt=0, inf_ok=True)

@@ -1,11 +1,13 @@
 """The pacer's schedule and overrun policy, on a fake clock (no wall-clock assertions)."""
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
 from rig.driver import SafetyStop
-from rig.pacing import BlockArray, OverrunStop, Pacer
+from rig.pacing import BlockArray, OverrunStop, Pacer, pin_cpu, pinned
 
 
 class FakeClock:
@@ -233,3 +235,17 @@ def test_rebase_goes_on_from_now_without_skips_and_keeps_the_counters():
     fc2, q = make(1000.0)
     q.rebase()                                       # before start: it starts
     assert q.started and q.wait().k == 0
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="this system cannot pin a process")
+def test_pinned_pins_the_process_and_gives_its_cpus_back():
+    """realtime.cpu / target.cpu: pinned for the run, the CPUs back after it; a CPU the process may not
+    use (or -1) leaves it where it is, and the note says why."""
+    before = os.sched_getaffinity(0)
+    cpu = max(before)
+    with pinned(cpu) as note:
+        assert os.sched_getaffinity(0) == {cpu} and note == f"pinned to CPU {cpu}"
+    assert os.sched_getaffinity(0) == before
+    previous, note = pin_cpu(cpu + 1000)
+    assert previous is None and "may run on CPUs" in note and os.sched_getaffinity(0) == before
+    assert pin_cpu(-1) == (None, "not pinned") and os.sched_getaffinity(0) == before

@@ -45,7 +45,7 @@ from rig.hil import protocol as P
 from rig.hil.protocol import Trip
 from rig.hil.target.link import FaultyLink, UdpLink
 from rig.hil.target.session import Session, SessionParams, TargetLimits
-from rig.pacing import OverrunStop, Pacer
+from rig.pacing import OverrunStop, Pacer, pinned
 
 __all__ = ["Emulator", "build_emulator", "target_limits"]
 
@@ -362,7 +362,16 @@ class Emulator:
         return self._deadline_ns is not None and now >= self._deadline_ns
 
     def serve(self) -> int:
-        """Serve sessions until ``once`` is done, ``max_seconds`` passed or a stop was requested; return 0."""
+        """Serve sessions until ``once`` is done, ``max_seconds`` passed or a stop was requested; return 0.
+
+        Pinned to ``target.cpu`` meanwhile (:func:`rig.pacing.pinned`; -1: not pinned).
+        """
+        with pinned(self.settings.cpu) as note:
+            if self.settings.cpu >= 0:
+                self.log_line(note)
+            return self._serve()
+
+    def _serve(self) -> int:
         if self.link is None:
             self.open()
         t0 = self.clock()
