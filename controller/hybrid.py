@@ -294,7 +294,6 @@ class HybridController:
         target held its last demand); ``u`` is left at the last one sent.
         """
         f_new = np.atleast_1d(np.asarray(force, dtype=float))
-        f_last = self._f_last
         f_ext = np.zeros(self.virtual.n_dof)
         peak = self.peak
         count = int(n)
@@ -309,8 +308,7 @@ class HybridController:
                     peak.step(self.basis.output(t, self.lms.theta, out=self._u_ff))
             elif peak is not None:
                 peak.step(self.identifier.demand(k))
-            w = (j + 1) / (count + 1)
-            self.virtual.step(-(f_last + (f_new - f_last) * w), f_ext)
+            self.virtual.step(-self._force_between(f_new, (j + 1) / (count + 1)), f_ext)
             self.k = k + 1
         self.rate.skip(count)
         if count > 0 and self.phase == ADAPTATION and self.hold_ticks:
@@ -409,12 +407,15 @@ class HybridController:
         (two-shell 10 kHz at 30 Hz: 124 violating ticks and mu = 289 /s
         against 133 and 224 embedded, and the adaptation swung).
         """
-        f_last = self._f_last
         adapting = self.phase == ADAPTATION
         for j in range(1, span):
-            p, _ = self.monitor.step(f_last + (force - f_last) * (j / span), gap_rate)
+            p, _ = self.monitor.step(self._force_between(force, j / span), gap_rate)
             if adapting:
                 self.supervisor.step(p)
+
+    def _force_between(self, force: np.ndarray, w: float) -> np.ndarray:
+        """The interface force of a missed tick [N]: ``w`` of the way from the last measured one to ``force``."""
+        return self._f_last + (force - self._f_last) * w
 
     def _excite(self, k: int, t: float, out: np.ndarray) -> None:
         """The external force of tick ``k`` (time ``t``) into ``out``: Eq. (6), or the sequence, with the ramp."""

@@ -556,6 +556,16 @@ def _virtual(k: CtrlKernel, force: np.ndarray, pc: bool) -> None:
 
 
 @njit(inline="always")
+def _force_between(k: CtrlKernel, force: np.ndarray, w: float) -> None:
+    """The force of a missed tick into k.f_skip: ``w`` of the way from the last measured (k.force) to ``force``.
+
+    (HybridController._force_between)
+    """
+    for r in range(k.i[I_NI]):
+        k.f_skip[r] = k.force[r] + (force[r] - k.force[r]) * w
+
+
+@njit(inline="always")
 def _excite(k: CtrlKernel, kk: int, t: float) -> None:
     """The external force of tick ``kk`` into k.f_ext: Eq. (6), or the sequence (HybridController._excite)."""
     f = k.f
@@ -815,10 +825,10 @@ def tick(k: CtrlKernel, y_exp: np.ndarray, force: np.ndarray, row: np.ndarray) -
     # of skip() times the rate over the span) into E_in and, adapting, Algorithm 1, tick by tick
     if span > 1:
         for j in range(1, span):
-            w = j / span
+            _force_between(k, force, j / span)
             p = 0.0
             for r in range(ni):
-                p += (k.force[r] + (force[r] - k.force[r]) * w) * gr[r]
+                p += k.f_skip[r] * gr[r]
             s[S_E_IN] += p * dt
             if i[I_PHASE] == ADAPTATION:
                 _supervisor(k, p)
@@ -984,9 +994,7 @@ def skip(k: CtrlKernel, count: int, force: np.ndarray, hold_ticks: int) -> None:
                 _peak(k, k.u_ff, k.tmp_out)
                 for r in range(i[I_NI]):
                     k.u_ff[r] = k.tmp_in[r]
-        w = (j + 1) / (count + 1)            # the force of the missed tick: on the line from the last
-        for r in range(i[I_NI]):             # measured one to the new measurement's
-            k.f_skip[r] = k.force[r] + (force[r] - k.force[r]) * w
+        _force_between(k, force, (j + 1) / (count + 1))
         _virtual(k, k.f_skip, False)
         n[N_K] = kk + 1
     if n[N_PRIMED] and count > 0:          # the next difference spans the missed ticks (its mean rate);
