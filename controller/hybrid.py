@@ -153,8 +153,7 @@ class HybridController:
         self.nu = 1.0
         self.k = 0
         self._y_exp = np.zeros(n)
-        self._force = np.zeros(n)
-        self._f_last = np.zeros(n)           # the last measured force, kept (skip interpolates from it) [N]
+        self._f_last = np.zeros(n)           # the last measured force [N] (the row's; skip interpolates from it)
         self._f_b = np.zeros(n)
         self._no_coef = np.zeros(3 * n)
         self.ydot = np.zeros(n)
@@ -234,7 +233,7 @@ class HybridController:
         s_theta = self.layout.slice("theta")
         s_comp = self.layout.slice("comp") if "comp" in ofs else None          # only in runs that have them
         o_pca, o_pce = ofs.get("pc_alpha"), ofs.get("pc_energy")
-        attr = {"power_in": "p_in", "energy_in": "e_in", "y_exp": "_y_exp", "force": "_force"}
+        attr = {"power_in": "p_in", "energy_in": "e_in", "y_exp": "_y_exp", "force": "_f_last"}
         names = [(o, attr.get(k, k)) for o, k in scalars]
         vnames = [(s, attr.get(k, k)) for s, k in vectors]
         sup = self.supervisor
@@ -387,7 +386,7 @@ class HybridController:
             vir.step(f_b, self.f_ext)
         else:
             vir.step(-force, self.f_ext)
-        self._y_exp, self._force = y_exp, force
+        self._y_exp = y_exp
         self._f_last[:] = force
         self.k = k + 1
         if row is not None:
