@@ -310,18 +310,20 @@ class HybridController:
             self.virtual.step(-self._force_between(f_new, (j + 1) / (count + 1)), f_ext)
             self.k = k + 1
         self.rate.skip(count)
-        if count > 0 and self.phase == ADAPTATION and self.hold_ticks:
-            self.supervisor.hold(self.hold_ticks + count)   # the missed ticks, then hold_ticks
+        if count > 0:
+            self.hold_adaptation(count)
 
-    def hold_adaptation(self) -> None:
+    def hold_adaptation(self, missed: int = 0) -> None:
         """Hold ``theta`` and Algorithm 1 for ``hold_after_glitch_s`` from the next tick.
 
         For a glitch of the link the rig reports without a missing sample: a
         HIL target that held its last demand because no new command came in
-        time (``Status.DEMAND_HELD``). :meth:`skip` holds the same way, over its missed ticks first.
+        time (``Status.DEMAND_HELD``). :meth:`skip` holds the same way with
+        ``missed``, its missed ticks, held first (their Algorithm 1 comes with
+        the next measurement).
         """
         if self.phase == ADAPTATION and self.hold_ticks:
-            self.supervisor.hold(self.hold_ticks)
+            self.supervisor.hold(self.hold_ticks + missed)
 
     def step(self, y_exp: np.ndarray, force: np.ndarray, row: np.ndarray | None = None) -> np.ndarray:
         """Process one tick's measurement; return the actuator demand ``u`` [m].
