@@ -50,7 +50,7 @@ BASE_CONFIG = ROOT / "configs" / "validation.toml"
 CASES = (
     {"frequency_hz": 10.0, "amplitude_n": 10.0, "mu_init": 2500.0, "da_mu_down": 0.002},
     {"frequency_hz": 20.0, "amplitude_n": 40.0, "mu_init": 500.0, "da_mu_down": 0.002},
-    {"frequency_hz": 30.0, "amplitude_n": 40.0, "mu_init": 2000.0, "da_mu_down": 0.005},
+    {"frequency_hz": 30.0, "amplitude_n": 40.0, "mu_init": 2000.0, "da_mu_down": 0.006},
 )
 TABLE4_DA_MU_DOWN = 0.001
 #: the control period the CASES' Delta_down a_mu are tuned for [s]. Algorithm 1 steps a_mu once per
@@ -58,7 +58,7 @@ TABLE4_DA_MU_DOWN = 0.001
 #: alike per second; an explicit --set supervisor.da_mu_down wins
 CASES_DT = 1e-4
 #: the sensitivity sweep: every Delta_down a_mu x every multiple of the case's mu_init
-SWEEP = {"da_mu_down": (0.001, 0.002, 0.005), "mu_scale": (0.4, 1.0, 2.5)}
+SWEEP = {"da_mu_down": (0.001, 0.002, 0.005, 0.006, 0.007), "mu_scale": (0.4, 1.0, 2.5)}
 SWEEP_S = 6.0
 #: unsupervised runs over mu_init per frequency: where the adaptation turns unstable (0.1 = Table 4)
 UNSUP_SWEEP_MU = (0.1, 30.0, 100.0, 200.0, 300.0)

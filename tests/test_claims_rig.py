@@ -200,3 +200,83 @@ def test_missed_samples_do_not_stop_the_synchronization(tmp_path):
     print(f"{rig.missed} samples missed: final gap {m['final_gap_rel']:.4f} y_amp^VIR, final mu {m['final_mu']:.3g}/s")
     assert m["final_gap_rel"] <= 0.05
     assert 0.0 < m["final_mu"] < case["mu_init"]
+
+
+class _StallingHostLink:
+    """The simulated rig as ``rig serve`` runs it for a host that stalls: each command is offered to
+    the target's own :class:`rig.hil.target.shaping.Shaper` (as it is read), and on a seeded share
+    of the adaptation's ticks the host then stalls for 1 to ``n_max`` samples, which the rig runs
+    with the demand the shaper projects (R4); the loop sees the rig's clock jump and skips.
+
+    No extra sample of delay (the command of sample k acts from k, as embedded): what this
+    emulates is the link's glitches, not its latency.
+    """
+
+    def __init__(self, rig, cfg, rate_hz, n_max, seed, after):
+        from rig.hil.target.serve import target_limits
+        from rig.hil.target.shaping import Shaper
+        L = target_limits(cfg)
+        self._rig, self._after, self._n_max = rig, after, n_max
+        self._p = rate_hz * cfg.run.dt
+        self._rng = np.random.default_rng(seed)
+        self._shaper = Shaper(cfg.run.dt, L.position_min, L.position_max, L.demand_rate_max,
+                              cfg.target.extrapolate_s)
+        self._demand = None
+        self.writes = self.stalls = self.missed = 0
+
+    def __getattr__(self, name):
+        return getattr(self._rig, name)
+
+    def _apply(self, k, cmd):
+        d = self._shaper.select(k)
+        if d is not None:
+            self._demand, _ = self._shaper.limit(d, self._demand)
+        cmd.position_demand[:] = self._demand
+        self._rig.write(cmd)
+
+    def write(self, cmd):
+        k = self.writes
+        if self._demand is None:
+            self._demand = self._rig.read().position.tolist()
+        self._shaper.offer(k, cmd.position_demand.tolist(), cmd.enable)
+        self._apply(k, cmd)
+        self.writes += 1
+        if cmd.enable and self.writes > self._after and self._rng.random() < self._p:
+            n = int(self._rng.integers(1, self._n_max + 1))
+            for s in range(1, n + 1):         # the host stalls: the rig runs on, nothing answered
+                self._rig.read()
+                self._apply(k + s, cmd)
+            self.writes += n
+            self.stalls += 1
+            self.missed += n
+
+
+@pytest.mark.parametrize("f", FREQS)
+def test_supervised_cases_synchronize_through_the_host_stalls_of_a_10khz_link(p_gu, tmp_path, f):
+    """Every supervised case synchronizes when the host misses samples as over the 10 kHz link.
+
+    Two processes spinning on this project's 2-vCPU VM: the host misses 100-300 short runs of 1-3
+    samples per second (the loop's skips), the target projects the demand meanwhile. Here 250 per
+    second, seeded, with the target's own projection. Margin, not luck, is what this checks: the
+    30 Hz rescue ends where the violations stop, near the stability boundary (mu ~ 250-300/s), so a
+    case whose embedded run only just clears it misses under the stalls (with Delta_down a_mu =
+    0.005 at 30 Hz: mu 259-304/s and a final gap of 14 % in one of these three seeds; with 0.006:
+    mu 144-207/s, at most 1.1 %; docs/validation.md, "Why Delta_down a_mu has to change with the
+    frequency").
+    """
+    from rig.sim.rig import make_sim_rig
+
+    case = _case(f)
+    cfg = _cfg(case, f"run.duration_s={SUPERVISED_S}", f"run.name=stalls_{val.fhz(f)}")
+    worst = []
+    for seed in (1, 3, 4):
+        rig = _StallingHostLink(make_sim_rig(cfg), cfg, 250.0, 3, seed, after=0)
+        res = run_hybrid_test(cfg, tmp_path, p_gu=p_gu[f], rig=rig)
+        m = res.metrics
+        print(f"{f:g} Hz seed {seed}: {rig.stalls} stalls, {rig.missed} samples missed: "
+              f"final gap {m['final_gap_rel']:.4f}, mu {m['final_mu']:.4g}/s, {m['violations']} violations")
+        assert res.stop_reason == "completed", res.message
+        assert rig.missed > 2 * 250 * 0.8 * SUPERVISED_S    # ~2 samples per stall
+        worst.append(m["final_gap_rel"])
+        assert 0.0 < m["final_mu"] < case["mu_init"], m["final_mu"]
+    assert max(worst) <= 0.05, worst
