@@ -16,7 +16,8 @@ Usage::
    configs/validation.toml``) from those logs: the twin (model folder, fragment,
    report with the truth beside the fit).
 4. **The prediction.** The validation's hybrid tests (experiments/validation.py's
-   CASES, supervised) on the true rig, on the nominal model and on the twin:
+   CASES, supervised; the 30 Hz one at Delta_down a_mu = 0.005, see :func:`cases`) on the true rig,
+   on the nominal model and on the twin:
    time to stability, final mu, final gap. The twin should predict the true rig's
    test; the nominal model is what a lab has before it calibrates.
 
@@ -121,10 +122,19 @@ def record(truth_cfg, out: pathlib.Path, signals: dict, progress=print) -> list[
     return paths
 
 
-#: the hybrid tests predicted: experiments/validation.py's cases (supervised)
+#: Delta_down a_mu of the 30 Hz case predicted: the lower edge of that case's window
+#: (docs/validation.md), where the test's outcome turns on the rig's parameters. The validation
+#: runs the window's middle (0.006), which every rig near the nominal one passes alike: a test of
+#: a twin wants the case whose outcome it has to predict
+PREDICTED_30HZ_DA_MU_DOWN = 0.005
+
+
 def cases() -> tuple:
+    """The hybrid tests predicted: experiments/validation.py's cases (supervised), the 30 Hz one at
+    :data:`PREDICTED_30HZ_DA_MU_DOWN`."""
     from experiments.validation import CASES
-    return CASES
+    return tuple({**c, "da_mu_down": PREDICTED_30HZ_DA_MU_DOWN} if c["frequency_hz"] == 30.0 else c
+                 for c in CASES)
 
 
 def case_overrides(case: dict) -> list[str]:
