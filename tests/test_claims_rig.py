@@ -19,6 +19,7 @@ import pytest
 from experiments import harmonics as harm
 from experiments import validation as val
 from testconfig import load_config
+from rig.driver import Command
 from runner.loop import run_hybrid_test
 
 pytestmark = pytest.mark.slow
@@ -205,8 +206,9 @@ def test_missed_samples_do_not_stop_the_synchronization(tmp_path):
 class _StallingHostLink:
     """The simulated rig as ``rig serve`` runs it for a host that stalls: each command is offered to
     the target's own :class:`rig.hil.target.shaping.Shaper` (as it is read), and on a seeded share
-    of the adaptation's ticks the host then stalls for 1 to ``n_max`` samples, which the rig runs
-    with the demand the shaper projects (R4); the loop sees the rig's clock jump and skips.
+    of the enabled ticks after the first ``after`` the host then stalls for 1 to ``n_max`` samples,
+    which the rig runs with the demand the shaper projects (R4); the loop sees the rig's clock jump
+    and skips. The rig gets a command of its own: the loop's is left as the loop wrote it.
 
     No extra sample of delay (the command of sample k acts from k, as embedded): what this
     emulates is the link's glitches, not its latency.
@@ -222,6 +224,7 @@ class _StallingHostLink:
         self._shaper = Shaper(cfg.run.dt, L.position_min, L.position_max, L.demand_rate_max,
                               cfg.target.extrapolate_s)
         self._demand = None
+        self._cmd = Command(position_demand=np.zeros(rig.n_iface))
         self.writes = self.stalls = self.missed = 0
 
     def __getattr__(self, name):
@@ -231,8 +234,10 @@ class _StallingHostLink:
         d = self._shaper.select(k)
         if d is not None:
             self._demand, _ = self._shaper.limit(d, self._demand)
-        cmd.position_demand[:] = self._demand
-        self._rig.write(cmd)
+        out = self._cmd
+        out.position_demand[:] = self._demand
+        out.enable, out.t = cmd.enable, cmd.t
+        self._rig.write(out)
 
     def write(self, cmd):
         k = self.writes
