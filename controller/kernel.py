@@ -556,6 +556,23 @@ def _virtual(k: CtrlKernel, force: np.ndarray, pc: bool) -> None:
 
 
 @njit(inline="always")
+def _power_in(k: CtrlKernel, force: np.ndarray) -> float:
+    """One tick's P_in = lambda . g' (Eq. 12) with ``force`` and k.gap_rate: into S_P_IN, added to E_in
+    (rectangle rule); returns it (PowerMonitor.step)."""
+    gr, s = k.gap_rate, k.s
+    ni = k.i[I_NI]
+    if ni == 1:
+        p = force[0] * gr[0]
+    else:
+        p = 0.0
+        for r in range(ni):
+            p += force[r] * gr[r]
+    s[S_P_IN] = p
+    s[S_E_IN] += p * k.f[F_DT]
+    return p
+
+
+@njit(inline="always")
 def _force_between(k: CtrlKernel, force: np.ndarray, w: float) -> None:
     """The force of a missed tick into k.f_skip: ``w`` of the way from the last measured (k.force) to ``force``.
 
@@ -826,21 +843,11 @@ def tick(k: CtrlKernel, y_exp: np.ndarray, force: np.ndarray, row: np.ndarray) -
     if span > 1:
         for j in range(1, span):
             _force_between(k, force, j / span)
-            p = 0.0
-            for r in range(ni):
-                p += k.f_skip[r] * gr[r]
-            s[S_E_IN] += p * dt
+            p = _power_in(k, k.f_skip)
             if i[I_PHASE] == ADAPTATION:
                 _supervisor(k, p)
     # 3. P_in = lambda . g' (Eq. 12) and its integral
-    if ni == 1:
-        p_in = force[0] * gr[0]
-    else:
-        p_in = 0.0
-        for r in range(ni):
-            p_in += force[r] * gr[r]
-    s[S_P_IN] = p_in
-    s[S_E_IN] += p_in * dt
+    p_in = _power_in(k, force)
     adapting = i[I_PHASE] == ADAPTATION
     harmonic = i[I_KIND] == KIND_HARMONIC
     if adapting and not harmonic:
