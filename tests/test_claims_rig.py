@@ -184,8 +184,8 @@ def test_missed_samples_do_not_stop_the_synchronization(tmp_path):
     the demand held, so the loop sees the rig's clock jump and skips
     (:meth:`HybridController.skip`). With a peak filter that stood still over
     the misses this run ended with mu = 0 and a gap of 22 % of y_amp^VIR; now
-    it meets the final-gap criterion (measured: 3.1 %, mu 13.9/s, 454 missed; with the 10 ms
-    hold after each miss of configs/validation.toml: 3.5 %, mu 8.4/s).
+    it meets the final-gap criterion (measured at d6c30a3: 2.3 %, mu 11.5/s, 454 missed;
+    configs/validation.toml holds nothing after a miss, ``adaptation.hold_after_glitch_s = 0``).
     """
     from rig.sim.rig import make_sim_rig
 
