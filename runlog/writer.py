@@ -82,6 +82,8 @@ _CHILD = Path(__file__).resolve().with_name("child.py")
 #: the writer process once spent while the loop's first ticks filled the pipe, and the loop waited
 _software = functools.cache(software_metadata)
 _MAX_FRAME = 1 << 24  # bytes of tick rows in one frame of record_rows()
+#: the most bytes of messages a logger with ``hold_messages`` holds before it writes them
+HOLD_MAX_BYTES = 64 << 10
 assert FRAME.size == 8  # the frame header takes the place of one float64 before row 0
 
 
@@ -115,9 +117,18 @@ def _finite(o: Any) -> Any:
     return o
 
 
+#: compact JSON of plain values, NaN and infinity refused (one encoder: making one costs a few us a call)
+_ENCODE = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
+
+
 def _dumps(obj: Any) -> bytes:
-    # round trip through json once with a default hook so numpy values become
-    # plain Python, then scrub non-finite floats
+    # plain JSON at once (the common case: 3-5 us instead of 3 times that); else a round trip
+    # through json with a default hook so numpy values become plain Python, then scrub non-finite
+    # floats (the same bytes either way)
+    try:
+        return _ENCODE(obj).encode()
+    except (TypeError, ValueError):
+        pass
     plain = json.loads(json.dumps(obj, default=_json_default))
     return json.dumps(_finite(plain), separators=(",", ":"), allow_nan=False).encode()
 
@@ -232,6 +243,17 @@ class McapLogger:
         loop that waited for it would stall for milliseconds. What is held
         here is lost if this process is killed with SIGKILL (an exception,
         Ctrl-C or the interpreter's exit hand it over in :meth:`close`).
+    hold_messages : bool
+        Hold events and the other JSON messages until the next hand-over of
+        ticks (a full batch, :meth:`record_rows`, :meth:`flush`, :meth:`close`,
+        any other write), in order behind the ticks recorded before them,
+        instead of a pipe write each (two: the pending ticks go first): a
+        message then costs its JSON encoding, a few microseconds. A real-time
+        loop sets it; written at once, an event cost a 10 kHz HIL host
+        35-100 us on this project's VM, a third of a period to a whole one,
+        and a drain of the driver's events several of them in a row. At most
+        :data:`HOLD_MAX_BYTES` are held (then they are written). What is held
+        is lost only if this process is killed with SIGKILL, as the backlog.
 
     Attributes
     ----------
@@ -263,6 +285,7 @@ class McapLogger:
         wait_ready: bool = True,
         ready_timeout: float = 30.0,
         backlog_max_bytes: int = 0,
+        hold_messages: bool = False,
     ) -> None:
         fields = list(fields)
         if not fields:
@@ -299,6 +322,9 @@ class McapLogger:
         self._backlog: collections.deque[memoryview] = collections.deque()  # bytes the pipe did not take yet
         self._backlog_bytes = 0
         self.backlog_peak_bytes = 0
+        self._hold_messages = bool(hold_messages)
+        self._held: list[bytes] = []  # frames held for the next write (hold_messages), in order
+        self._held_bytes = 0
 
         # --- hot path state: one float64 array, [frame header][batch rows of width]
         self._batch = batch
@@ -543,15 +569,37 @@ class McapLogger:
         self._check_open()
         payload = _dumps(obj)
         key = self._json_keys.get(topic)
+        frames = []
         if key is None:
             key = len(self._json_keys) + 1
             if schema is None:
                 schema = _json_schema_of(json.loads(payload))
                 schema.setdefault("title", topic.strip("/").replace("/", "."))
             self._json_keys[topic] = key
-            self._send(K_CHANNEL, json.dumps({"key": key, "topic": topic, "schema": schema}).encode())
-        self._flush_ticks()  # keep the file in time order
-        self._send(K_JSON, JSON_HEAD.pack(key, _log_time(t)) + payload)
+            channel = json.dumps({"key": key, "topic": topic, "schema": schema}).encode()
+            frames.append(FRAME.pack(K_CHANNEL, len(channel)) + channel)
+        body = JSON_HEAD.pack(key, _log_time(t)) + payload
+        frames.append(FRAME.pack(K_JSON, len(body)) + body)
+        if not self._hold_messages:
+            self._flush_ticks()  # keep the file in time order
+            self._write(*frames)
+            return
+        self._hold_ticks()       # the ticks recorded before it go first
+        self._held += frames
+        self._held_bytes += sum(len(f) for f in frames)
+        if self._held_bytes > HOLD_MAX_BYTES:
+            self._write()
+
+    def _hold_ticks(self) -> None:
+        """The pending ticks as a frame held for the next write (hold_messages)."""
+        nbytes = self._off - self._first
+        if nbytes <= 0:
+            return
+        FRAME.pack_into(self._mv, 0, K_TICKS, nbytes)
+        self._off = self._first
+        self._ticks_sent += nbytes // self._row_bytes
+        self._held.append(bytes(self._mv[: self._first + nbytes]))
+        self._held_bytes += self._first + nbytes
 
     def attach(
         self,
@@ -628,9 +676,11 @@ class McapLogger:
         return self._ticks_sent + (self._off - self._first) // self._row_bytes
 
     def flush(self) -> None:
-        """Hand the pending ticks to the writer process (safe from then on)."""
+        """Hand the pending ticks and held messages to the writer process (safe from then on)."""
         if not self._closed:
             self._flush_ticks()
+            if self._held:
+                self._write()
 
     def _flush_ticks(self) -> None:
         nbytes = self._off - self._first
@@ -651,6 +701,10 @@ class McapLogger:
         until everything held is handed over."""
         if self._fd < 0:
             raise McapWriterError(f"MCAP logger for {self._path} is closed")
+        if self._held:                       # held messages (and the ticks before them) go first
+            parts = (*self._held, *parts)
+            self._held = []
+            self._held_bytes = 0
         if self._backlog_max and not self._backlog and not last:
             # one write of at most PIPE_BUF bytes to a non-blocking pipe is all or nothing and never
             # waits, so no signal can cut it: the real-time blocks skip the two sigmask calls below

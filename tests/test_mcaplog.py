@@ -875,3 +875,70 @@ def test_a_chunk_whose_data_length_is_not_written_yet_ends_the_read(tmp_path, fu
     n = len(log.ticks["t"])
     assert 0 < n < len(rows)
     np.testing.assert_array_equal(_bits(log.ticks["mu"]), _bits(rows[:n, 4]))
+
+
+def test_held_messages_cost_no_write_and_leave_in_time_order_with_the_next_ticks(tmp_path, monkeypatch):
+    """hold_messages: an event is encoded, not written; the next hand-over of ticks carries it, in one
+    system call, behind the ticks recorded before it and ahead of those after it."""
+    from mcap.reader import make_reader
+
+    rows = _rows(40, seed=23)
+    path = tmp_path / "held.mcap"
+    calls = []
+    real_write, real_writev = os.write, os.writev
+    with McapLogger(path, FIELDS, batch=16, hold_messages=True, backlog_max_bytes=1 << 20) as lg:
+        fd = lg._fd
+        monkeypatch.setattr(os, "write", lambda f, b: (f == fd and calls.append("write")) or real_write(f, b))
+        monkeypatch.setattr(os, "writev", lambda f, bs: (f == fd and calls.append("writev")) or real_writev(f, bs))
+        lg.record_rows(rows[:5])
+        lg.event(rows[4, 0], "first", "after five ticks", k=5)
+        lg.record_rows(rows[5:10])
+        lg.event(rows[9, 0], "second", "numpy and NaN take the long way", x=np.float64(2.5), y=float("nan"))
+        assert calls == [] and lg.ticks == 10
+        lg.record_rows(rows[10:30])                       # a full batch: one system call for all of it
+        assert calls == ["writev"]
+        lg.event(rows[29, 0], "third", "then a flush with no ticks pending")
+        lg.flush()
+        assert calls == ["writev", "writev"]
+        lg.record_rows(rows[30:])
+        monkeypatch.undo()
+    events = read_json_channel(path, "/events")
+    assert [(e["kind"], e.get("data")) for _, e in events] == [
+        ("first", {"k": 5}), ("second", {"x": 2.5, "y": None}), ("third", None)]
+    np.testing.assert_array_equal(_bits(read_ticks(path)["theta"]), _bits(rows[:, 5:]))
+    with open(path, "rb") as fh:                          # the file's own order is the time order
+        order = [(c.topic, m.log_time) for _, c, m in make_reader(fh).iter_messages(log_time_order=False)]
+    kinds = [i for i, (topic, _) in enumerate(order) if topic == "/events"]
+    assert kinds == [5, 11, 32]                           # after ticks 0-4, then 5-9, then 10-29
+    times = [t for _, t in order]
+    assert times == sorted(times)
+
+
+def test_held_messages_are_bounded_and_survive_close(tmp_path, monkeypatch):
+    """Beyond HOLD_MAX_BYTES held messages are written at once; close() hands over what is held."""
+    import runlog.writer as W
+
+    monkeypatch.setattr(W, "HOLD_MAX_BYTES", 2000)
+    path = tmp_path / "bound.mcap"
+    with McapLogger(path, FIELDS, batch=16, hold_messages=True) as lg:
+        lg.event(0.0, "x", "a" * 500)
+        lg.event(0.0, "x", "b" * 500)
+        assert lg._held                                  # ~1.1 kB: held
+        lg.event(0.0, "x", "c" * 1000)
+        assert not lg._held                              # over 2000 bytes: written
+        lg.event(0.0, "x", "d")
+    assert [e["message"][0] for _, e in read_json_channel(path, "/events")] == ["a", "b", "c", "d"]
+
+
+def test_the_fast_json_encoding_gives_the_bytes_of_the_round_trip():
+    """_dumps writes plain JSON at once; the numpy / NaN round trip it skips gives the same bytes."""
+    import runlog.writer as W
+
+    def slow(o):
+        plain = json.loads(json.dumps(o, default=W._json_default))
+        return json.dumps(W._finite(plain), separators=(",", ":"), allow_nan=False).encode()
+    plain = {"t": 0.1, "kind": "skip", "message": "3 rig sample(s) \u00b5", "data": {"missed": 3, "w": [1.5, -2e-300],
+                                                                                    "n": None, "ok": True, "k": (1, 2)}}
+    assert W._dumps(plain) == slow(plain)
+    special = {"a": np.float64(1.25), "b": float("inf"), "c": np.arange(3)}
+    assert W._dumps(special) == slow(special) == b'{"a":1.25,"b":null,"c":[0,1,2]}'
