@@ -31,6 +31,7 @@ import json
 import math
 import pathlib
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -105,14 +106,25 @@ class _Rows:
     wait for the next sample, not between a HIL target's measurement and the
     command that answers it (a hand-over of 2048 rows there cost the host a
     millisecond, ten samples at 10 kHz). Events go through :meth:`event`,
-    which hands the pending rows over first, so that the log stays in time
-    order.
+    which hands the log the rows before them first, so that it stays in time
+    order; the metrics, the kept fields and the live view get the block as
+    ever. In real time the log holds its events until the block's hand-over
+    (``McapLogger(hold_messages=True)``): an event costs its encoding, not two
+    pipe writes. The loop's own events (skips, overruns, the driver's) go
+    through :meth:`event_later` and :meth:`emit_one`: queued where they
+    happen, between a measurement and the command that answers it, and
+    written one per tick once the command is out (a drain of a HIL driver's
+    events wrote several in a row, 100-350 us on this project's VM, and made
+    the next samples late). Their log time is when they happened; any
+    :meth:`event` writes the queued ones first, so events stay in order.
     """
 
     def __init__(self, width: int, logger, metrics: RunMetrics, live=None, keep: dict | None = None,
                  every: int = BLOCK_TICKS):
         self.block = np.zeros((BLOCK_TICKS, width))
         self.n = 0
+        self.logged = 0                                   # rows of the block the log already has
+        self.later: deque = deque()                       # events queued by event_later: (t, kind, message, data)
         self.every = min(int(every), BLOCK_TICKS)
         self.logger, self.metrics, self.live = logger, metrics, live
         self.keep = keep or {}                            # field -> its row index, kept in memory
@@ -129,8 +141,30 @@ class _Rows:
         return self.block[self.n:]
 
     def event(self, t: float, kind: str, message: str, **data) -> None:
+        """An event on the log and the live view now (the queued ones first)."""
+        if self.later:
+            self.emit_all()
+        self._event(t, kind, message, data)
+
+    def event_later(self, t: float, kind: str, message: str, **data) -> None:
+        """An event queued for :meth:`emit_one` (or the next :meth:`event`, :meth:`emit_all`)."""
+        self.later.append((t, kind, message, data))
+
+    def emit_one(self) -> None:
+        """Write the oldest queued event, if any."""
+        if self.later:
+            self._event(*self.later.popleft())
+
+    def emit_all(self) -> None:
+        """Write every queued event."""
+        while self.later:
+            self._event(*self.later.popleft())
+
+    def _event(self, t: float, kind: str, message: str, data: dict) -> None:
         if self.logger is not None:
-            self.flush()
+            if self.n > self.logged:
+                self.logger.record_rows(self.block[self.logged:self.n])
+                self.logged = self.n
             self.logger.event(t, kind, message, **data)
         if self.live is not None:
             self.live.event(t, kind, message, data)
@@ -150,14 +184,14 @@ class _Rows:
     def flush(self) -> None:
         if self.n:
             rows = self.block[:self.n]
-            if self.logger is not None:
-                self.logger.record_rows(rows)
+            if self.logger is not None and self.n > self.logged:
+                self.logger.record_rows(rows[self.logged:])
             self.metrics.add(rows)
             for k, i in self.keep.items():
                 self.kept[k].append(rows[:, i].copy())     # the block is filled again
             if self.live is not None:
                 self.live.rows(rows)
-            self.n = 0
+            self.n = self.logged = 0
 
 
 def _keep_index(layout, keep) -> dict:
@@ -223,7 +257,7 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
                             attachments=rig.attachments(),
                             backlog_max_bytes=(cfg.log.backlog_mb << 20) if realtime else 0,
                             chunk_size=REALTIME_LOG_CHUNK_BYTES if realtime else 1 << 20,
-                            **({"batch": REALTIME_BLOCK_TICKS} if realtime else {}),
+                            **({"batch": REALTIME_BLOCK_TICKS, "hold_messages": True} if realtime else {}),
                             metadata={"run": {"name": name, "rig_kind": cfg.rig.kind, "rig_url": cfg.rig.url,
                                               "realtime": str(realtime), "rig": json.dumps(rig.describe()),
                                               "y_amp_m": repr(y_amp),
@@ -435,10 +469,10 @@ def _run_phase_compiled(rig, ctrl, rows: _Rows, pacer, n_ticks, stats, cfg, prog
             if pacer is not None and due:
                 timing = pacer.wait()
                 lateness = timing.lateness_s
-                if timing.skipped:
-                    rows.event(rig.read().t, "overrun", f"tick {lateness * 1e6:.0f} us late: "
-                               f"{timing.skipped} deadline(s) skipped, no catch-up burst",
-                               skipped=timing.skipped, lateness_s=lateness)
+                if timing.skipped:           # on record once this tick's command is out
+                    rows.event_later(rig.read().t, "overrun", f"tick {lateness * 1e6:.0f} us late: "
+                                     f"{timing.skipped} deadline(s) skipped, no catch-up burst",
+                                     skipped=timing.skipped, lateness_s=lateness)
                 free = rows.free()[:1]
             elif pacer is not None:          # the block before stopped without a tick (a noise block, an
                 free = free[:1]              # event due): this deadline's tick, and its lateness, are still to come
@@ -452,6 +486,7 @@ def _run_phase_compiled(rig, ctrl, rows: _Rows, pacer, n_ticks, stats, cfg, prog
                 pacer.mark_done()
                 if rows.n >= rows.every:
                     rows.flush()
+                rows.emit_one()
             if why == RK.NOISE:
                 rig.refill()
             elif why == RK.EVENT_DUE:
@@ -465,12 +500,18 @@ def _run_phase_compiled(rig, ctrl, rows: _Rows, pacer, n_ticks, stats, cfg, prog
             if ctrl.k - k0 >= next_report:
                 next_report += report_every
                 for ev in rig.events():
-                    rows.event(*ev)
+                    rows.event_later(*ev)
+                if pacer is None:
+                    rows.emit_all()
                 if progress is not None:
                     progress((done + ctrl.k - k0) / total, f"t = {rig.read().t:7.2f} s")
     finally:
         stats["loop_s"] += perf() - t_phase
         stats["loop_ticks"] += ctrl.k - k0
+        try:                                 # the queued events on record; a broken log must not mask
+            rows.emit_all()                  # what ended the phase
+        except Exception:                    # noqa: BLE001
+            pass
 
 
 def _run_phase_python(rig, cmd, ctrl, rows: _Rows, pacer, n_ticks, stats, cfg: TestConfig, progress, done, total):
@@ -501,10 +542,10 @@ def _run_phase_python(rig, cmd, ctrl, rows: _Rows, pacer, n_ticks, stats, cfg: T
             if pacer is not None:
                 timing = pacer.wait()
                 lateness = timing.lateness_s
-                if timing.skipped:                # every skip-ahead is on record
-                    rows.event(rig.read().t, "overrun", f"tick {lateness * 1e6:.0f} us late: "
-                               f"{timing.skipped} deadline(s) skipped, no catch-up burst",
-                               skipped=timing.skipped, lateness_s=lateness)
+                if timing.skipped:                # every skip-ahead is on record (once the command is out)
+                    rows.event_later(rig.read().t, "overrun", f"tick {lateness * 1e6:.0f} us late: "
+                                     f"{timing.skipped} deadline(s) skipped, no catch-up burst",
+                                     skipped=timing.skipped, lateness_s=lateness)
             m = read()                         # a HIL target's sample: waits for it (the clock master)
             t0 = perf()                        # the tick's compute starts with its measurement in hand
             if m.status & stale_flag:          # no new sample in time: hold the demand
@@ -517,7 +558,7 @@ def _run_phase_python(rig, cmd, ctrl, rows: _Rows, pacer, n_ticks, stats, cfg: T
                 ctrl.skip(min(missed, n_ticks - 1 - ctrl.k), m.force)
                 held = ctrl.hold_ticks if ctrl.phase == ADAPTATION else 0
                 if skips.hit(ctrl.k, missed):
-                    rows.event(m.t, "skip", f"{missed} rig sample(s) without a measurement: virtual "
+                    rows.event_later(m.t, "skip", f"{missed} rig sample(s) without a measurement: virtual "
                                "substructure advanced with the force interpolated between the measurements around them"
                                + (f"; adaptation held for {held} tick(s)" if held else ""),
                                missed=missed, hold_ticks=held)
@@ -545,18 +586,20 @@ def _run_phase_python(rig, cmd, ctrl, rows: _Rows, pacer, n_ticks, stats, cfg: T
                 _interlocks(m, ctrl, pos_lim, f_lim, v_lim, e_lim)
             if pacer is not None:
                 pacer.mark_done()
+            rows.emit_one()                    # the queued events, one per tick, in the wait for the next
             if i % report_every == 0:
                 for ev in rig.events():
-                    rows.event(*ev)
+                    rows.event_later(*ev)
                 if progress is not None:
                     progress((done + i) / total, f"t = {m.t:7.2f} s")
     finally:
         stats["loop_s"] += perf() - t_phase
-        if skips.n:                            # the open episode on record; a broken log must not mask
-            try:                               # what ended the phase
+        try:                                   # the open episode and the queued events on record; a broken
+            if skips.n:                        # log must not mask what ended the phase
                 _sum_skips(skips, rows, t_prev if math.isfinite(t_prev) else 0.0)
-            except Exception:                  # noqa: BLE001
-                pass
+            rows.emit_all()
+        except Exception:                      # noqa: BLE001
+            pass
         stats["loop_ticks"] += i + 1
         stats["stale_ticks"] += n_stale
         stats["demand_held_ticks"] += n_held_demand
@@ -567,7 +610,7 @@ def _sum_skips(skips: Episode, rows: _Rows, t: float) -> None:
     """The sum of an episode of skipped rig samples, after its first (logged as it happened)."""
     n, a, b, worst, total, _, _ = skips.take()
     if n > 1:
-        rows.event(t, "skip", f"{n} skips between ticks {a} and {b} of the phase: {total} rig sample(s) without "
+        rows.event_later(t, "skip", f"{n} skips between ticks {a} and {b} of the phase: {total} rig sample(s) without "
                    f"a measurement in all, at most {worst} at once; virtual substructure advanced with the force "
                    "interpolated each time", skips=n, missed=total, worst=worst, from_tick=a, to_tick=b)
 

@@ -211,13 +211,64 @@ def test_in_real_time_the_rows_go_over_right_after_the_ticks_command(numerical_c
     monkeypatch.setattr(L._Rows, "flush", flush)
     res = run_hybrid_test(cfg, tmp_path, p_gu=numerical_p_gu, rig=rig, realtime=True)
     assert res.stop_reason == "completed", res.message
-    # never more than a real-time block at once (the headless 2048, or the run's whole 500, before); an
-    # event hands the pending rows over early, so on a loaded machine (an overrun event per skip) the
-    # blocks of exactly 64 may be few, but each of them went over after its tick's write
+    # never more than a real-time block at once (the headless 2048, or the run's whole 500, before);
+    # each full block went over after its tick's write (an event hands the log the rows before it,
+    # the block itself goes over when it is full)
     assert max(n for n, _ in handed) <= L.REALTIME_BLOCK_TICKS, handed
     blocks = [a for n, a in handed if n == L.REALTIME_BLOCK_TICKS]
     assert blocks and all(blocks), handed
     assert len(read_ticks(res.log_path)["t"]) == res.ticks      # every tick on record
+
+
+def test_in_real_time_the_loops_events_go_one_per_tick_after_its_command(numerical_cfg, numerical_p_gu, tmp_path,
+                                                                         monkeypatch):
+    """Real time: the events the loop meets (a driver's, skips, overruns) are written one per tick, once
+    the tick's command is out, never between a sample and the command that answers it, and all of them
+    in order, each with the time it happened. A drain of a HIL driver's events wrote them in a row
+    there: 100-350 us on this project's VM, several samples at 10 kHz."""
+    import runlog
+    from runlog import read_json_channel
+    from rig.sim.rig import make_sim_rig
+    cfg = numerical_cfg("run.dt=1e-3", "run.duration_s=0.6", "run.name=rt_events",
+                        "realtime.max_consecutive_overruns=1000000000")
+    rig = make_sim_rig(cfg)
+    state = {"answered": True, "writes": 0, "burst": 0}
+    real_read, real_write = rig.read, rig.write
+
+    def read():
+        state["answered"] = False
+        return real_read()
+
+    def write(cmd):
+        real_write(cmd)
+        state["answered"] = True
+        state["writes"] += 1
+
+    def events():                                  # a burst of five driver events at every drain
+        state["burst"] += 1
+        t = real_read().t
+        return [(t, "test.burst", f"burst {state['burst']} event {j}") for j in range(5)]
+    rig.read, rig.write, rig.events = read, write, events
+    written = []
+    real_event = runlog.McapLogger.event
+
+    def event(self, t, kind, message, **data):
+        if kind == "test.burst":
+            written.append((state["answered"], state["writes"], message))
+        real_event(self, t, kind, message, **data)
+    monkeypatch.setattr(runlog.McapLogger, "event", event)
+    res = run_hybrid_test(cfg, tmp_path, p_gu=numerical_p_gu, rig=rig, realtime=True)
+    assert res.stop_reason == "completed", res.message
+    assert len(written) == 5 * state["burst"] and state["burst"] >= 100
+    in_loop = [(a, w) for a, w, _ in written if w < state["writes"]]     # (the last drain's, at the end)
+    assert all(a for a, _ in in_loop), "an event was written between a sample and its command"
+    per_tick = {}
+    for _, w in in_loop:
+        per_tick[w] = per_tick.get(w, 0) + 1
+    assert max(per_tick.values()) == 1, "more than one queued event in one tick"
+    logged = [(t, m["message"]) for t, m in read_json_channel(res.log_path, "/events") if m["kind"] == "test.burst"]
+    assert [m for _, m in logged] == [m for _, _, m in written]           # every one, in order
+    assert [t for t, _ in logged] == sorted(t for t, _ in logged)
 
 
 def test_interrupt_leaves_a_readable_log(numerical_cfg, numerical_p_gu, tmp_path):
