@@ -84,6 +84,9 @@ _software = functools.cache(software_metadata)
 _MAX_FRAME = 1 << 24  # bytes of tick rows in one frame of record_rows()
 #: the most bytes of messages a logger with ``hold_messages`` holds before it writes them
 HOLD_MAX_BYTES = 64 << 10
+#: with a backlog held, a hand-over that finds the pipe writable offers it one write of at most this
+#: many of the oldest held bytes (at 16-row blocks of a 10 kHz tick, up to 40 MB/s; the tick makes 2)
+BACKLOG_OFFER_BYTES = 64 << 10
 assert FRAME.size == 8  # the frame header takes the place of one float64 before row 0
 
 
@@ -322,6 +325,7 @@ class McapLogger:
         self._backlog: collections.deque[memoryview] = collections.deque()  # bytes the pipe did not take yet
         self._backlog_bytes = 0
         self.backlog_peak_bytes = 0
+        self._room = lambda timeout_ms: False  # the pipe takes a write now (set with the pipe)
         self._hold_messages = bool(hold_messages)
         self._held: list[bytes] = []  # frames held for the next write (hold_messages), in order
         self._held_bytes = 0
@@ -361,6 +365,9 @@ class McapLogger:
             pass  # best effort: unprivileged limit is /proc/sys/fs/pipe-max-size
         if backlog_max_bytes:
             os.set_blocking(self._fd, False)
+            room = select.poll()
+            room.register(self._fd, select.POLLOUT)
+            self._room = room.poll
         _LIVE.add(self)
         atexit.register(self._atexit)
 
@@ -705,6 +712,29 @@ class McapLogger:
             parts = (*self._held, *parts)
             self._held = []
             self._held_bytes = 0
+        if self._backlog and not last:
+            # the writer is behind: hold a copy, in order; if the pipe has room (a poll, no write
+            # that fails), offer it one write of the oldest held bytes. (A write tried at each
+            # hand-over under the SIGINT mask, and all the pipe took written, cost a 10 kHz HIL host
+            # 40-60 us every 16 ticks on this project's VM, where the writer gets no core until the
+            # run ends.)
+            data = b"".join(parts)
+            self._backlog.append(memoryview(data))
+            self._backlog_bytes += len(data)
+            if self._backlog_bytes > self.backlog_peak_bytes:
+                self.backlog_peak_bytes = self._backlog_bytes
+            if self._backlog_bytes <= self._backlog_max and not self._room(0):
+                return
+            old = signal.pthread_sigmask(signal.SIG_BLOCK, _SIGINT_SET) if _BLOCK_SIGINT else None
+            try:
+                if self._backlog_bytes > self._backlog_max:
+                    self._drain_backlog(wait=True, down_to=self._backlog_max)
+                else:
+                    self._offer_backlog()
+            finally:
+                if old is not None:
+                    signal.pthread_sigmask(signal.SIG_SETMASK, old)
+            return
         if self._backlog_max and not self._backlog and not last:
             # one write of at most PIPE_BUF bytes to a non-blocking pipe is all or nothing and never
             # waits, so no signal can cut it: the real-time blocks skip the two sigmask calls below
@@ -772,6 +802,27 @@ class McapLogger:
             self.backlog_peak_bytes = self._backlog_bytes
         if self._backlog_bytes > self._backlog_max:
             self._drain_backlog(wait=True, down_to=self._backlog_max)
+
+    def _offer_backlog(self) -> None:
+        """One non-blocking write of the oldest held bytes, at most :data:`BACKLOG_OFFER_BYTES`."""
+        q = self._backlog
+        views, n = [], 0
+        for v in q:
+            views.append(v)
+            n += len(v)
+            if n >= BACKLOG_OFFER_BYTES or len(views) >= 64:
+                break
+        try:
+            done = os.writev(self._fd, views)
+        except BlockingIOError:
+            return
+        except BrokenPipeError:
+            raise self._gone() from None
+        self._backlog_bytes -= done
+        while q and done >= len(q[0]):
+            done -= len(q.popleft())
+        if done:
+            q[0] = q[0][done:]
 
     def _drain_backlog(self, wait: bool, down_to: int = 0) -> None:
         """Hand held bytes to the pipe: what it takes now, or (``wait``) until at most ``down_to`` are held."""

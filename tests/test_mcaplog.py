@@ -654,6 +654,51 @@ def test_real_time_blocks_of_at_most_pipe_buf_skip_the_sigint_mask_and_a_full_pi
     np.testing.assert_array_equal(_bits(got), _bits(rows))
 
 
+def test_a_held_backlog_costs_no_write_while_the_pipe_is_full_and_drains_once_it_has_room(tmp_path, monkeypatch):
+    """With a backlog held, a hand-over copies its block behind it and polls the pipe: no write that
+    fails, no SIGINT mask, while the writer gets no CPU (SIGSTOP); once it runs again, hand-overs that
+    find room write the oldest held bytes, the backlog drains before close(), and every row is in the
+    file, in order, bit for bit."""
+    path = tmp_path / "held_backlog.mcap"
+    rows = _rows(60_000, seed=7)
+    lg = McapLogger(path, FIELDS, backlog_max_bytes=64 << 20, batch=16)
+    fd, writes, masks = lg._fd, [], []
+    real_write, real_writev, real_mask = os.write, os.writev, signal.pthread_sigmask
+    monkeypatch.setattr(os, "write", lambda f, b: (f == fd and writes.append(1)) or real_write(f, b))
+    monkeypatch.setattr(os, "writev", lambda f, bs: (f == fd and writes.append(1)) or real_writev(f, bs))
+    monkeypatch.setattr(signal, "pthread_sigmask", lambda *a: (masks.append(a), real_mask(*a))[1])
+    os.kill(lg._proc.pid, signal.SIGSTOP)
+    try:
+        i = 0
+        while not lg._backlog:                           # fill the 1 MiB pipe
+            lg.record_rows(rows[i:i + 16])
+            i += 16
+        writes.clear()
+        masks.clear()
+        for i in range(i, 40_000, 16):
+            lg.record_rows(rows[i:i + 16])
+        assert writes == [] and masks == []               # held: a copy and a poll each
+        held = lg._backlog_bytes
+        assert held > 1 << 20
+    finally:
+        os.kill(lg._proc.pid, signal.SIGCONT)
+    deadline = time.monotonic() + 60
+    i = 40_000
+    while lg._backlog and i < len(rows):                  # hand-overs with room offer the held bytes
+        lg.record_rows(rows[i:i + 16])
+        i += 16
+        time.sleep(0.0005)
+        assert time.monotonic() < deadline
+    assert not lg._backlog and writes                     # drained before close, by the hand-overs
+    lg.record_rows(rows[i:])
+    monkeypatch.undo()
+    lg.close()
+    log = read_log(path)
+    assert log.complete
+    got = np.column_stack([log.ticks["t"], log.ticks["gap"], log.ticks["mu"], log.ticks["theta"]])
+    np.testing.assert_array_equal(_bits(got), _bits(rows))
+
+
 def test_the_writer_offers_its_core_every_yield_rows(monkeypatch, tmp_path):
     """At SCHED_IDLE a writer that got a core keeps it until the next scheduler tick (milliseconds of
     a paced loop or a HIL target); it offers it back (sched_yield) after every YIELD_ROWS rows it built
