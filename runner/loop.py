@@ -559,9 +559,9 @@ def _run_phase_python(rig, cmd, ctrl, rows: _Rows, pacer, n_ticks, stats, cfg: T
                 held = ctrl.hold_ticks if ctrl.phase == ADAPTATION else 0
                 if skips.hit(ctrl.k, missed):
                     rows.event_later(m.t, "skip", f"{missed} rig sample(s) without a measurement: virtual "
-                               "substructure advanced with the force interpolated between the measurements around them"
-                               + (f"; adaptation held for {held} tick(s)" if held else ""),
-                               missed=missed, hold_ticks=held)
+                                     "substructure advanced with the force interpolated between the measurements "
+                                     "around them" + (f"; adaptation held for {held} tick(s)" if held else ""),
+                                     missed=missed, hold_ticks=held)
             elif skips.n and skips.over(ctrl.k, quiet, span):
                 _sum_skips(skips, rows, m.t)
             t_prev = m.t
@@ -610,9 +610,10 @@ def _sum_skips(skips: Episode, rows: _Rows, t: float) -> None:
     """The sum of an episode of skipped rig samples, after its first (logged as it happened)."""
     n, a, b, worst, total, _, _ = skips.take()
     if n > 1:
-        rows.event_later(t, "skip", f"{n} skips between ticks {a} and {b} of the phase: {total} rig sample(s) without "
-                   f"a measurement in all, at most {worst} at once; virtual substructure advanced with the force "
-                   "interpolated each time", skips=n, missed=total, worst=worst, from_tick=a, to_tick=b)
+        rows.event_later(t, "skip", f"{n} skips between ticks {a} and {b} of the phase: {total} rig sample(s) "
+                         f"without a measurement in all, at most {worst} at once; virtual substructure advanced "
+                         "with the force interpolated each time", skips=n, missed=total, worst=worst, from_tick=a,
+                         to_tick=b)
 
 
 def _service(ctrl, rows: _Rows, t: float) -> None:
