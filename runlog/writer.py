@@ -50,6 +50,7 @@ Not thread-safe: record, event, message and flush belong to one thread.
 """
 from __future__ import annotations
 
+import array
 import atexit
 import collections
 import dataclasses
@@ -69,6 +70,12 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+try:                              # POSIX: FIONREAD says when the writer has read the pipe empty
+    import fcntl
+    import termios
+except ImportError:               # elsewhere a held backlog waits for close() (or its cap)
+    fcntl = termios = None
+
 import numpy as np
 
 from runlog.child import (FRAME, JSON_HEAD, K_ATTACH, K_CHANNEL, K_CONFIG, K_END, K_JSON, K_META, K_TICKS, normal_priority,
@@ -84,7 +91,7 @@ _software = functools.cache(software_metadata)
 _MAX_FRAME = 1 << 24  # bytes of tick rows in one frame of record_rows()
 #: the most bytes of messages a logger with ``hold_messages`` holds before it writes them
 HOLD_MAX_BYTES = 64 << 10
-#: with a backlog held, a hand-over that finds the pipe writable offers it one write of at most this
+#: with a backlog held, a hand-over that finds the pipe empty offers it one write of at most this
 #: many of the oldest held bytes (at 16-row blocks of a 10 kHz tick, up to 40 MB/s; the tick makes 2)
 BACKLOG_OFFER_BYTES = 64 << 10
 assert FRAME.size == 8  # the frame header takes the place of one float64 before row 0
@@ -325,7 +332,7 @@ class McapLogger:
         self._backlog: collections.deque[memoryview] = collections.deque()  # bytes the pipe did not take yet
         self._backlog_bytes = 0
         self.backlog_peak_bytes = 0
-        self._room = lambda timeout_ms: False  # the pipe takes a write now (set with the pipe)
+        self._unread = array.array("i", [0])  # FIONREAD's answer
         self._hold_messages = bool(hold_messages)
         self._held: list[bytes] = []  # frames held for the next write (hold_messages), in order
         self._held_bytes = 0
@@ -358,16 +365,11 @@ class McapLogger:
             os.close(out_fd)
         self._fd = self._proc.stdin.fileno()  # type: ignore[union-attr]
         try:
-            import fcntl
-
             fcntl.fcntl(self._fd, getattr(fcntl, "F_SETPIPE_SZ", 1031), 1 << 20)
-        except OSError:
+        except (OSError, AttributeError):
             pass  # best effort: unprivileged limit is /proc/sys/fs/pipe-max-size
         if backlog_max_bytes:
             os.set_blocking(self._fd, False)
-            room = select.poll()
-            room.register(self._fd, select.POLLOUT)
-            self._room = room.poll
         _LIVE.add(self)
         atexit.register(self._atexit)
 
@@ -713,17 +715,18 @@ class McapLogger:
             self._held = []
             self._held_bytes = 0
         if self._backlog and not last:
-            # the writer is behind: hold a copy, in order; if the pipe has room (a poll, no write
-            # that fails), offer it one write of the oldest held bytes. (A write tried at each
-            # hand-over under the SIGINT mask, and all the pipe took written, cost a 10 kHz HIL host
-            # 40-60 us every 16 ticks on this project's VM, where the writer gets no core until the
-            # run ends.)
+            # the writer is behind: hold a copy, in order; only once the pipe is empty (the writer
+            # is not in the middle of a read) offer it one write of the oldest held bytes. A write
+            # into a pipe that its SCHED_IDLE reader is reading waits on the pipe's lock for as
+            # long as the reader is off the CPU: 27.6 ms once in a 10 kHz HIL run, where host and
+            # target spin on both cores. (A write tried at each hand-over under the SIGINT mask,
+            # and all the pipe took written, cost that host 23-28 us p50 every 16 ticks.)
             data = b"".join(parts)
             self._backlog.append(memoryview(data))
             self._backlog_bytes += len(data)
             if self._backlog_bytes > self.backlog_peak_bytes:
                 self.backlog_peak_bytes = self._backlog_bytes
-            if self._backlog_bytes <= self._backlog_max and not self._room(0):
+            if self._backlog_bytes <= self._backlog_max and not self._pipe_empty():
                 return
             old = signal.pthread_sigmask(signal.SIG_BLOCK, _SIGINT_SET) if _BLOCK_SIGINT else None
             try:
@@ -802,6 +805,16 @@ class McapLogger:
             self.backlog_peak_bytes = self._backlog_bytes
         if self._backlog_bytes > self._backlog_max:
             self._drain_backlog(wait=True, down_to=self._backlog_max)
+
+    def _pipe_empty(self) -> bool:
+        """Whether the writer has read everything handed to the pipe (FIONREAD; without it: never)."""
+        if fcntl is None:
+            return False
+        try:
+            fcntl.ioctl(self._fd, termios.FIONREAD, self._unread, True)
+        except OSError:
+            return False
+        return self._unread[0] == 0
 
     def _offer_backlog(self) -> None:
         """One non-blocking write of the oldest held bytes, at most :data:`BACKLOG_OFFER_BYTES`."""
