@@ -269,6 +269,7 @@ class RunMetrics:
         self._pmax = np.full(n, -np.inf)         # the current period's running max / min of the gap
         self._pmin = np.full(n, np.inf)
         self._periods = np.zeros(256)
+        self.add(np.zeros((0, layout.width)))  # load the compiled fold now, not at the loop's first block
 
     def add(self, rows: np.ndarray) -> None:
         """Take a block of rows ``(n, width)`` in time order (rows of other phases are skipped)."""
