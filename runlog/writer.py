@@ -601,14 +601,10 @@ class McapLogger:
 
     def _hold_ticks(self) -> None:
         """The pending ticks as a frame held for the next write (hold_messages)."""
-        nbytes = self._off - self._first
-        if nbytes <= 0:
-            return
-        FRAME.pack_into(self._mv, 0, K_TICKS, nbytes)
-        self._off = self._first
-        self._ticks_sent += nbytes // self._row_bytes
-        self._held.append(bytes(self._mv[: self._first + nbytes]))
-        self._held_bytes += self._first + nbytes
+        ticks = self._take_ticks()
+        if ticks is not None:
+            self._held.append(bytes(ticks))  # the batch buffer is reused: a copy
+            self._held_bytes += len(ticks)
 
     def attach(
         self,
@@ -691,14 +687,20 @@ class McapLogger:
             if self._held:
                 self._write()
 
-    def _flush_ticks(self) -> None:
+    def _take_ticks(self) -> memoryview | None:
+        """The pending ticks framed in the batch buffer, marked consumed; None when there are none."""
         nbytes = self._off - self._first
         if nbytes <= 0:
-            return
+            return None
         FRAME.pack_into(self._mv, 0, K_TICKS, nbytes)
         self._off = self._first  # mark consumed first: a signal never makes us send twice
         self._ticks_sent += nbytes // self._row_bytes
-        self._write(self._mv[: self._first + nbytes])
+        return self._mv[: self._first + nbytes]
+
+    def _flush_ticks(self) -> None:
+        ticks = self._take_ticks()
+        if ticks is not None:
+            self._write(ticks)
 
     def _send(self, kind: int, payload: bytes, last: bool = False) -> None:
         self._write(FRAME.pack(kind, len(payload)) + payload, last=last)
