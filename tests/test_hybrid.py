@@ -179,6 +179,24 @@ def test_kept_series_are_the_logs_ticks_bit_for_bit(numerical_cfg, tmp_path, com
         run_hybrid_test(cfg, None, keep=("gap", "thetta"))
 
 
+def _track_answers(rig) -> dict:
+    """Wrap ``rig.read`` / ``rig.write``: the dict's ``answered`` says whether the last sample read has
+    been answered by a write, ``writes`` counts the writes."""
+    state = {"answered": True, "writes": 0}
+    real_read, real_write = rig.read, rig.write
+
+    def read():
+        state["answered"] = False
+        return real_read()
+
+    def write(cmd):
+        real_write(cmd)
+        state["answered"] = True
+        state["writes"] += 1
+    rig.read, rig.write = read, write
+    return state
+
+
 def test_in_real_time_the_rows_go_over_right_after_the_ticks_command(numerical_cfg, numerical_p_gu, tmp_path,
                                                                      monkeypatch):
     """Real time: every REALTIME_BLOCK_TICKS rows go to the log and the metrics right after the tick's
@@ -191,22 +209,12 @@ def test_in_real_time_the_rows_go_over_right_after_the_ticks_command(numerical_c
     cfg = numerical_cfg("run.dt=1e-3", "run.duration_s=0.5", "run.name=rt_rows",
                         "realtime.max_consecutive_overruns=1000000000")   # late ticks on a busy CI machine
     rig = make_sim_rig(cfg)                                                # do not change the order checked
-    answered = {"last": True}                   # the last sample read has been answered by a write
-    real_read, real_write = rig.read, rig.write
-
-    def read():
-        answered["last"] = False
-        return real_read()
-
-    def write(cmd):
-        real_write(cmd)
-        answered["last"] = True
-    rig.read, rig.write = read, write
+    state = _track_answers(rig)
     handed = []
     real_flush = L._Rows.flush
 
     def flush(self):
-        handed.append((self.n, answered["last"]))
+        handed.append((self.n, state["answered"]))
         real_flush(self)
     monkeypatch.setattr(L._Rows, "flush", flush)
     res = run_hybrid_test(cfg, tmp_path, p_gu=numerical_p_gu, rig=rig, realtime=True)
@@ -232,23 +240,15 @@ def test_in_real_time_the_loops_events_go_one_per_tick_after_its_command(numeric
     cfg = numerical_cfg("run.dt=1e-3", "run.duration_s=0.6", "run.name=rt_events",
                         "realtime.max_consecutive_overruns=1000000000")
     rig = make_sim_rig(cfg)
-    state = {"answered": True, "writes": 0, "burst": 0}
-    real_read, real_write = rig.read, rig.write
-
-    def read():
-        state["answered"] = False
-        return real_read()
-
-    def write(cmd):
-        real_write(cmd)
-        state["answered"] = True
-        state["writes"] += 1
+    real_read = rig.read                           # (the driver's events read the time unwrapped)
+    state = _track_answers(rig)
+    state["burst"] = 0
 
     def events():                                  # a burst of five driver events at every drain
         state["burst"] += 1
         t = real_read().t
         return [(t, "test.burst", f"burst {state['burst']} event {j}") for j in range(5)]
-    rig.read, rig.write, rig.events = read, write, events
+    rig.events = events
     written = []
     real_event = runlog.McapLogger.event
 
