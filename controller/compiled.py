@@ -187,6 +187,7 @@ class CompiledController(KernelOwner):
         self.dt, self.n_iface, self.omega0, self.omegas = r.dt, r.n_iface, r.omega0, r.omegas
         self.layout, self.basis, self.virtual, self.params = r.layout, r.basis, r.virtual, r.params
         self.hold_ticks = r.hold_ticks
+        self._fitted_at = -1              # the kernel's tick when the identifier's fit was last valid
         self._pack()
 
     def _pack(self) -> None:
@@ -207,8 +208,9 @@ class CompiledController(KernelOwner):
     def identifier(self):
         """The reference's identifier; its record is the kernel's (shared arrays)."""
         ident = self.ref.identifier
-        if ident is not None:
-            ident._result = None          # the kernel recorded behind its back: fit again
+        if ident is not None and self._fitted_at != self.k:
+            ident._result = None          # the kernel recorded behind its back since: fit again
+            self._fitted_at = self.k
         return ident
 
     @property

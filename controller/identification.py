@@ -372,19 +372,24 @@ class HarmonicIdentifier:
                                f"(at most {100 * MAX_MISSING:g} % may be)")
         n = self.n_iface
         H = np.empty((self.n_omega, n, n), dtype=complex)
+        A = np.empty((self.n_omega, n, n), dtype=complex)
         res_rms = np.empty(n)
         resp_rms = np.empty(n)
         offsets = np.empty((n, n))
         for j in range(n):
+            # one design and one solve per input for the gap and y_exp together: the fit runs
+            # between two ticks of a real-time test, while a HIL target holds the demand
             k0 = j * self.n_segment + self.n_settle
             seen = self._seen[j]
             t = (k0 + np.arange(self.n_record))[seen] * self.dt
-            c, off, res, harm = _lstsq_fit(t, self._rec[j][seen], self.omegas)
-            H[:, :, j] = c / self.amplitude
-            res_rms[j] = math.sqrt(float(np.mean(res ** 2)))
-            resp_rms[j] = math.sqrt(float(np.mean(harm ** 2)))
-            offsets[j] = off
-        self._result = (p_gu_from_response(H), H, res_rms, resp_rms, offsets)
+            sig = np.concatenate((self._rec[j][seen], self._rec_y[j][seen]), axis=1)
+            c, off, res, harm = _lstsq_fit(t, sig, self.omegas)
+            H[:, :, j] = c[:, :n] / self.amplitude
+            A[:, :, j] = c[:, n:] / self.amplitude
+            res_rms[j] = math.sqrt(float(np.mean(res[:, :n] ** 2)))
+            resp_rms[j] = math.sqrt(float(np.mean(harm[:, :n] ** 2)))
+            offsets[j] = off[:n]
+        self._result = (p_gu_from_response(H), H, res_rms, resp_rms, offsets, A)
         return self._result
 
     def result(self):
@@ -419,7 +424,7 @@ class HarmonicIdentifier:
             its maximum (float); ``offset`` (m), ``(n_iface, n_iface)``,
             fitted gap offsets, row ``j`` for input ``j``.
         """
-        _, _, res, resp, off = self._fit()
+        _, _, res, resp, off, _ = self._fit()
         with np.errstate(divide="ignore", invalid="ignore"):
             rel = np.where(resp > 0.0, res / np.where(resp > 0.0, resp, 1.0), np.inf)
         return {
@@ -440,15 +445,7 @@ class HarmonicIdentifier:
             ``y_exp`` (all components) over the probe amplitude, for input ``j``: the actuation
             system with the experimental component and the coupled virtual one, as the loop sees it.
         """
-        n = self.n_iface
-        A = np.empty((self.n_omega, n, n), dtype=complex)
-        for j in range(n):
-            k0 = j * self.n_segment + self.n_settle
-            seen = self._seen[j]
-            t = (k0 + np.arange(self.n_record))[seen] * self.dt
-            c, _, _, _ = _lstsq_fit(t, self._rec_y[j][seen], self.omegas)
-            A[:, :, j] = c / self.amplitude
-        return A
+        return self._fit()[5].copy()
 
     def delay_estimate(self):
         """The equivalent delay of the actuation system per interface DOF [s], from :meth:`actuator_response`.
@@ -457,7 +454,7 @@ class HarmonicIdentifier:
         fundamental), taken in ``(-pi/2, 3 pi/2]``: a lag, or a small lead (negative). What the
         delay compensators (:mod:`controller.compensators`) predict over.
         """
-        A = self.actuator_response()[0]
+        A = self._fit()[5][0]
         lag = -np.angle(np.diag(A))
         lag = np.where(lag <= -0.5 * math.pi, lag + 2 * math.pi, lag)
         return lag / float(self.omegas[0])

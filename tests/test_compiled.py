@@ -388,3 +388,28 @@ def test_the_grace_after_a_reidentification_in_algorithm1(numerical_cfg):
     # the gross outflow ends the grace in about 16 ticks (8 outflow ticks), where the net one never would
     assert ends[3][0] == "offset" and ends[3][2] == GRACE_ENERGY and 10 <= ends[3][1] < n_grace - 1
     assert all(e <= cfg.reidentify.grace_energy_j for j, e in net.items() if j < n_grace), net
+
+
+def test_the_kernels_record_is_fitted_once_until_the_kernel_ticks_again(monkeypatch):
+    """Between identification and adaptation the runner asks for P_gu, H, A and the delay: one fit per
+    input (it runs between two ticks of a real-time test, with a HIL target holding the demand)."""
+    import controller.identification as I
+    from controller.virtual import VirtualSubstructure
+    from testconfig.schema import SupervisorParams
+    c = CompiledController(VirtualSubstructure(np.eye(1), 0.2 * np.eye(1), 1e3 * np.eye(1), np.eye(1), 1e-4),
+                           omega0=2 * math.pi * 20, f_ext_amp=np.ones(1), dt=1e-4,
+                           supervisor=SupervisorParams(mu_init=5.0, p_lim=-1e-3, b_mu=2.0), n_harmonics=1,
+                           peak_q=5.0, gap_rate_cutoff_hz=300.0, ramp_s=0.05, hold_after_glitch_s=0.002)
+    c.start_identification(1e-3, 0.1, 0.05)
+    row, f = c.layout.new_row(), np.zeros(1)
+    for k in range(c.identifier.n_ticks):
+        c.step(np.array([0.5 * c.u[0] + 1e-4 * math.sin(0.02 * k)]), f, row)
+    fits, real = [], I._lstsq_fit
+    monkeypatch.setattr(I, "_lstsq_fit", lambda *a: fits.append(1) or real(*a))
+    P, H = c.identifier.result()
+    A, tau = c.identifier.actuator_response(), c.identifier.delay_estimate()
+    c.identifier.quality()
+    assert len(fits) == 1 and np.all(np.isfinite(P)) and np.all(np.isfinite(A)) and np.isfinite(tau[0])
+    c.step(np.zeros(1), f, row)                   # the kernel ticked: its record may have changed
+    c.identifier.result()
+    assert len(fits) == 2

@@ -168,6 +168,43 @@ def test_identify_two_inputs():
     np.testing.assert_allclose(response_from_p_gu(P, 1, 2), H)
 
 
+def test_one_fit_gives_the_gap_and_the_actuator_responses_of_separate_fits(monkeypatch):
+    """The gap and y_exp of each input are fitted in one solve (it runs between two ticks of a real-time
+    test); each equals its own fit, the quality is the gap's alone, and asking again fits nothing."""
+    import controller.identification as I
+    dt = 1e-4
+    omegas = TWO_PI * np.array([25.0, 50.0])
+    A, B, C = mimo_plant()
+    ident = HarmonicIdentifier(omegas, 2, dt, amplitude=2e-3, settle_s=0.4, record_s=0.4)
+    (Ad, Bd, Cd), _ = run_identification(ident, A, B, C, dt, noise=1e-5, seed=3)
+    rng = np.random.default_rng(4)
+    for j in range(2):                                  # a measured displacement unlike the gap
+        ident._rec_y[j] = -2.0 * ident._rec[j] + 1e-4 * rng.standard_normal(ident._rec[j].shape) + 3e-4
+    fits = []
+    real = I._lstsq_fit
+    monkeypatch.setattr(I, "_lstsq_fit", lambda *a: fits.append(a[1].shape) or real(*a))
+    P, H = ident.result()
+    Act, q, tau = ident.actuator_response(), ident.quality(), ident.delay_estimate()
+    assert fits == [(ident.n_record, 4)] * 2            # one solve per input, gap and y_exp together
+    ident.result(), ident.actuator_response(), ident.quality(), ident.delay_estimate()
+    assert len(fits) == 2                               # cached until the next record
+    for j in range(2):
+        t = (j * ident.n_segment + ident.n_settle + np.arange(ident.n_record)) * dt
+        np.testing.assert_allclose(H[:, :, j], fit_harmonics(t, ident._rec[j], omegas) / 2e-3, rtol=1e-10, atol=1e-14)
+        np.testing.assert_allclose(Act[:, :, j], fit_harmonics(t, ident._rec_y[j], omegas) / 2e-3, rtol=1e-10,
+                                   atol=1e-14)
+        c, off, res, harm = real(t, ident._rec[j], omegas)
+        np.testing.assert_allclose(q["residual_rms"][j], math.sqrt(np.mean(res ** 2)), rtol=1e-10)
+        np.testing.assert_allclose(q["response_rms"][j], math.sqrt(np.mean(harm ** 2)), rtol=1e-10)
+        np.testing.assert_allclose(q["offset"][j], off, rtol=1e-10, atol=1e-15)
+    np.testing.assert_allclose(Act, -2.0 * H, rtol=0.05)
+    lag = -np.angle(np.diag(Act[0]))
+    np.testing.assert_allclose(tau, np.where(lag <= -0.5 * math.pi, lag + TWO_PI, lag) / omegas[0])
+    ident.record(ident.n_ticks - ident.n_ramp - 1, np.zeros(2))
+    ident.result()
+    assert fits.count((ident.n_record, 4)) == 4         # a new record: fitted again
+
+
 def test_quality_flags_noise():
     dt = 1e-4
     omegas = TWO_PI * np.array([20.0])
