@@ -769,11 +769,7 @@ class McapLogger:
             else:
                 views = [memoryview(p) for p in parts if len(p)]
                 while views:
-                    done = os.writev(self._fd, views)
-                    while views and done >= len(views[0]):
-                        done -= len(views.pop(0))
-                    if done:
-                        views[0] = views[0][done:]
+                    _taken(views, os.writev(self._fd, views))
         except BrokenPipeError:
             raise self._gone() from None
         finally:
@@ -793,13 +789,9 @@ class McapLogger:
         if not q:
             while views:
                 try:
-                    done = os.writev(self._fd, views)
+                    _taken(views, os.writev(self._fd, views))
                 except BlockingIOError:
                     break
-                while views and done >= len(views[0]):
-                    done -= len(views.pop(0))
-                if done:
-                    views[0] = views[0][done:]
         for v in views:                      # the batch buffer is reused: hold a copy
             q.append(memoryview(bytes(v)))
             self._backlog_bytes += len(v)
@@ -834,10 +826,7 @@ class McapLogger:
         except BrokenPipeError:
             raise self._gone() from None
         self._backlog_bytes -= done
-        while q and done >= len(q[0]):
-            done -= len(q.popleft())
-        if done:
-            q[0] = q[0][done:]
+        _taken(q, done)
 
     def _drain_backlog(self, wait: bool, down_to: int = 0) -> None:
         """Hand held bytes to the pipe: what it takes now, or (``wait``) until at most ``down_to`` are held."""
@@ -851,10 +840,7 @@ class McapLogger:
                 select.select([], [self._fd], [], 1.0)
                 continue
             self._backlog_bytes -= n
-            if n >= len(q[0]):
-                q.popleft()
-            else:
-                q[0] = q[0][n:]
+            _taken(q, n)
 
     def _check_open(self) -> None:
         if self._closed:
@@ -969,6 +955,15 @@ class McapLogger:
     def __repr__(self) -> str:
         state = "closed" if self._closed else "open"
         return f"<McapLogger {self._path} {state} width={self.width} ticks={self.ticks}>"
+
+
+def _taken(views, n: int) -> None:
+    """Drop the ``n`` bytes a write took from the front of ``views`` (a list or deque of byte views)."""
+    while views and n >= len(views[0]):
+        n -= len(views[0])
+        del views[0]
+    if n:
+        views[0] = views[0][n:]
 
 
 def _log_time(t: float) -> int:
