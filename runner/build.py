@@ -27,7 +27,7 @@ from rig.make import make_driver
 from testconfig import ConfigError, TestConfig
 
 __all__ = ["build_controller", "make_rig", "p_gu_of", "load_p_gu", "save_p_gu", "preflight", "tick_fields", "warm_up",
-           "reidentify_params", "with_identification_error", "excitation_sequence"]
+           "warm_kernels", "reidentify_params", "with_identification_error", "excitation_sequence"]
 
 
 def build_controller(cfg: TestConfig, compiled: bool | None = None):
@@ -101,20 +101,44 @@ def warm_up(cfg: TestConfig) -> None:
     """
     if not tickjit.enabled():
         return
-    from runner import kernel as RK
     ctrl = build_controller(cfg)
-    ctrl.warm_up()
     if cfg.rig.kind != "sim":
+        warm_kernels(ctrl)
         return
     rig = make_driver(cfg)
     rig.configure()
+    try:
+        warm_kernels(ctrl, rig)
+    finally:
+        rig.close()
+
+
+def warm_kernels(ctrl, rig=None) -> None:
+    """Load the compiled kernels of ``ctrl``, a configured ``rig`` and the loop that composes them.
+
+    Each is called once on copies of the state, or on no rows: nothing moves. A kernel's first call
+    in a process loads it from numba's cache (or compiles it): tens to hundreds of ms, which the
+    runner pays here, before the drive goes on, not in the first ticks of a real-time test, where a
+    HIL target's watchdog (20 ms) runs. A reference controller or rig (``RTHT_NO_JIT=1``) or one
+    without kernels (a HIL driver) has nothing to load.
+
+    Raises
+    ------
+    tickjit.JitError
+        One line, when numba cannot compile one of them.
+    """
+    if not tickjit.enabled() or not hasattr(ctrl, "kernel_table"):
+        return
+    ctrl.warm_up()
+    if rig is None or not hasattr(rig, "kernel_table"):
+        return
+    from runner import kernel as RK
     rig.warm_up()
     o = ctrl.layout.offset
     offsets = np.array([o["t"], o["phase"], o["status"], o["lateness"], o["compute_time"]], dtype=np.int64)
     tickjit.compiled("the runner's compiled loop", RK.run_block, ctrl.kernel_table, rig.kernel_table,
                      np.zeros((0, ctrl.layout.width)), 0, np.inf, 0.0, offsets, np.full(5, np.inf), 0.0,
                      np.zeros(2, dtype=np.int64))
-    rig.close()
 
 
 def tick_fields(cfg_or_layout):

@@ -30,6 +30,7 @@ import gc
 import json
 import math
 import pathlib
+import sys
 import time
 from collections import deque
 from dataclasses import dataclass, field
@@ -40,7 +41,7 @@ from controller.record import ADAPTATION, IDENTIFICATION, STOPPED
 from rig.driver import Command, DriverError, Episode, RigDriver, SafetyStop, Status, episode_samples
 from rig.limits import FORCE, POSITION, VELOCITY, limit_flags_py
 from rig.pacing import pin_cpu, unpin
-from runner.build import build_controller, make_rig, p_gu_of, tick_fields, with_identification_error
+from runner.build import build_controller, make_rig, p_gu_of, tick_fields, warm_kernels, with_identification_error
 from runner.metrics import metrics_for, y_amp_vir
 from testconfig import TestConfig, dump_toml
 
@@ -292,6 +293,7 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
                 phases.append((IDENTIFICATION, n_id))
             if not identify_only:
                 phases.append((ADAPTATION, int(round(cfg.run.duration_s / dt))))
+            warm_kernels(controller, rig)   # loaded now, not in the first ticks (without preflight: 100 ms)
             rig.activate()            # the drive on when the loop is ready to command it (a HIL watchdog runs)
             total = sum(n for _, n in phases)
             done = 0
@@ -424,8 +426,11 @@ def _rest(rig, cmd, controller, rows: _Rows, duration_s, pacer) -> None:
 def _run_phase(rig, cmd, ctrl, rows: _Rows, logger, pacer, n_ticks, stats, cfg: TestConfig, progress, done, total):
     """One phase: the compiled loop when controller and rig are both compiled, else tick by tick in Python."""
     from controller.compiled import CompiledController
-    from rig.sim.compiled import CompiledSimRig
-    if isinstance(ctrl, CompiledController) and isinstance(rig, CompiledSimRig) and rig.n_iface == 1:
+    # a rig is a CompiledSimRig only once its module is imported: a HIL host never imports it (here it took
+    # 0.1-0.4 s of MuJoCo and OpenGL imports, with the target's drive on and its watchdog running)
+    sim = sys.modules.get("rig.sim.compiled")
+    if (sim is not None and isinstance(rig, sim.CompiledSimRig) and isinstance(ctrl, CompiledController)
+            and rig.n_iface == 1):
         _run_phase_compiled(rig, ctrl, rows, pacer, n_ticks, stats, cfg, progress, done, total)
     else:
         _run_phase_python(rig, cmd, ctrl, rows, pacer, n_ticks, stats, cfg, progress, done, total)

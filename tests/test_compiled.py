@@ -413,3 +413,45 @@ def test_the_kernels_record_is_fitted_once_until_the_kernel_ticks_again(monkeypa
     c.step(np.zeros(1), f, row)                   # the kernel ticked: its record may have changed
     c.identifier.result()
     assert len(fits) == 2
+
+
+def test_a_run_loads_its_kernels_and_modules_before_the_drive_goes_on():
+    """Called without preflight, in a process that never ran a tick, ``run_hybrid_test`` loads the compiled
+    controller, rig and loop (from numba's cache, ~0.35 s) before ``rig.activate()``, and imports nothing
+    while the drive is on: either would land in the first ticks of a real-time test, beyond a HIL
+    target's 20 ms watchdog (a HIL host imported MuJoCo and OpenGL there, 0.1-0.4 s). A rig that is
+    not the compiled simulated one (here the reference, as a HIL driver) runs the loop tick by tick."""
+    code = """if True:
+        import sys
+        import numpy as np
+        from controller import kernel as CK
+        from rig.sim import kernel as SK
+        from runner import kernel as RK
+        from runner.build import build_controller, make_rig
+        from runner.loop import run_hybrid_test
+        from testconfig import load_config
+        cfg = load_config(overrides=["run.duration_s=0.05", "log.enabled=false"])
+        n_theta = build_controller(cfg).basis.n_theta
+        for compiled in (True, False):
+            if not compiled:
+                sys.modules.pop("rig.sim.compiled")      # as in a HIL host, which never imports it
+            rig = make_rig(cfg, compiled=compiled)
+            activate, close, seen = rig.activate, rig.close, []
+            def on():
+                seen.append([len(f.signatures) for f in (CK.tick_table, SK.step_table, RK.run_block)])
+                seen.append(set(sys.modules))
+                activate()
+            def off():
+                close()
+                seen.append(sorted(set(sys.modules) - seen[1]))
+            rig.activate, rig.close = on, off
+            r = run_hybrid_test(cfg, rig=rig, p_gu=np.eye(n_theta) * 0.01)
+            print(type(rig).__name__, r.stop_reason, r.ticks, seen[0], seen[2])
+    """
+    p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                       env=dict(os.environ, PYTHONPATH=str(ROOT)), cwd=ROOT)
+    assert p.returncode == 0, p.stderr
+    lines = p.stdout.splitlines()
+    assert lines[0].split(None, 3) == ["CompiledSimRig", "completed", "500", "[1, 1, 1] []"], p.stdout
+    assert lines[1].split(None, 3)[:3] == ["SimRig", "completed", "500"], p.stdout
+    assert lines[1].endswith(" []"), p.stdout                 # nothing imported with the drive on
