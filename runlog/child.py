@@ -631,6 +631,11 @@ def child_main(out_fd: int, inp_fd: int = 0) -> int:
 
 if __name__ == "__main__":
     if len(sys.argv) == 3 and sys.argv[1] == "--writer-child":
-        sys.exit(child_main(int(sys.argv[2])))
+        code = child_main(int(sys.argv[2]))
+        # the file is finished and its fd closed (raw writes, nothing buffered): skip the interpreter's
+        # teardown, numpy's and every module's finalization (~40 ms here), which the parent's close() waits for
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
     print("usage: runlog/child.py --writer-child OUT_FD (started by runlog.McapLogger)", file=sys.stderr)
     sys.exit(2)

@@ -190,6 +190,26 @@ def _media_type(name: str) -> str:
 
 
 # --------------------------------------------------------------------------- parent
+def wait_exit(proc: subprocess.Popen, timeout: float) -> int:
+    """``proc.wait(timeout)``, woken by the exit itself where the system says it (Linux: a pidfd).
+
+    ``Popen.wait`` with a timeout polls, its sleeps doubling up to 50 ms: it returned 15 ms after the
+    writer's exit here, in every close. Raises ``subprocess.TimeoutExpired`` as it does.
+    """
+    if proc.returncode is None and hasattr(os, "pidfd_open"):
+        try:
+            fd = os.pidfd_open(proc.pid)
+        except OSError:                  # a kernel without pidfds (before Linux 5.3): Popen's own wait
+            return proc.wait(timeout=timeout)
+        try:
+            exited, _, _ = select.select([fd], [], [], timeout)
+        finally:
+            os.close(fd)
+        if not exited:
+            raise subprocess.TimeoutExpired(proc.args, timeout)
+    return proc.wait(timeout=timeout)
+
+
 _LIVE: "weakref.WeakSet[McapLogger]" = weakref.WeakSet()
 
 
@@ -895,7 +915,7 @@ class McapLogger:
                         pass
                 normal_priority(proc.pid)    # the run is over: its writer need not yield any more
                 try:
-                    code = proc.wait(timeout=timeout)
+                    code = wait_exit(proc, timeout)
                 except subprocess.TimeoutExpired:
                     proc.kill()
                     proc.wait()

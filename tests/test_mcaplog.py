@@ -987,3 +987,21 @@ def test_the_fast_json_encoding_gives_the_bytes_of_the_round_trip():
     assert W._dumps(plain) == slow(plain)
     special = {"a": np.float64(1.25), "b": float("inf"), "c": np.arange(3)}
     assert W._dumps(special) == slow(special) == b'{"a":1.25,"b":null,"c":[0,1,2]}'
+
+
+def test_close_waits_for_the_writers_exit_and_no_longer_than_its_timeout():
+    """``wait_exit`` (what ``close`` waits with) gives the exit code of a process that has exited, and
+    raises ``TimeoutExpired`` for one that has not by the timeout, leaving it running (``close`` kills it)."""
+    from runlog.writer import wait_exit
+    p = subprocess.Popen([sys.executable, "-c", "import os; os._exit(3)"])
+    assert wait_exit(p, 30.0) == 3 and p.returncode == 3
+    assert wait_exit(p, 30.0) == 3                       # reaped already: the code it had
+    p = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        with pytest.raises(subprocess.TimeoutExpired):
+            wait_exit(p, 0.2)
+        assert p.poll() is None
+    finally:
+        p.kill()
+        p.wait()
+
