@@ -123,6 +123,7 @@ def run(args) -> int:
     from runner.build import preflight
     from runner.loop import run_hybrid_test
     from testconfig import ConfigError, hil_overrides, load_config
+    from controller.identification import IdentificationIncomplete
     from tickjit import JitError
 
     try:
@@ -148,6 +149,13 @@ def run(args) -> int:
     progress = None if args.quiet else _Progress(cfg.run.name)
     try:
         res = run_hybrid_test(cfg, out, p_gu=p_gu, realtime=args.realtime, progress=progress, live=live)
+    except IdentificationIncomplete as e:      # a stall of a real-time link: on record in the log, run it again
+        if progress is not None:
+            progress.done()
+        log = out / f"{cfg.run.name}.mcap" if cfg.log.enabled else None
+        print(f"{_PROG}: error: {' '.join(str(e).split())}; the rig is in its safe state"
+              + (f", the log {log} says so" if log else "") + "; run the test again", file=sys.stderr)
+        return EXIT["error"]
     finally:
         if live is not None:
             live.close()

@@ -331,6 +331,11 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
             result.stop_reason, result.message = "interrupted", "Ctrl-C: stopped safely"
         except DriverError as e:
             result.stop_reason, result.message = "error", str(e)
+        except Exception as e:
+            # no stop of the loop's own (a fault in code, an identification a stall spoiled): the rig is
+            # closed below, the log says "error" and why, not "completed", and the caller gets the exception
+            result.stop_reason, result.message = "error", f"{type(e).__name__}: {' '.join(str(e).split())}"
+            raise
         finally:
             rows.flush()
             for t, kind, msg in _drain(rig):

@@ -535,3 +535,31 @@ def test_no_hold_during_identification(numerical_cfg):
     c.skip(3, np.zeros(1))
     c.hold_adaptation()
     assert c.supervisor._hold_left == 0
+
+
+def test_an_unexpected_exception_is_on_record_and_raised(numerical_cfg, numerical_p_gu, tmp_path):
+    """An exception that is no stop of the loop's own (a fault of the rig's code, an identification a stall
+    spoiled) ends the run with the rig closed, is raised to the caller, and the log says so: its summary
+    "error" with the exception's type and text, not "completed", and every tick before it is there."""
+    from runlog import read_json_channel, read_ticks
+    from rig.sim.rig import make_sim_rig
+    cfg = numerical_cfg("run.duration_s=2", "run.name=faulted")
+    rig = make_sim_rig(cfg)
+    calls = {"n": 0}
+    real_write = rig.write
+
+    def write(cmd):
+        calls["n"] += 1
+        if calls["n"] == 3000:
+            raise ZeroDivisionError("a bug in the rig's code")
+        real_write(cmd)
+    rig.write = write
+    with pytest.raises(ZeroDivisionError, match="a bug in the rig's code"):
+        run_hybrid_test(cfg, tmp_path, p_gu=numerical_p_gu, rig=rig)
+    assert rig.state.value == "finalized"
+    log = tmp_path / "faulted.mcap"
+    assert len(read_ticks(log)["t"]) == 2999
+    summary = read_json_channel(log, "/summary")[-1][1]
+    assert (summary["stop_reason"], summary["message"]) == ("error", "ZeroDivisionError: a bug in the rig's code")
+    events = [m for _, m in read_json_channel(log, "/events") if m["kind"] == "error"]
+    assert [m["message"] for m in events] == ["ZeroDivisionError: a bug in the rig's code"]

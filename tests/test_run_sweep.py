@@ -96,6 +96,23 @@ def test_rig_run_exit_status_says_whether_the_run_was_safe(numerical_p_gu, tmp_p
     assert rc == 2 and "--hil" in err
 
 
+def test_rig_run_an_identification_a_stall_spoiled_is_one_line_and_on_record(tmp_path, capsys, monkeypatch):
+    """An identification whose record missed too many samples (a real-time link's stall) ends ``rig run``
+    with one line and exit status 3, the rig in its safe state, and the log's summary says "error" and why."""
+    from controller import identification
+    monkeypatch.setattr(identification, "MAX_MISSING", -1.0)      # every record "incomplete"
+    rc, out, err = _rig("run", str(TEMPLATE), *[f"--set={s}" for s in SHORT], "--out", str(tmp_path), "--quiet",
+                        capsys=capsys)
+    assert rc == 3 and out == "", (out, err)
+    assert err.count("\n") == 1 and err.startswith("rig run: error: identification incomplete: 0 of "), err
+    assert "safe state" in err and str(tmp_path / "my_test.mcap") in err
+    rc, js, err = _rig("log", "summary", str(tmp_path / "my_test.mcap"), "--json", capsys=capsys)
+    assert rc == 0, err
+    s = json.loads(js)
+    assert s["stop_reason"] == "error", s
+    assert s["stop_message"].startswith("IdentificationIncomplete: identification incomplete: 0 of "), s
+
+
 # --------------------------------------------------------------------------- sweep files
 def _sweep_file(tmp_path, body: str, base: str = "", name: str = "sw") -> str:
     b = tmp_path / "base.toml"
