@@ -271,21 +271,27 @@ def test_in_real_time_the_loops_events_go_one_per_tick_after_its_command(numeric
     assert [t for t, _ in logged] == sorted(t for t, _ in logged)
 
 
-def test_interrupt_leaves_a_readable_log(numerical_cfg, numerical_p_gu, tmp_path):
-    """Ctrl-C inside the loop: the run stops safely, the rig is closed and the log is complete."""
-    from runlog import read_json_channel, read_ticks
+def _rig_raising_at(cfg, n: int, error: BaseException):
+    """The simulated rig of ``cfg``, whose ``n``-th write raises ``error`` instead of writing."""
     from rig.sim.rig import make_sim_rig
-    cfg = numerical_cfg("run.duration_s=2", "run.name=interrupted")
     rig = make_sim_rig(cfg)
     calls = {"n": 0}
     real_write = rig.write
 
     def write(cmd):
         calls["n"] += 1
-        if calls["n"] == 3000:
-            raise KeyboardInterrupt
+        if calls["n"] == n:
+            raise error
         real_write(cmd)
     rig.write = write
+    return rig
+
+
+def test_interrupt_leaves_a_readable_log(numerical_cfg, numerical_p_gu, tmp_path):
+    """Ctrl-C inside the loop: the run stops safely, the rig is closed and the log is complete."""
+    from runlog import read_json_channel, read_ticks
+    cfg = numerical_cfg("run.duration_s=2", "run.name=interrupted")
+    rig = _rig_raising_at(cfg, 3000, KeyboardInterrupt())
     res = run_hybrid_test(cfg, tmp_path, p_gu=numerical_p_gu, rig=rig)
     assert res.stop_reason == "interrupted"
     assert rig.state.value == "finalized"
@@ -542,18 +548,8 @@ def test_an_unexpected_exception_is_on_record_and_raised(numerical_cfg, numerica
     spoiled) ends the run with the rig closed, is raised to the caller, and the log says so: its summary
     "error" with the exception's type and text, not "completed", and every tick before it is there."""
     from runlog import read_json_channel, read_ticks
-    from rig.sim.rig import make_sim_rig
     cfg = numerical_cfg("run.duration_s=2", "run.name=faulted")
-    rig = make_sim_rig(cfg)
-    calls = {"n": 0}
-    real_write = rig.write
-
-    def write(cmd):
-        calls["n"] += 1
-        if calls["n"] == 3000:
-            raise ZeroDivisionError("a bug in the rig's code")
-        real_write(cmd)
-    rig.write = write
+    rig = _rig_raising_at(cfg, 3000, ZeroDivisionError("a bug in the rig's code"))
     with pytest.raises(ZeroDivisionError, match="a bug in the rig's code"):
         run_hybrid_test(cfg, tmp_path, p_gu=numerical_p_gu, rig=rig)
     assert rig.state.value == "finalized"
