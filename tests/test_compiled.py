@@ -145,6 +145,33 @@ def test_the_rig_step_alone_equals_simrig_with_its_own_interlock():
     np.testing.assert_array_equal(a.data.qpos, b.data.qpos)      # the same ramp to rest
 
 
+def test_the_rigs_warm_up_leaves_it_where_it_was():
+    """``CompiledSimRig.warm_up`` steps scratch data of the rig's own model: mid-run, the rig's data,
+    kernel state and model are as they were, and its next samples those of a rig that was not warmed."""
+    cfg = _validation_cfg()
+    a, b = CompiledSimRig(cfg.rig, cfg.run.dt, seed=5), CompiledSimRig(cfg.rig, cfg.run.dt, seed=5)
+    cmd = Command(position_demand=np.zeros(1))
+    for r in (a, b):
+        r.configure()
+        r.activate()
+        for k in range(500):
+            cmd.position_demand[0] = 1e-3 * math.sin(2 * math.pi * 10 * k * cfg.run.dt)
+            r.write(cmd)
+    before = ([x.copy() for x in a.kernel], a.data.qpos.copy(), a.data.qvel.copy(), a.model.body_mass.copy())
+    a.warm_up()
+    for x, y in zip(before[0], a.kernel):
+        np.testing.assert_array_equal(x, y)
+    np.testing.assert_array_equal(before[1], a.data.qpos)
+    np.testing.assert_array_equal(before[2], a.data.qvel)
+    np.testing.assert_array_equal(before[3], a.model.body_mass)
+    for k in range(500, 1000):
+        cmd.position_demand[0] = 1e-3 * math.sin(2 * math.pi * 10 * k * cfg.run.dt)
+        a.write(cmd)
+        b.write(cmd)
+        ma, mb = a.read(), b.read()
+        assert (ma.t, ma.position[0], ma.force[0], ma.status) == (mb.t, mb.position[0], mb.force[0], mb.status), k
+
+
 @pytest.mark.parametrize("kind", [SimRig, CompiledSimRig])
 def test_a_mujoco_warning_stops_the_rig_within_256_steps_and_is_named(kind):
     import mujoco

@@ -152,12 +152,15 @@ class CompiledSimRig(KernelOwner, SimRig):
         self._pack_state()
 
     def warm_up(self) -> None:
-        """Compile the step now, on a copy of the model and data; a numba failure is a JitError."""
-        m2, d2 = mujoco.MjModel.from_xml_path(str(self.path)), None
-        d2 = mujoco.MjData(m2)
+        """Compile the step now, on scratch data of the rig's model; a numba failure is a JitError.
+
+        ``mj_step`` takes the model as ``const``: a scratch ``MjData`` of it (and copies of the kernel's
+        state) leave the rig where it is, without parsing the MJCF again, which each run paid.
+        """
+        d2 = mujoco.MjData(self.model)
         k = self.kernel
         i2 = k.i.copy()
-        i2[K.I_MP], i2[K.I_DP] = m2._address, d2._address
+        i2[K.I_MP], i2[K.I_DP] = self.model._address, d2._address
         k2 = K.RigKernel(k.f.copy(), i2, k.s.copy(), k.n.copy(), k.line_f.copy(), k.line_x.copy(), k.noise_f.copy(),
                          k.noise_x.copy(), k.meas.copy(), d2.ctrl, d2.act, d2.qpos, d2.sensordata)
         k2.n[K.N_SF_NI] = k2.n[K.N_SX_NI] = 0
