@@ -120,10 +120,10 @@ def verdict_lines(res, cfg) -> list[str]:
 
 def run(args) -> int:
     """``rig run``: returns the exit status."""
-    from runner.build import preflight
-    from runner.loop import run_hybrid_test
-    from testconfig import ConfigError, hil_overrides, load_config
     from controller.identification import IdentificationIncomplete
+    from runner.build import preflight
+    from runner.loop import log_path_of, run_hybrid_test
+    from testconfig import ConfigError, hil_overrides, load_config
     from tickjit import JitError
 
     try:
@@ -152,7 +152,7 @@ def run(args) -> int:
     except IdentificationIncomplete as e:      # a stall of a real-time link: on record in the log, run it again
         if progress is not None:
             progress.done()
-        log = out / f"{cfg.run.name}.mcap" if cfg.log.enabled else None
+        log = log_path_of(cfg, out)
         print(f"{_PROG}: error: {' '.join(str(e).split())}; the rig is in its safe state"
               + (f", the log {log} says so" if log else "") + "; run the test again", file=sys.stderr)
         return EXIT["error"]

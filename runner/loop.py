@@ -45,7 +45,7 @@ from runner.build import build_controller, make_rig, p_gu_of, tick_fields, warm_
 from runner.metrics import metrics_for, y_amp_vir
 from testconfig import TestConfig, dump_toml
 
-__all__ = ["RunResult", "run_hybrid_test", "BLOCK_TICKS"]
+__all__ = ["RunResult", "run_hybrid_test", "log_path_of", "BLOCK_TICKS"]
 
 #: rows per block handed to the log and the metrics (headless)
 BLOCK_TICKS = 2048
@@ -246,14 +246,11 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
     rig = rig if rig is not None else make_rig(cfg, compiled=compiled)
     y_amp = y_amp_vir(cfg) if y_amp is None else float(y_amp)
     metrics = metrics_for(cfg, layout, y_amp)
-    want_log = cfg.log.enabled if log is None else log
     logger = None
-    log_path = None
-    if out_dir is not None and want_log:
+    log_path = log_path_of(cfg, out_dir, log)
+    if log_path is not None:
         from runlog import McapLogger
-        out_dir = pathlib.Path(out_dir)
-        out_dir.mkdir(parents=True, exist_ok=True)
-        log_path = out_dir / f"{name}.mcap"
+        log_path.parent.mkdir(parents=True, exist_ok=True)
         logger = McapLogger(log_path, tick_fields(layout), config_toml=dump_toml(cfg),
                             attachments=rig.attachments(),
                             backlog_max_bytes=(cfg.log.backlog_mb << 20) if realtime else 0,
@@ -372,6 +369,14 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
             live.event(result.t_end, "end", f"run '{name}' {result.stop_reason}"
                        + (f": {result.message}" if result.message else ""), {"stop_reason": result.stop_reason})
     return result
+
+
+def log_path_of(cfg: TestConfig, out_dir: str | pathlib.Path | None, log: bool | None = None) -> pathlib.Path | None:
+    """The MCAP log :func:`run_hybrid_test` writes for ``cfg`` into ``out_dir``: ``<run.name>.mcap``, or None
+    (no ``out_dir``, or ``log`` False, or ``log`` None and ``log.enabled`` false)."""
+    if out_dir is None or not (cfg.log.enabled if log is None else log):
+        return None
+    return pathlib.Path(out_dir) / f"{cfg.run.name}.mcap"
 
 
 def _live_model(cfg: TestConfig, rig) -> tuple[str | None, str | None]:

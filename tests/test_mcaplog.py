@@ -1004,4 +1004,3 @@ def test_close_waits_for_the_writers_exit_and_no_longer_than_its_timeout():
     finally:
         p.kill()
         p.wait()
-
