@@ -20,12 +20,21 @@ For each rate, two pairs of processes run one after the other for the same time:
    read costs tens of microseconds here, a good part of a 100 us period.
 2. **The link**: ``rig serve`` (the compiled simulated rig behind the
    protocol, ``--once``) and a host running :class:`rig.hil.udp.UdpRigDriver`
-   as the loop does (``read``, a sine demand, ``write``).
+   as the loop does (``read``, a sine demand, ``write``; the garbage collector
+   off, as the loop has it in real time).
 
-Both count the **late command** the same way, the target's ``commands_late``
-(docs/hil-protocol.md section 1): the answer to sample k is late when the
+Both count the **late command** the same way, as the target's ``commands_late``
+(docs/hil-protocol.md section 1) counts it: the answer to sample k is late when the
 target reads it after it has sent sample k + 1. The share is late answers per
-sample sent. Also reported, for both: samples at which no new answer had come
+sample sent. The link's host also sends repeats, which the floor's never does:
+on a tick whose measurement has not come within ``late_tolerance_s`` (half a
+period) UdpRigDriver repeats its last command (R3), and when the target's
+sample was merely late (a stall of the target over half a period) that repeat
+arrives after the next sample and ``commands_late`` counts it. The target
+tells those apart (its summary's ``late_repeats``: a command answering a
+sample no newer than one read before it); the link's ``late`` is
+``commands_late - late_repeats``, the late answers, and ``commands_late``
+is printed beside it, with its own ratio to the floor. Also reported, for both: samples at which no new answer had come
 since the sample before (the target's ``samples_without_command``), answers
 that never came, the round trip (floor: the target's send of k to its read
 of the answer; link: the host's, ``t_rx - echo_t - echo_dwell``) p50/p99,
@@ -188,6 +197,7 @@ def floor_target(rate: float, seconds: float, work_us: float = 0.0) -> int:
     print(json.dumps({
         "samples": n, "late": int(late_at.sum()), "without_answer": without, "never_answered": int(n - got.sum()),
         "rtt_us": _pcts(rtt[got]), "lateness_us": _pcts(lateness),
+        "overruns": pacer.overruns, "skipped_deadlines": pacer.skipped_total,
         "cpu_per_wall_s": round(cpu / wall, 3)}), flush=True)
     return 0
 
@@ -244,6 +254,7 @@ def run_floor(rate: float, seconds: float, host_us: float = 0.0, target_us: floa
     return {"samples": n, "late": out_t["late"], "late_share": round(out_t["late"] / n, 5),
             "without_answer_share": round(out_t["without_answer"] / n, 5), "never_answered": out_t["never_answered"],
             "rtt_us": out_t["rtt_us"], "target_lateness_us": out_t["lateness_us"],
+            "target_overruns": out_t["overruns"], "target_skipped_deadlines": out_t["skipped_deadlines"],
             "work_per_sample_us": {"host": host_us, "target": target_us},
             "cpu_per_wall_s": {"target": out_t["cpu_per_wall_s"], "host": out_h["cpu_per_wall_s"]}}
 
@@ -281,6 +292,8 @@ def run_link(rate: float, seconds: float, watchdog_ms: float) -> dict:
             t0 = None                                # from 0 at the first tick (the demand starts at rest)
             reaction = np.zeros(n, np.int64)         # arrival of the measurement used -> its command sent [ns]
             clock = time.perf_counter_ns
+            gc.collect()
+            gc.disable()                             # as the loop does in real time (runner.loop)
             try:
                 for i in range(n):
                     m = d.read()
@@ -294,6 +307,8 @@ def run_link(rate: float, seconds: float, watchdog_ms: float) -> dict:
                         d.events()                   # as the loop does: keep the event list drained
             except SafetyStop as e:
                 out["stopped"] = str(e)
+            finally:
+                gc.enable()
             wall = time.perf_counter() - wall0
             cpu_host, cpu_target = time.process_time() - cpu0, _cpu_s(p.pid) - cpu_t0
             try:
@@ -312,9 +327,13 @@ def run_link(rate: float, seconds: float, watchdog_ms: float) -> dict:
             p.stdout.close()
     c, pace = summary["counters"], summary["pacing"]
     samples = summary["samples"]
+    repeats = summary["late_repeats"]              # the host's repeats on its lost ticks (R3), not answers
+    late = c["commands_late"] - repeats
     out.update({
         "ticks": ticks, "seconds": round(wall, 3), "target_samples": samples,
-        "late": c["commands_late"], "late_share": round(c["commands_late"] / max(1, samples), 5),
+        "late": late, "late_share": round(late / max(1, samples), 5),
+        "commands_late": c["commands_late"], "late_repeats": repeats,
+        "commands_late_share": round(c["commands_late"] / max(1, samples), 5),
         "without_answer_share": round(c["samples_without_command"] / max(1, samples), 5),
         "rtt_us": s["rtt"], "host_reaction_us": _pcts(reaction[:ticks][reaction[:ticks] >= 0]),
         "target_lateness_us": pace["lateness"], "target_compute_us": pace["compute"],
@@ -339,6 +358,7 @@ def one_rate(rate: float, seconds: float, watchdog_ms: float, with_floor: bool,
             return round(a / b, 2) if a is not None and b else None
         res["link_vs_floor"] = {
             "late_share": ratio(link["late_share"], f["late_share"]),
+            "commands_late_share": ratio(link["commands_late_share"], f["late_share"]),
             "without_answer_share": ratio(link["without_answer_share"], f["without_answer_share"]),
             "rtt_p50": ratio(link["rtt_us"]["p50_us"], f["rtt_us"]["p50_us"]),
             "rtt_p99": ratio(link["rtt_us"]["p99_us"], f["rtt_us"]["p99_us"]),

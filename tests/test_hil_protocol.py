@@ -372,6 +372,29 @@ def test_session_projects_a_missing_command_along_the_last_two():
     assert s.last_cmd_k == 5                                      # it fed the watchdog
 
 
+def test_a_late_repeat_is_counted_late_and_told_apart_from_a_late_answer():
+    """``commands_late`` counts every valid command older than the newest sample sent, a host's
+    repeat (R3) too; ``late_repeats`` counts those that answered a sample no newer than a command read
+    before them, so that ``commands_late - late_repeats`` is the late answers (benchmarks/hil.py)."""
+    s, h = opened()
+    tick(s, 0)
+    s.datagram(h.enable(0), HOST, 10)
+    take(s)
+    tick(s, 1 * MS)
+    s.datagram(h.command(0, 1, [1e-4]), HOST, 1 * MS + 10)         # answers 1 on time
+    tick(s, 2 * MS)
+    tick(s, 3 * MS)
+    s.datagram(h.command(0, 1, [1e-4]), HOST, 3 * MS + 10)         # its repeat, after sample 3: late
+    assert (s.counters["commands_late"], s.late_repeats) == (1, 1)
+    s.datagram(h.command(0, 2, [2e-4]), HOST, 3 * MS + 20)         # the first answer to 2, late
+    assert (s.counters["commands_late"], s.late_repeats) == (2, 1)
+    s.datagram(h.command(0, 3, [3e-4]), HOST, 3 * MS + 30)         # the answer to 3, on time
+    s.datagram(h.command(0, 3, [3e-4]), HOST, 3 * MS + 40)         # a repeat before sample 4: not late
+    assert (s.counters["commands_late"], s.late_repeats, s.counters["commands_received"]) == (2, 1, 5)
+    summary = s.close("bye", 4 * MS)
+    assert summary["late_repeats"] == 1 and summary["counters"]["commands_late"] == 2
+
+
 def test_measure_queues_the_measurement_and_shape_then_sets_the_demand_as_sample_does():
     """``rig serve`` sends a sample's MEASUREMENT between :meth:`Session.measure` and
     :meth:`Session.shape`: the packet is complete before the demand is shaped, and the pair decides

@@ -134,6 +134,9 @@ class Session:
     k_sent : the last sample whose MEASUREMENT was sent (-1: none).
     wd_samples : the watchdog of this session [samples] (HELLO_ACK announces ``wd_samples * dt_ns``).
     rig_stopped : the rig stopped on its own (its write failed): do not write it again.
+    late_repeats : of ``commands_late``, the commands that answered a sample no newer than a command
+        read before them: a host's repeat on a tick without a new measurement (docs/hil-protocol.md R3),
+        not a late answer. In the summary only (not a counter on the wire).
     outbox : packets to send, ``(data, address, reply)``.
     """
 
@@ -186,6 +189,8 @@ class Session:
         self.prev_force: list | None = None    # the last sample's force [N] (RESET check)
         self._bumpless = False                 # ENABLE: demand := the next sample's position
         self.counters = dict.fromkeys(P.COUNTER_NAMES, 0)
+        self.cmd_sample = -1                   # the newest sample a command of the session answered
+        self.late_repeats = 0                  # commands_late that repeated an answer read before (summary only)
         self._read_command = P.CommandReader(n).read     # COMMANDs of this n, checked in place
         self._mpack: P.MeasurementPacker | None = None  # MEASUREMENTs of the session (set by HELLO)
 
@@ -466,6 +471,10 @@ class Session:
         c["commands_received"] += 1
         if sample < self.k_sent:
             c["commands_late"] += 1
+            if sample <= self.cmd_sample:      # a repeat (R3) of an answer already read: not a late answer
+                self.late_repeats += 1
+        if sample > self.cmd_sample:
+            self.cmd_sample = sample
         self.echo_seq, self.echo_t, self.echo_rx_ns = seq, t_send_ns, now_ns
         if self.state == TargetState.ENABLED:
             self.shaper.offer(sample, demand, enable)
@@ -693,7 +702,8 @@ class Session:
         return None
 
     def close(self, end: str, now_ns: int) -> dict:
-        """End the session; return its summary (``session``, ``end``, ``samples``, ``counters``).
+        """End the session; return its summary (``session``, ``end``, ``samples``, ``counters``,
+        ``late_repeats``).
 
         After a BYE a last STATUS goes out (R24: ``ack_type`` BYE, ``ack_seq`` of the BYE, state IDLE,
         reason "session over", the final counters): the last packet of the session. The session is
@@ -703,5 +713,5 @@ class Session:
         if end == "bye":
             self._status(now_ns, MsgType.BYE, self.bye_seq, Result.OK, "session over")
         summary = {"session": f"0x{self.sid:08x}", "end": end, "samples": self.k_sent + 1,
-                   "counters": dict(self.counters)}
+                   "counters": dict(self.counters), "late_repeats": self.late_repeats}
         return summary
