@@ -4,7 +4,9 @@
 returning to Python: the measurement of the rig (:mod:`rig.sim.kernel`), the
 controller's tick (:mod:`controller.kernel`, which writes its fields of the
 tick row), the rig's step with the demand, the runner's fields of the row
-(time, phase, status, lateness, compute time), then the divergence check and
+(time, phase, status, lateness, compute time: from the end of the tick before,
+the measurement in hand, or the block's start, to the rig's step done; one
+clock read per tick, as a second one cost 0.1 us of a 2.1 us tick), then the divergence check and
 the host's interlocks (:func:`rig.limits.limit_flags`). It stops early, and
 says why, at what needs Python: the end of the phase, a scenario event's
 time, a sensor's next noise block, anything the rig's step reported (a
@@ -66,6 +68,7 @@ def run_block(ctable, rtable, rows, n_ticks, next_event_t, phase_f, offsets, lim
     j = 0
     rc = 0
     why = BLOCK_FULL
+    t0 = monotonic_ns(ts)                    # one clock read per tick: a tick's end is the next one's start
     while j < rows.shape[0]:
         if ck.n[C.N_K] >= n_ticks:
             why = PHASE_END
@@ -76,11 +79,12 @@ def run_block(ctable, rtable, rows, n_ticks, next_event_t, phase_f, offsets, lim
         if _needs_noise(rk):
             why = NOISE
             break
-        t0 = monotonic_ns(ts)
         row = rows[j]
         C.tick(ck, rk.meas[0:1], rk.meas[1:2], row)
         rc = R.step(rk, ck.u[0], True)
-        row[o_comp] = (monotonic_ns(ts) - t0) * 1e-9
+        t1 = monotonic_ns(ts)
+        row[o_comp] = (t1 - t0) * 1e-9
+        t0 = t1
         # as the loop in Python: the rig's measurement object is reused, so time and status are the step's
         row[o_t] = rk.s[R.S_TIME]
         row[o_phase] = phase_f
