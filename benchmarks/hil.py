@@ -1,10 +1,17 @@
 #!/usr/bin/env python3
 """The HIL link on loopback against this machine's floor, measured in the same run. Prints one JSON object.
 
-    python benchmarks/hil.py [--seconds 60] [--rates 5000,10000] [--watchdog-ms 20] [--no-floor] [--nice N]
-                             [--floor-work HOST_US:TARGET_US]
+    python benchmarks/hil.py [--seconds 60] [--rates 5000,10000] [--slices 6] [--watchdog-ms 20] [--no-floor]
+                             [--nice N] [--floor-work HOST_US:TARGET_US]
 
-For each rate, two pairs of processes run one after the other for the same time:
+For each rate, two pairs of processes run for the same time, alternating in
+``--slices`` slices (default 6, of 10 s each): this VM's stalls come and go
+over tens of seconds, so a floor measured for a minute before the link would
+compare the link with another minute (``benchmarks/realtime_loop.py`` does the
+same). Counts are summed over the slices and the shares taken of the sums;
+percentiles are the medians of the slices' percentiles; ``per_slice`` gives
+each slice's late shares, and ``link_vs_floor.late_share_median_of_slices``
+the median of the slices' ratios. The pairs:
 
 1. **The floor**: the least a pair of Python processes can do over UDP on
    this machine. A target paced as ``rig serve`` is (one
@@ -71,6 +78,7 @@ import pathlib
 import platform
 import select
 import socket
+import statistics
 import struct
 import subprocess
 import sys
@@ -252,7 +260,8 @@ def run_floor(rate: float, seconds: float, host_us: float = 0.0, target_us: floa
         t.wait(30)
     n = out_t["samples"]
     return {"samples": n, "late": out_t["late"], "late_share": round(out_t["late"] / n, 5),
-            "without_answer_share": round(out_t["without_answer"] / n, 5), "never_answered": out_t["never_answered"],
+            "without_answer": out_t["without_answer"], "without_answer_share": round(out_t["without_answer"] / n, 5),
+            "never_answered": out_t["never_answered"],
             "rtt_us": out_t["rtt_us"], "target_lateness_us": out_t["lateness_us"],
             "target_overruns": out_t["overruns"], "target_skipped_deadlines": out_t["skipped_deadlines"],
             "work_per_sample_us": {"host": host_us, "target": target_us},
@@ -345,24 +354,66 @@ def run_link(rate: float, seconds: float, watchdog_ms: float) -> dict:
     return out
 
 
-def one_rate(rate: float, seconds: float, watchdog_ms: float, with_floor: bool,
-             floor_work: tuple[float, float] = (0.0, 0.0)) -> dict:
-    res: dict = {"rate_hz": rate}
-    if with_floor:
-        res["floor"] = run_floor(rate, seconds, *floor_work)
-    res["link"] = link = run_link(rate, seconds, watchdog_ms)
-    if with_floor:
-        f = res["floor"]
+def _merge(parts: list[dict]) -> dict:
+    """The slices' figures as one: counts summed, percentiles (and other floats) the medians of the
+    slices' (the slices' raw samples stay in their processes), texts kept when they differ."""
+    out: dict = {}
+    keys = list(dict.fromkeys(k for p in parts for k in p))
+    for k in keys:
+        vals = [p[k] for p in parts if k in p]
+        v = vals[0]
+        if isinstance(v, bool) or isinstance(v, str) or v is None:
+            out[k] = v if all(x == v for x in vals) else vals
+        elif isinstance(v, int):
+            out[k] = sum(vals)
+        elif isinstance(v, float):
+            out[k] = round(sum(vals) if k == "seconds" else statistics.median(vals), 5)
+        elif isinstance(v, dict) and any(key.endswith("_us") for key in v):
+            out[k] = {key: (sum(x[key] for x in vals) if key == "n" else
+                            (round(statistics.median(y), 3) if (y := [x[key] for x in vals if x[key] is not None])
+                             else None)) for key in v}
+        elif isinstance(v, dict):
+            out[k] = _merge(vals)
+        else:
+            out[k] = vals
+    return out
 
-        def ratio(a, b):
-            return round(a / b, 2) if a is not None and b else None
+
+def _ratio(a, b):
+    return round(a / b, 2) if a is not None and b else None
+
+
+def one_rate(rate: float, seconds: float, watchdog_ms: float, with_floor: bool,
+             floor_work: tuple[float, float] = (0.0, 0.0), slices: int = 1) -> dict:
+    """Floor and link alternating in ``slices`` slices of ``seconds / slices`` each, merged (:func:`_merge`)."""
+    res: dict = {"rate_hz": rate, "slices": slices}
+    floors, links = [], []
+    for _ in range(slices):
+        if with_floor:
+            floors.append(run_floor(rate, seconds / slices, *floor_work))
+        links.append(run_link(rate, seconds / slices, watchdog_ms))
+    res["link"] = link = _merge(links)
+    n = max(1, link["target_samples"])
+    link["late_share"] = round(link["late"] / n, 5)
+    link["commands_late_share"] = round(link["commands_late"] / n, 5)
+    link["without_answer_share"] = round(link["target_counters"]["samples_without_command"] / n, 5)
+    if with_floor:
+        res["floor"] = f = _merge(floors)
+        f["late_share"] = round(f["late"] / f["samples"], 5)
+        f["without_answer_share"] = round(f["without_answer"] / f["samples"], 5)
         res["link_vs_floor"] = {
-            "late_share": ratio(link["late_share"], f["late_share"]),
-            "commands_late_share": ratio(link["commands_late_share"], f["late_share"]),
-            "without_answer_share": ratio(link["without_answer_share"], f["without_answer_share"]),
-            "rtt_p50": ratio(link["rtt_us"]["p50_us"], f["rtt_us"]["p50_us"]),
-            "rtt_p99": ratio(link["rtt_us"]["p99_us"], f["rtt_us"]["p99_us"]),
+            "late_share": _ratio(link["late_share"], f["late_share"]),
+            "commands_late_share": _ratio(link["commands_late_share"], f["late_share"]),
+            "without_answer_share": _ratio(link["without_answer_share"], f["without_answer_share"]),
+            "rtt_p50": _ratio(link["rtt_us"]["p50_us"], f["rtt_us"]["p50_us"]),
+            "rtt_p99": _ratio(link["rtt_us"]["p99_us"], f["rtt_us"]["p99_us"]),
             "goal_late_share_max": 1.5}
+        per = [{"floor_late_share": a["late_share"], "link_late_share": b["late_share"],
+                "link_commands_late_share": b["commands_late_share"], "ratio": _ratio(b["late_share"], a["late_share"])}
+               for a, b in zip(floors, links)]
+        res["per_slice"] = per
+        ratios = [x["ratio"] for x in per if x["ratio"] is not None]
+        res["link_vs_floor"]["late_share_median_of_slices"] = round(statistics.median(ratios), 2) if ratios else None
     return res
 
 
@@ -371,6 +422,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seconds", type=float, default=60.0, help="per rate and pair (default 60)")
     ap.add_argument("--rates", default="5000,10000", help="comma-separated rates [Hz] (default 5000,10000)")
     ap.add_argument("--watchdog-ms", type=float, default=20.0, help="the target's watchdog (default 20)")
+    ap.add_argument("--slices", type=int, default=6,
+                    help="floor and link alternate in this many slices of seconds/slices each (default 6)")
     ap.add_argument("--no-floor", action="store_true", help="measure the link only")
     ap.add_argument("--nice", type=int, default=0, help="niceness of every process of the benchmark (default 0)")
     ap.add_argument("--floor-work", metavar="HOST_US:TARGET_US", default="0:0",
@@ -390,13 +443,15 @@ def main(argv=None) -> int:
             raise ValueError
     except ValueError:
         ap.error(f"--floor-work {args.floor_work!r}: expected HOST_US:TARGET_US, two numbers >= 0")
+    if args.slices < 1:
+        ap.error(f"--slices must be >= 1, got {args.slices}")
     group_nice = None
     if args.nice:
         os.nice(args.nice)                           # inherited by every process started below
         group_nice = _set_autogroup_nice(args.nice)
     load0 = os.getloadavg()[0]
     try:
-        runs = [one_rate(float(r), args.seconds, args.watchdog_ms, not args.no_floor, floor_work)
+        runs = [one_rate(float(r), args.seconds, args.watchdog_ms, not args.no_floor, floor_work, args.slices)
                 for r in args.rates.split(",") if r.strip()]
     finally:
         if group_nice is not None:
