@@ -195,6 +195,19 @@ class _Rows:
             self.n = self.logged = 0
 
 
+def _one_blas_thread():
+    """Limit the BLAS and OpenMP libraries loaded in this process to one thread until the limiter's
+    ``restore_original_limits()`` (threadpoolctl).
+
+    A run's linear algebra is small (the identification's fits, P_gu), and one thread does it as fast.
+    With OpenBLAS's default pool (a thread per core) every call woke a worker that then spun on the
+    other core for 20-110 ms (measured: 10 of its CPU ticks in the half second after one 200 x 200
+    product): in real time, the core of a HIL target or of the writer; in a sweep, the other worker's.
+    """
+    from threadpoolctl import ThreadpoolController
+    return ThreadpoolController().limit(limits=1)
+
+
 def _keep_index(layout, keep) -> dict:
     """``{field: row index}`` of the tick fields ``keep`` names; an unknown name is a ValueError."""
     unknown = [k for k in keep if k not in layout.offset]
@@ -274,6 +287,7 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
     if realtime:
         gc.disable()          # a collection is tens of microseconds at any tick: none while the test runs
     cpus, pin_note = pin_cpu(cfg.realtime.cpu if realtime else -1)
+    blas = _one_blas_thread()
     try:
         try:
             if realtime and cfg.realtime.cpu >= 0:
@@ -342,6 +356,7 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
             except Exception as e:                    # a lost target cannot be told
                 result.message += f"; closing the rig failed: {e}"
     finally:
+        blas.restore_original_limits()
         unpin(cpus)
         if gc_was_on:
             gc.enable()

@@ -367,6 +367,26 @@ def test_compute_time_leaves_out_the_wait_for_the_rigs_sample(numerical_cfg, num
     assert np.median(c) < 0.5e-3, np.percentile(c, [50, 90, 99])
 
 
+def test_a_run_uses_one_blas_thread_and_gives_the_pool_back(numerical_cfg):
+    """During a run the BLAS libraries run one thread (a pool's worker spun 20-110 ms on the other
+    core after each call, the core of a HIL target or of another sweep worker), the identification's
+    fits included; after it the pool is as it was."""
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    def blas_threads():
+        return sorted({i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"})
+
+    seen = []
+    cfg = numerical_cfg("run.duration_s=0.2", "identification.settle_s=0.2", "identification.record_s=0.2",
+                        "run.name=blas")
+    with threadpool_limits(limits=2):
+        assert blas_threads() == [2]
+        res = run_hybrid_test(cfg, None, progress=lambda f, text: seen.append(blas_threads()))
+        assert res.stop_reason == "completed", res.message
+        assert blas_threads() == [2]
+    assert seen and all(s == [1] for s in seen), seen
+
+
 def test_divergence_is_stopped_and_logged(numerical_cfg, numerical_p_gu, tmp_path):
     from runlog import read_json_channel
     cfg = numerical_cfg("supervisor.enabled=false", "run.duration_s=10", "run.divergence_gap_m=0.005")
