@@ -26,6 +26,7 @@ adaptation law needs; it includes the zero-order-hold lag ``~ Omega dt / 2``.
 """
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
@@ -40,6 +41,17 @@ __all__ = [
     "MAX_MISSING",
     "IdentificationIncomplete",
 ]
+
+
+class _Fit(NamedTuple):
+    """One fit of the record (:meth:`HarmonicIdentifier._fit`), kept until the record changes."""
+
+    p_gu: np.ndarray        # (n_theta, n_theta), Eq. (8)
+    H: np.ndarray           # (n_omega, n_iface, n_iface) complex, the gap's response per input
+    res_rms: np.ndarray     # (n_iface,) [m], residual RMS of the gap fit per input
+    resp_rms: np.ndarray    # (n_iface,) [m], RMS of the fitted harmonic gap response per input
+    offsets: np.ndarray     # (n_iface, n_iface) [m], fitted gap offsets, row j for input j
+    A: np.ndarray           # (n_omega, n_iface, n_iface) complex, y_exp's response per input
 
 
 class IdentificationIncomplete(RuntimeError):
@@ -389,7 +401,7 @@ class HarmonicIdentifier:
             res_rms[j] = math.sqrt(float(np.mean(res[:, :n] ** 2)))
             resp_rms[j] = math.sqrt(float(np.mean(harm[:, :n] ** 2)))
             offsets[j] = off[:n]
-        self._result = (p_gu_from_response(H), H, res_rms, resp_rms, offsets, A)
+        self._result = _Fit(p_gu_from_response(H), H, res_rms, resp_rms, offsets, A)
         return self._result
 
     def result(self):
@@ -408,8 +420,8 @@ class HarmonicIdentifier:
         RuntimeError
             If some record samples are missing.
         """
-        P, H = self._fit()[:2]
-        return P.copy(), H.copy()
+        f = self._fit()
+        return f.p_gu.copy(), f.H.copy()
 
     def quality(self):
         """Fit quality per probed input.
@@ -424,7 +436,8 @@ class HarmonicIdentifier:
             its maximum (float); ``offset`` (m), ``(n_iface, n_iface)``,
             fitted gap offsets, row ``j`` for input ``j``.
         """
-        _, _, res, resp, off, _ = self._fit()
+        f = self._fit()
+        res, resp, off = f.res_rms, f.resp_rms, f.offsets
         with np.errstate(divide="ignore", invalid="ignore"):
             rel = np.where(resp > 0.0, res / np.where(resp > 0.0, resp, 1.0), np.inf)
         return {
@@ -445,7 +458,7 @@ class HarmonicIdentifier:
             ``y_exp`` (all components) over the probe amplitude, for input ``j``: the actuation
             system with the experimental component and the coupled virtual one, as the loop sees it.
         """
-        return self._fit()[5].copy()
+        return self._fit().A.copy()
 
     def delay_estimate(self):
         """The equivalent delay of the actuation system per interface DOF [s], from :meth:`actuator_response`.
@@ -454,7 +467,7 @@ class HarmonicIdentifier:
         fundamental), taken in ``(-pi/2, 3 pi/2]``: a lag, or a small lead (negative). What the
         delay compensators (:mod:`controller.compensators`) predict over.
         """
-        A = self._fit()[5][0]
+        A = self._fit().A[0]
         lag = -np.angle(np.diag(A))
         lag = np.where(lag <= -0.5 * math.pi, lag + 2 * math.pi, lag)
         return lag / float(self.omegas[0])
