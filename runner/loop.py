@@ -283,11 +283,11 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
         pacer = Pacer(1.0 / dt, spin_s=rt.spin_s, max_consecutive_overruns=rt.max_consecutive_overruns)
     result = RunResult(name, str(log_path) if log_path else None, "completed", "", 0, 0.0)
     stats = {"loop_s": 0.0, "loop_ticks": 0, "stale_ticks": 0, "demand_held_ticks": 0, "skipped_samples": 0}
+    blas = _one_blas_thread()     # first: should it raise, nothing below is left changed
     gc_was_on = gc.isenabled()
     if realtime:
         gc.disable()          # a collection is tens of microseconds at any tick: none while the test runs
     cpus, pin_note = pin_cpu(cfg.realtime.cpu if realtime else -1)
-    blas = _one_blas_thread()
     try:
         try:
             if realtime and cfg.realtime.cpu >= 0:
