@@ -258,14 +258,21 @@ def run_floor(rate: float, seconds: float, host_us: float = 0.0, target_us: floa
                 h.kill()
     finally:
         t.wait(30)
-    n = out_t["samples"]
-    return {"samples": n, "late": out_t["late"], "late_share": round(out_t["late"] / n, 5),
-            "without_answer": out_t["without_answer"], "without_answer_share": round(out_t["without_answer"] / n, 5),
+    return _floor_shares({
+            "samples": out_t["samples"], "late": out_t["late"], "without_answer": out_t["without_answer"],
             "never_answered": out_t["never_answered"],
             "rtt_us": out_t["rtt_us"], "target_lateness_us": out_t["lateness_us"],
             "target_overruns": out_t["overruns"], "target_skipped_deadlines": out_t["skipped_deadlines"],
             "work_per_sample_us": {"host": host_us, "target": target_us},
-            "cpu_per_wall_s": {"target": out_t["cpu_per_wall_s"], "host": out_h["cpu_per_wall_s"]}}
+            "cpu_per_wall_s": {"target": out_t["cpu_per_wall_s"], "host": out_h["cpu_per_wall_s"]}})
+
+
+def _floor_shares(d: dict) -> dict:
+    """``d``, a floor run's counts (one slice's or the slices' summed), with its shares of the samples sent."""
+    n = max(1, d["samples"])
+    d["late_share"] = round(d["late"] / n, 5)
+    d["without_answer_share"] = round(d["without_answer"] / n, 5)
+    return d
 
 
 # --------------------------------------------------------------------------- the real link
@@ -340,10 +347,7 @@ def run_link(rate: float, seconds: float, watchdog_ms: float) -> dict:
     late = c["commands_late"] - repeats
     out.update({
         "ticks": ticks, "seconds": round(wall, 3), "target_samples": samples,
-        "late": late, "late_share": round(late / max(1, samples), 5),
-        "commands_late": c["commands_late"], "late_repeats": repeats,
-        "commands_late_share": round(c["commands_late"] / max(1, samples), 5),
-        "without_answer_share": round(c["samples_without_command"] / max(1, samples), 5),
+        "late": late, "commands_late": c["commands_late"], "late_repeats": repeats,
         "rtt_us": s["rtt"], "host_reaction_us": _pcts(reaction[:ticks][reaction[:ticks] >= 0]),
         "target_lateness_us": pace["lateness"], "target_compute_us": pace["compute"],
         "target_overruns": pace["overruns"], "target_skipped_deadlines": pace["skipped_total"],
@@ -351,7 +355,16 @@ def run_link(rate: float, seconds: float, watchdog_ms: float) -> dict:
                                    "reordered", "malformed", "foreign")},
         "target_counters": c,
         "cpu_per_wall_s": {"target": round(cpu_target / wall, 3), "host": round(cpu_host / wall, 3)}})
-    return out
+    return _link_shares(out)
+
+
+def _link_shares(d: dict) -> dict:
+    """``d``, a link run's counts (one slice's or the slices' summed), with its shares of the target's samples."""
+    n = max(1, d["target_samples"])
+    d["late_share"] = round(d["late"] / n, 5)
+    d["commands_late_share"] = round(d["commands_late"] / n, 5)
+    d["without_answer_share"] = round(d["target_counters"]["samples_without_command"] / n, 5)
+    return d
 
 
 def _merge(parts: list[dict]) -> dict:
@@ -392,15 +405,9 @@ def one_rate(rate: float, seconds: float, watchdog_ms: float, with_floor: bool,
         if with_floor:
             floors.append(run_floor(rate, seconds / slices, *floor_work))
         links.append(run_link(rate, seconds / slices, watchdog_ms))
-    res["link"] = link = _merge(links)
-    n = max(1, link["target_samples"])
-    link["late_share"] = round(link["late"] / n, 5)
-    link["commands_late_share"] = round(link["commands_late"] / n, 5)
-    link["without_answer_share"] = round(link["target_counters"]["samples_without_command"] / n, 5)
+    res["link"] = link = _link_shares(_merge(links))
     if with_floor:
-        res["floor"] = f = _merge(floors)
-        f["late_share"] = round(f["late"] / f["samples"], 5)
-        f["without_answer_share"] = round(f["without_answer"] / f["samples"], 5)
+        res["floor"] = f = _floor_shares(_merge(floors))
         res["link_vs_floor"] = {
             "late_share": _ratio(link["late_share"], f["late_share"]),
             "commands_late_share": _ratio(link["commands_late_share"], f["late_share"]),
