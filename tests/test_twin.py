@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from models_mjcf import model_path
+from rig.driver import Status
 from rig.sim.events import model_value, scenario_setter
 from rig.sim.sensors import SensorModel
 from runlog import Field, McapLogger, read_json_channel, read_log
@@ -217,13 +218,22 @@ def test_excite_over_hil_logs_what_calibrate_reads_and_a_lost_link_ends_safely(t
     cfg_of = lambda url: load_config(VALIDATION, ["run.dt=0.001", 'rig.kind="udp"', f'rig.url="{url}"'])  # noqa: E731
     sig = chirp(1e-3, duration_s=1.0, f1_hz=20.0, ramp_s=0.1, rest_s=0.1)
     from rig.hil.udp import UdpRigDriver
-    with emulator(tmp_path, *serve, watchdog_ms=1000, max_seconds=30) as (url, proc, log):
-        # a loaded machine may stall the loopback for tens of milliseconds: a tolerant driver for this run
-        rig = UdpRigDriver(url, dt=1e-3, max_outage_s=0.5, max_lost=500)
+    # the target goes silent for 0.1 s mid-chirp, so the log must hold repeats and say which they are
+    with emulator(tmp_path, *serve, "--set", "target.faults.outages=[[0.5, 0.1]]",
+                  watchdog_ms=1000, max_seconds=30) as (url, proc, log):
+        # a loaded machine may stall the loopback for tenths of a second on top: a tolerant driver
+        rig = UdpRigDriver(url, dt=1e-3, max_outage_s=1.0, max_lost=1000)
         res = run_excitation(cfg_of(url), sig, tmp_path / "hil.mcap", rig=rig)
     assert res.stop_reason == "completed", res.message
     lg = read_ident_log(res.path)                     # the log rig calibrate reads
-    assert lg.dt == 1e-3 and lg.n >= sig.demand.size - 5 and lg.valid.sum() > 0.9 * lg.n
+    assert lg.dt == 1e-3 and lg.n >= sig.demand.size - 5
+    # How many samples the loopback delivered in time is this machine's business (a CI runner's stall
+    # of 0.4 s left 802 of 1200): the claim is that the log tells the fresh ones from the repeats
+    # exactly as the driver counted them, and that calibrate keeps only the fresh ones.
+    status = np.asarray(read_log(res.path).ticks["status"]).astype(np.int64)
+    repeats = int(np.count_nonzero(status & int(Status.STALE)))
+    assert repeats >= 95 and repeats == rig.counters["lost"], (repeats, rig.counters)
+    assert int(lg.valid.sum()) == status.size - repeats, (int(lg.valid.sum()), status.size, repeats)
     assert "linear_rig" in lg.model_names or lg.config.rig.model == "linear_rig"
     # the link goes silent for a second mid-run: the driver's SafetyStop ends the run, the log closes readable
     with emulator(tmp_path, *serve, "--set", "target.faults.outages=[[0.5, 1.0]]", max_seconds=30) as (url, _, _):
