@@ -175,6 +175,29 @@ def short_log(tmp_path_factory):
     return run_excitation(cfg, chirp(DT, duration_s=0.5, ramp_s=0.1), tmp_path_factory.mktemp("log") / "chirp.mcap").path
 
 
+def test_an_excitation_runs_without_the_garbage_collector_and_turns_it_back_on(tmp_path):
+    """A full collection of a test session's process took 70-90 ms here: a HIL target's samples do
+    not wait for it, so the collector is off for the run and on again after it, whatever the end."""
+    import gc
+    cfg = load_config(VALIDATION)
+    sig = chirp(DT, duration_s=0.3, ramp_s=0.05)
+    seen = []
+    assert gc.isenabled()
+    res = run_excitation(cfg, sig, tmp_path / "a.mcap", progress=lambda f: seen.append(gc.isenabled()))
+    assert res.stop_reason == "completed" and seen and not any(seen) and gc.isenabled()
+
+    def interrupt(f):
+        raise KeyboardInterrupt
+    res = run_excitation(cfg, sig, tmp_path / "b.mcap", progress=interrupt)
+    assert res.stop_reason == "interrupted" and gc.isenabled()
+    gc.disable()                        # a caller that had it off keeps it off
+    try:
+        run_excitation(cfg, sig, tmp_path / "c.mcap")
+        assert not gc.isenabled()
+    finally:
+        gc.enable()
+
+
 def test_calibrate_names_an_unknown_parameter(capsys, short_log, tmp_path):
     code, err = _calibrate(capsys, short_log, "--params", "drive.kp_pos,drive.kpvel", "--out", str(tmp_path))
     assert code == 2 and len(err.splitlines()) == 1

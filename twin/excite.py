@@ -20,9 +20,16 @@ over ``RAMP_S`` and stops; a rig that goes to its safe state on its own
 (:class:`~rig.driver.DriverError`), and Ctrl-C, end the run. In every case the
 rig is deactivated and closed and the log is closed readable, with the reason
 as its last event.
+
+Timing: the garbage collector is off for the run, as in a real-time hybrid
+test (:func:`runner.loop.run_hybrid_test`): a full collection of a large
+process stops it for tens of milliseconds (70-90 ms for a test session of
+200 000 objects on this project's VM), and a HIL target's samples do not
+wait for it.
 """
 from __future__ import annotations
 
+import gc
 import json
 import math
 import pathlib
@@ -115,6 +122,8 @@ def run_excitation(cfg, sig: Signal, path: str | pathlib.Path, rig=None, progres
         n_rows = _flush(logger, rows, n_rows)      # the file stays in time order
         logger.event(t, kind, text, **data)
 
+    gc_was_on = gc.isenabled()
+    gc.disable()        # a HIL target does not wait: no collection of this process's heap during the run
     try:
         try:
             rig.configure()
@@ -169,6 +178,8 @@ def run_excitation(cfg, sig: Signal, path: str | pathlib.Path, rig=None, progres
             except Exception as e:      # noqa: BLE001 - a lost target cannot be told
                 message += f"; closing the rig failed: {e}"
     finally:
+        if gc_was_on:
+            gc.enable()
         t_end = t_last
         logger.event(t_end, reason if reason != "completed" else "end", message)
         logger.message("/summary", t_end, {"stop_reason": reason, "message": message, "ticks": n_logged,
