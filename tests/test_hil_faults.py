@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import gc
 import json
 import os
 import pathlib
@@ -102,10 +103,18 @@ def driver(url, **kw):
 
 
 @pytest.fixture(autouse=True)
-def _close_drivers():
-    """A test that fails before its own ``close()`` leaves no socket open behind it (a ResourceWarning
+def _realtime_host():
+    """Each test here is a real-time host, and runs as the project's own hosts do (run_hybrid_test,
+    run_excitation): without the garbage collector, whose full collection of a test session's process
+    took 70-90 ms here, most of a 100 ms outage limit.
+
+    A test that fails before its own ``close()`` leaves no socket open behind it (a ResourceWarning
     in every test after it): its drivers are closed here, best effort (the test's failure is the news)."""
-    yield
+    gc.disable()
+    try:
+        yield
+    finally:
+        gc.enable()
     while _DRIVERS:
         d = _DRIVERS.pop()
         try:
