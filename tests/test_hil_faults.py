@@ -41,11 +41,14 @@ def sets(*items: str) -> list[str]:
 
 
 @contextlib.contextmanager
-def emulator(tmp_path, *extra, watchdog_ms=200, max_seconds=40, once=True):
+def emulator(tmp_path, *extra, watchdog_ms=500, max_seconds=40, once=True):
     """Start `rig serve` at 1 kHz; yield (url, process, log path).
 
     ``extra``: more arguments of `rig serve` (``--config FILE``, ``--set target.KEY=VALUE``, see :func:`sets`).
     ``once``: the emulator exits after its first session.
+    ``watchdog_ms``: 500 unless a test is about the watchdog, as the drivers' ``max_outage_s`` of
+    :func:`driver`: a stall of this shared machine of a few hundred ms (one left 398 of 1200 samples
+    unanswered on a CI runner) is then ridden through on either side, not a trip the test is not about.
     """
     log = tmp_path / f"serve-{time.monotonic_ns()}.log"
     env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
@@ -127,6 +130,30 @@ def kinds(events):
     return {k for _, k, _ in events}
 
 
+#: a round trip this long [us] is this machine stalling the host, not the link under test
+STALL_US = 50_000
+
+
+def repeat_if_stalled(run, attempts: int = 3):
+    """``run()`` (a session and its assertions); again, up to ``attempts`` in all, when it failed and
+    its driver (the last one :func:`driver` made) saw a round trip of :data:`STALL_US` or more.
+
+    A test whose premise is a fault of the link (a 10 ms outage the host must see as lost ticks) fails
+    when the machine stalls the host across it: the host finds the newer samples queued and never sees
+    the outage. A failure without such a stall is the test's verdict, at once.
+    """
+    for attempt in range(attempts):
+        try:
+            return run()
+        except (AssertionError, SafetyStop) as e:
+            rtt = (_DRIVERS[-1].stats().get("rtt") or {}) if _DRIVERS else {}
+            worst = rtt.get("max_us") or 0.0
+            if worst < STALL_US or attempt == attempts - 1:
+                raise
+            print(f"attempt {attempt}: the host stalled (round trip {worst / 1e3:.0f} ms) and the run failed "
+                  f"({type(e).__name__}: {str(e)[:200]}); once more")
+
+
 # -- a clean session -------------------------------------------------------------------
 def test_clean_session(tmp_path):
     with emulator(tmp_path) as (url, proc, log):
@@ -146,7 +173,7 @@ def test_clean_session(tmp_path):
         assert d.state is Lifecycle.INACTIVE
         assert d.dt == pytest.approx(DT) and d.n_iface == 1
         info = d.describe()
-        assert info["target"].startswith("SimRig") and info["watchdog_s"] == pytest.approx(0.2)
+        assert info["target"].startswith("SimRig") and info["watchdog_s"] == pytest.approx(0.5)
         other = UdpRigDriver(url, handshake_timeout_s=0.05, handshake_attempts=3, busy_wait_s=0)
         with pytest.raises(DriverError, match="BUSY"):
             other.configure()                               # one session at a time
@@ -247,8 +274,12 @@ def test_five_percent_packet_loss(tmp_path):
 
 def test_short_outage_is_held_through(tmp_path):
     """An outage shorter than the watchdog: STALE on the host, hold on the target, the run goes on."""
-    with emulator(tmp_path, *sets("target.faults.outages=[[0.2, 0.01]]"), watchdog_ms=200) as (url, proc, log):
-        d = driver(url, max_outage_s=0.1)
+    repeat_if_stalled(lambda: _short_outage(tmp_path))
+
+
+def _short_outage(tmp_path):
+    with emulator(tmp_path, *sets("target.faults.outages=[[0.2, 0.01]]")) as (url, proc, log):
+        d = driver(url, max_outage_s=0.3)       # 30 times the outage: a stall of the machine on top is held too
         d.configure()
         d.activate()
         stale = []
@@ -268,10 +299,14 @@ def test_after_a_gap_the_demand_rejoins_within_the_demand_rate_limit(tmp_path):
     """A 10 ms outage; after it the host's demand is 5 mm from the target's, five times the target's
     1 mm step per sample (demand_rate 1 m/s at 1 kHz). The driver slews it in at 0.4 of that step
     (REJOIN_RATE_SHARE) instead of sending a step the target must trip on; the rejoin is logged."""
+    repeat_if_stalled(lambda: _rejoin_after_a_gap(tmp_path))
+
+
+def _rejoin_after_a_gap(tmp_path):
     from rig.hil.udp import REJOIN_RATE_SHARE
-    with emulator(tmp_path, *sets("target.faults.outages=[[0.2, 0.01]]", "target.demand_rate_m_s=1"),
-                  watchdog_ms=200) as (url, proc, log):
-        d = driver(url, max_outage_s=0.1)
+    with emulator(tmp_path, *sets("target.faults.outages=[[0.2, 0.01]]", "target.demand_rate_m_s=1")) \
+            as (url, proc, log):
+        d = driver(url, max_outage_s=0.3)
         d.configure()
         d.activate()
         cmd = Command(position_demand=np.zeros(1))

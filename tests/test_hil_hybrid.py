@@ -74,7 +74,8 @@ def test_numerical_case_over_hil_matches_the_embedded_plant_and_stays_bounded(nu
             hil = run_hybrid_test(cfg, tmp_path, realtime=True)
         attempts.append((hil.stop_reason, hil.message))
         print(f"HIL attempt {attempt}: {hil.stop_reason} {hil.message}")
-        if hil.stop_reason == "completed" or "lost the HIL target" not in hil.message:
+        stalled = "lost the HIL target" in hil.message or "WATCHDOG" in hil.message
+        if hil.stop_reason == "completed" or not stalled:
             break
     assert hil.stop_reason == "completed", attempts
     He = response_from_p_gu(np.array(emb.p_gu), 1, 1)[0, 0, 0]
@@ -114,8 +115,10 @@ def test_supervised_10hz_validation_over_a_stepped_link_at_10khz_synchronizes_li
     case = next(c for c in val.CASES if c["frequency_hz"] == 10.0)
     emb = run_hybrid_test(_cfg(case, "run.name=embedded", dt=dt), tmp_path)
     assert emb.stop_reason == "completed", emb.message
+    # the host's ticks are not paced here (nor its collector off): a second of silence, on either side,
+    # is a stall of this machine, not of the stepped link the claim is about
     with emulator(tmp_path, "--config", str(val.BASE_CONFIG), "--set", f"run.dt={dt}", "--stepped",
-                  watchdog_ms=200, max_seconds=120) as (url, proc, log):
+                  watchdog_ms=1000, max_seconds=120) as (url, proc, log):
         cfg = _cfg(case, "run.name=hil", 'rig.kind="udp"', f'rig.url="{url}?max_outage_ms=1000"', dt=dt)
         preflight(cfg)
         hil = run_hybrid_test(cfg, tmp_path)

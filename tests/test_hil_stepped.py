@@ -22,7 +22,7 @@ from tests.test_hil_faults import DT, driver, emulator, session_summary
 def test_a_stepped_target_waits_for_a_host_that_stalls(tmp_path):
     """The host sleeps 30 ms every 50 ticks (30 samples at 1 kHz): every tick still reads the next
     sample, none is lost or late, and the target applied every command on time."""
-    with emulator(tmp_path, "--stepped", watchdog_ms=200) as (url, proc, log):
+    with emulator(tmp_path, "--stepped") as (url, proc, log):
         d = driver(url)
         d.configure()
         assert d.stepped and d.describe()["timing"] == "stepped"
