@@ -138,3 +138,88 @@ def test_the_drive_saturation_sets_the_status_flag():
     assert any("drive's saturation" in msg for _, kind, msg in rig.events() if kind == "limit")
     _run(rig, 0.0, 200)
     assert not rig.read().status & Status.DEMAND_SATURATED
+
+
+def test_an_active_rig_runs_without_mujocos_profiler_and_gives_it_back():
+    """MuJoCo's profiler (``mjcb_time``) is off while a rig is active, back when the last one deactivates."""
+    import gc
+    import mujoco
+    from rig.sim import profiler
+    gc.collect()                                      # rigs other tests left active let go when collected
+    assert profiler.state() == {"controllable": True, "installed": True, "holders": 0}          # the C global is found in the wheel's library
+    mujoco.set_mjcb_time(None)                        # the package's default timer (4.2 installs one)
+    assert profiler.installed()
+    a, b = _rig(), _rig()
+    for r in (a, b):
+        r.configure()
+    a.activate()
+    assert not profiler.installed()
+    step = a.data.timer[mujoco.mjtTimer.mjTIMER_STEP]
+    n0, t0 = step.number, step.duration
+    _run(a, 1e-4, 50)
+    step = a.data.timer[mujoco.mjtTimer.mjTIMER_STEP]
+    assert step.number == n0 + 50 and step.duration == t0              # counted (MuJoCo does), not timed
+    b.activate()
+    a.deactivate()
+    assert not profiler.installed()                   # b is still active
+    b.close()
+    assert profiler.installed()                       # the package's timer is back
+    mujoco.mj_step(a.model, a.data)
+    assert a.data.timer[mujoco.mjtTimer.mjTIMER_STEP].duration > t0     # timed again
+    a.close()
+    profiler.release()                                # an extra release does nothing
+    assert profiler.installed()
+    c = _rig()
+    c.configure()
+    c.activate()
+    assert not profiler.installed()
+    del c                                             # dropped while active, never closed
+    gc.collect()
+    assert profiler.state() == {"controllable": True, "installed": True, "holders": 0}
+
+
+def test_a_python_timer_installed_by_the_user_is_put_back_after_a_run():
+    import gc
+    import mujoco
+    from rig.sim import profiler
+    gc.collect()
+    calls = []
+
+    def timer():
+        calls.append(1)
+        return 0.0
+    mujoco.set_mjcb_time(timer)
+    try:
+        rig = _rig()
+        rig.configure()
+        rig.activate()
+        calls.clear()                                 # configure's mj_forward was timed
+        _run(rig, 1e-4, 20)
+        assert not calls                              # off while active
+        rig.close()
+        mujoco.mj_step(rig.model, rig.data)
+        assert calls                                  # the user's timer runs again
+        assert mujoco.get_mjcb_time() is timer
+    finally:
+        mujoco.set_mjcb_time(None)
+    assert profiler.state()["holders"] == 0
+
+
+def test_the_trajectory_is_the_same_with_mujocos_profiler_on_or_off():
+    import mujoco
+    from rig.sim import profiler
+    mujoco.set_mjcb_time(None)
+    m = mujoco.MjModel.from_xml_path(str(_rig().path))
+    out = []
+    for off in (False, True):
+        d = mujoco.MjData(m)
+        d.ctrl[:] = 1e-3
+        if off:
+            profiler.hold_off()
+        try:
+            mujoco.mj_step(m, d, nstep=2000)
+        finally:
+            if off:
+                profiler.release()
+        out.append(np.concatenate([d.qpos, d.qvel, d.sensordata]))
+    assert np.array_equal(out[0], out[1])

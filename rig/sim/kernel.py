@@ -29,11 +29,11 @@ from tickjit import enabled, key_cache_on, njit
 from tickjit.views import F1, I1, unpacker
 from rig.limits import limit_flags
 
-__all__ = ["RigKernel", "step", "step_table", "rig_of", "mj_step_c", "RC_TRIP", "RC_CLIP", "RC_NAN", "RC_DRIVE_SAT",
-           "RC_NOISE"]
+__all__ = ["RigKernel", "step", "step_table", "rig_of", "mj_step_c", "libmujoco_path", "RC_TRIP", "RC_CLIP", "RC_NAN",
+           "RC_DRIVE_SAT", "RC_NOISE"]
 
 
-def _libmujoco() -> str:
+def libmujoco_path() -> str:
     """The path of the MuJoCo shared library the ``mujoco`` wheel ships (looked up, not hard-coded)."""
     import mujoco
     here = os.path.dirname(mujoco.__file__)
@@ -51,7 +51,7 @@ def _mj_step():
     LLVM (so the machine code can be cached; a ctypes pointer could not be).
     With the compiled tick off: the same function through ctypes.
     """
-    path = _libmujoco()
+    path = libmujoco_path()
     if enabled():
         import llvmlite.binding as llvm
         from numba import types
