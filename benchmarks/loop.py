@@ -6,6 +6,14 @@ controller, the loop, metrics and the MCAP log on) over several repeats, of
 a plain Python loop of bare ``mujoco.mj_step`` on the same model, and of
 ``mujoco.mj_step(m, d, nstep=N)`` (the step inside C), with the ratios.
 
+Each bare step is measured twice: as ``mujoco`` ships (its Python package
+installs MuJoCo's profiler, ``mjcb_time``, which reads the clock ~26 times a
+step) and with the profiler off, as the simulated rig runs it while active
+(:mod:`rig.sim.profiler`). The ratios to the profiler-off steps are the
+like-for-like ones: the same physics, the same C, and all that is left is
+the loop's own cost; the ratios to the as-shipped steps are what a user's
+plain Python loop would cost against ours.
+
 * default: the numerical case (Table 1/2), adaptation phase, supervisor on;
   P_gu from the analytic plant, so the time goes to the loop.
 * ``--rig``: the rig of section 5 (cascaded drive with friction compensation,
@@ -42,6 +50,7 @@ import numpy as np  # noqa: E402
 from controller.identification import p_gu_from_response  # noqa: E402
 from controller.plants import lumped_mass_gap_response  # noqa: E402
 from runner.loop import run_hybrid_test  # noqa: E402
+from rig.sim import profiler  # noqa: E402
 from testconfig import load_config  # noqa: E402
 
 
@@ -97,7 +106,8 @@ def main() -> int:
     model, n_sub = rig.model, rig.n_sub
     n = int(round(args.seconds / cfg.run.dt))
     run_hybrid_test(cfg, None, p_gu=p_gu)                        # compile (or load the cache) first
-    loop, wall, py, c, live_loop = [], [], [], [], []
+    loop, wall, py, c, py_off, c_off, live_loop = [], [], [], [], [], [], []
+    shipped = profiler.installed()
     live = None
     if args.live:
         from runlog.live import LiveView
@@ -106,6 +116,12 @@ def main() -> int:
         for _ in range(args.repeats):
             py.append(bare_python_us(model, n, n_sub))
             c.append(bare_c_us(model, n, n_sub))
+            profiler.hold_off()
+            try:
+                py_off.append(bare_python_us(model, n, n_sub))
+                c_off.append(bare_c_us(model, n, n_sub))
+            finally:
+                profiler.release()
             t0 = time.perf_counter()
             res = run_hybrid_test(cfg, None if args.no_log else tmp, p_gu=p_gu)
             wall.append(1e6 * (time.perf_counter() - t0) / n)
@@ -127,13 +143,21 @@ def main() -> int:
         "bare_python_mj_step_loop_us_per_tick_median": med(py),
         "bare_python_mj_step_loop_us_all": [round(x, 3) for x in py],
         "c_level_mj_step_nstep_us_per_tick_median": med(c),
+        "mujoco_profiler_installed_as_shipped": shipped,
+        "profiler_off_bare_python_mj_step_loop_us_per_tick_median": med(py_off),
+        "profiler_off_bare_python_mj_step_loop_us_all": [round(x, 3) for x in py_off],
+        "profiler_off_c_level_mj_step_nstep_us_per_tick_median": med(c_off),
+        "profiler_us_per_tick_median": med(c) - med(c_off),
         "ratio_loop_over_python_bare": med(loop) / med(py),
         "ratio_loop_over_c_level": med(loop) / med(c),
+        "ratio_loop_over_profiler_off_python_bare": med(loop) / med(py_off),
+        "ratio_loop_over_profiler_off_c_level": med(loop) / med(c_off),
         **({"live_loop_us_per_tick_median": med(live_loop), "live_loop_us_per_tick_all": [round(x, 3) for x in live_loop],
             "ratio_live_over_loop": med(live_loop) / med(loop), "live_published": live.published,
             "live_dropped": live.dropped} if live is not None else {}),
         "goal": ("<= 1.5x its bare physics steps per tick" if args.rig else
                  "<= 1.0x the Python bare-step loop (never above 2x); moonshot <= 1.2x the C-level step"),
+        "goal_note": "the loop runs with MuJoCo's profiler off; the profiler_off ratios compare like with like",
     }
     print(json.dumps(out, indent=1))
     return 0
