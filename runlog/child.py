@@ -62,7 +62,7 @@ import numpy as np
 __all__ = [
     "FRAME", "JSON_HEAD", "CDR_HEADER", "CDR_LE", "MAGIC", "MESSAGE_HEAD", "tick_record",
     "K_CONFIG", "K_TICKS", "K_CHANNEL", "K_JSON", "K_ATTACH", "K_META", "K_END",
-    "FrameReader", "McapFile", "compressor", "lower_priority", "software_metadata", "child_main",
+    "FrameReader", "McapFile", "compressor", "lower_priority", "software_metadata", "child_main", "spare_main",
 ]
 
 # --------------------------------------------------------------------------- wire format
@@ -629,13 +629,40 @@ def child_main(out_fd: int, inp_fd: int = 0) -> int:
     return 1 if error else 0
 
 
+def spare_main() -> int:
+    """A spare writer (``runlog.writer._Spare``): wait for the log's file descriptor, then :func:`child_main`.
+
+    Standard output is a Unix socket to the logging process; the descriptor comes over it
+    (SCM_RIGHTS), and "ready" goes back on it. End of file there before a descriptor came (the
+    logging process ended, forked away from us, or let us go) is a quiet exit: nothing was logged.
+    """
+    import socket
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if hasattr(signal, "SIGTSTP"):
+        signal.signal(signal.SIGTSTP, signal.SIG_IGN)
+    lower_priority()
+    import mcap.records  # noqa: F401 - what McapFile and the default codec import, loaded before the wait
+    compressor("lz4")
+    sock = socket.socket(fileno=1)
+    try:
+        _, fds, _, _ = socket.recv_fds(sock, 1, 1)
+    except OSError:
+        fds = []
+    finally:
+        sock.detach()              # fd 1 stays the socket: child_main says "R" on it
+    if not fds:
+        return 0
+    return child_main(fds[0])
+
+
 if __name__ == "__main__":
     if len(sys.argv) == 3 and sys.argv[1] == "--writer-child":
-        code = child_main(int(sys.argv[2]))
+        code = spare_main() if sys.argv[2] == "spare" else child_main(int(sys.argv[2]))
         # the file is finished and its fd closed (raw writes, nothing buffered): skip the interpreter's
         # teardown, numpy's and every module's finalization (~40 ms here), which the parent's close() waits for
         sys.stdout.flush()
         sys.stderr.flush()
         os._exit(code)
-    print("usage: runlog/child.py --writer-child OUT_FD (started by runlog.McapLogger)", file=sys.stderr)
+    print("usage: runlog/child.py --writer-child OUT_FD|spare (started by runlog.McapLogger)", file=sys.stderr)
     sys.exit(2)

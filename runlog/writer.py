@@ -32,6 +32,14 @@ in :mod:`runlog.child` (the only module the writer process loads). In order:
 (the pending ticks go first, so the file stays in time order) and ``K_END``
 (how the log ended) from :meth:`McapLogger.close`.
 
+The spare writer
+----------------
+A writer's start (a new interpreter importing numpy and the codec) took
+0.10-0.16 s here, in every constructor. ``McapLogger(spare=True)`` (the
+runner's headless runs) takes the writer that the previous such logger of
+this process started ahead, booted and waiting for its file descriptor on a
+Unix socket (:class:`_Spare`), and starts the next one.
+
 What survives what
 ------------------
 The child finishes the file (last chunk, summary, footer) when the pipe
@@ -61,6 +69,7 @@ import math
 import os
 import select
 import signal
+import socket
 import struct
 import subprocess
 import sys
@@ -223,6 +232,110 @@ def _after_fork_in_child() -> None:
 if hasattr(os, "register_at_fork"):
     os.register_at_fork(after_in_child=_after_fork_in_child)
 
+
+class _Spare:
+    """A writer process started ahead of its log: booted (Python, numpy, the codec) and waiting for its file.
+
+    A writer's start is a new interpreter importing numpy and the codec: ~0.14 s on this project's VM,
+    which every headless run waited for in :class:`McapLogger`'s constructor (a study's runs are a
+    second or less each). A logger made with ``spare=True`` takes the spare that the one before it
+    started, if it is still there, and starts the next: the spare boots while a run runs. It waits in
+    ``recvmsg`` on a Unix socket (its standard output) for the file descriptor of its log
+    (SCM_RIGHTS), then runs as any writer, and says ready on the same socket. It exits on end of file
+    there: when this process ends or forks away from it, or :func:`_drop_spare` closes it.
+    """
+
+    def __init__(self) -> None:
+        ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
+        try:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-c", _BOOT, str(_CHILD), "--writer-child", "spare"],
+                env={**os.environ, **_CHILD_ENV}, stdin=subprocess.PIPE, stdout=theirs.fileno(),
+                process_group=0)
+        except BaseException:
+            ours.close()
+            raise
+        finally:
+            theirs.close()
+        self.sock = ours
+        self.owner = os.getpid()
+
+    def hand(self, out_fd: int) -> bool:
+        """Give the spare its file; False when it is gone (then it is dropped, and nothing was sent)."""
+        if self.proc.poll() is not None:
+            self.close()
+            return False
+        try:
+            socket.send_fds(self.sock, [b"F"], [out_fd])
+        except OSError:
+            self.close()
+            return False
+        return True
+
+    def close(self) -> None:
+        """Let the spare go: it sees end of file and exits without writing anything."""
+        for f in (self.sock, self.proc.stdin):
+            try:
+                f.close()
+            except OSError:
+                pass
+
+    def forget(self) -> None:
+        """In a forked child: close this process's copies only (the parent's spare stays the parent's)."""
+        self.close()
+        self.proc.returncode = 0     # not our child here: never wait for it nor warn about it
+
+
+#: the spare writer of this process (:class:`_Spare`), started by the last ``McapLogger(spare=True)``
+_spare: _Spare | None = None
+
+
+def _take_spare() -> "_Spare | None":
+    global _spare
+    s, _spare = _spare, None
+    if s is not None and s.owner != os.getpid():
+        s.forget()
+        s = None
+    return s
+
+
+def _start_spare() -> None:
+    global _spare
+    if _spare is None and hasattr(socket, "send_fds"):
+        try:
+            _spare = _Spare()
+        except OSError:              # no spare is no error: the next logger starts its writer itself
+            _spare = None
+
+
+def _drop_spare() -> None:
+    """Let this process's spare writer go, and reap it (at exit; a test that wants none)."""
+    global _spare
+    s, _spare = _spare, None
+    if s is None:
+        return
+    if s.owner != os.getpid():
+        s.forget()
+        return
+    s.close()
+    try:
+        s.proc.wait(timeout=5.0)
+    except subprocess.TimeoutExpired:
+        s.proc.kill()
+        s.proc.wait()
+
+
+def _forget_spare_after_fork() -> None:
+    global _spare
+    s, _spare = _spare, None
+    if s is not None:
+        s.forget()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_spare_after_fork)
+atexit.register(_drop_spare)
+
 _BOOT = "import runpy, sys; f = sys.argv.pop(1); sys.argv[0] = f; runpy.run_path(f, run_name='__main__')"
 #: the writer child's environment: no BLAS thread pool (it multiplies no matrices; OpenBLAS starting one
 #: per core doubled the CPU of the child's start, ~0.1 s of it per run on a 2-core machine)
@@ -284,6 +397,13 @@ class McapLogger:
         and a drain of the driver's events several of them in a row. At most
         :data:`HOLD_MAX_BYTES` are held (then they are written). What is held
         is lost only if this process is killed with SIGKILL, as the backlog.
+    spare : bool
+        Take the writer that the last logger made with ``spare=True`` in this
+        process started ahead (:class:`_Spare`), and start one for the next:
+        the next log's writer boots while this one runs, instead of in the
+        next constructor (~0.14 s a log here). Headless runs set it; a
+        real-time run does not (a writer booting beside a 10 kHz loop is
+        CPU taken from it). The file is the same either way.
 
     Attributes
     ----------
@@ -316,6 +436,7 @@ class McapLogger:
         ready_timeout: float = 30.0,
         backlog_max_bytes: int = 0,
         hold_messages: bool = False,
+        spare: bool = False,
     ) -> None:
         fields = list(fields)
         if not fields:
@@ -370,17 +491,23 @@ class McapLogger:
 
         # --- output file opened here so that path errors surface in the caller
         out_fd = os.open(self._path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+        self._ready: Any = None  # where the writer says "R": its stdout pipe, or a spare's socket
         try:
-            # child.py runs as a script: the writer imports numpy and mcap
-            # only, whatever the package __init__ files grow to import
-            self._proc = subprocess.Popen(
-                [sys.executable, "-c", _BOOT, str(_CHILD), "--writer-child", str(out_fd)],
-                env={**os.environ, **_CHILD_ENV},
-                stdin=subprocess.PIPE,
-                stdout=subprocess.PIPE,  # one byte "ready", then closed
-                pass_fds=(out_fd,),
-                process_group=0,  # Ctrl-C in the terminal goes to the foreground group only
-            )
+            taken = _take_spare() if spare else None
+            if taken is not None and taken.hand(out_fd):
+                self._proc, self._ready = taken.proc, taken.sock
+            else:
+                # child.py runs as a script: the writer imports numpy and mcap
+                # only, whatever the package __init__ files grow to import
+                self._proc = subprocess.Popen(
+                    [sys.executable, "-c", _BOOT, str(_CHILD), "--writer-child", str(out_fd)],
+                    env={**os.environ, **_CHILD_ENV},
+                    stdin=subprocess.PIPE,
+                    stdout=subprocess.PIPE,  # one byte "ready", then closed
+                    pass_fds=(out_fd,),
+                    process_group=0,  # Ctrl-C in the terminal goes to the foreground group only
+                )
+                self._ready = self._proc.stdout
         finally:
             os.close(out_fd)
         self._fd = self._proc.stdin.fileno()  # type: ignore[union-attr]
@@ -398,6 +525,8 @@ class McapLogger:
                               metadata, config_toml, attachments)
             if wait_ready:
                 self._wait_ready(ready_timeout)
+            if spare:
+                _start_spare()       # the next log's writer boots while this one runs
         except BaseException:
             try:
                 self.close(status="exception", reason="failed to open the log")
@@ -406,12 +535,12 @@ class McapLogger:
             raise
 
     def _wait_ready(self, timeout: float) -> None:
-        out = self._proc.stdout  # type: ignore[union-attr]
+        out, self._ready = self._ready, None
         try:
             r, _, _ = select.select([out], [], [], timeout)
-            ok = bool(r) and os.read(out.fileno(), 1) == b"R"  # type: ignore[union-attr]
+            ok = bool(r) and os.read(out.fileno(), 1) == b"R"
         finally:
-            out.close()  # type: ignore[union-attr]
+            out.close()
         if not ok:
             try:  # end of file on stdout: the writer is exiting; its exit code comes at once
                 code = self._proc.wait(timeout=1.0) if r else self._proc.poll()  # type: ignore[union-attr]
@@ -907,12 +1036,13 @@ class McapLogger:
             self._fd = -1
             proc, self._proc = self._proc, None
             if proc is not None:
-                for f in (proc.stdin, proc.stdout):
+                for f in (proc.stdin, proc.stdout, self._ready):
                     try:
                         if f is not None:
                             f.close()
                     except OSError:
                         pass
+                self._ready = None
                 normal_priority(proc.pid)    # the run is over: its writer need not yield any more
                 try:
                     code = wait_exit(proc, timeout)
@@ -942,12 +1072,13 @@ class McapLogger:
     def _forget_after_fork(self) -> None:
         proc = self._proc
         if proc is not None:
-            for f in (proc.stdin, proc.stdout):
+            for f in (proc.stdin, proc.stdout, self._ready):
                 try:
                     if f is not None:
                         f.close()  # our copy of the pipe: the writer must still see EOF
                 except OSError:
                     pass
+            self._ready = None
             proc.returncode = 0  # not our child here: never wait for it nor warn about it
         self._fd = -1
         self._closed = True

@@ -456,7 +456,13 @@ signal.signal(signal.SIGINT, signal.default_int_handler)
 from runlog import McapLogger, Field
 fields = [Field("t", unit="s"), Field("x", 2)]
 mode = sys.argv[2]
-lg = McapLogger(sys.argv[1], fields, batch=100)
+spare = mode.endswith("_spare")     # the logger under test takes the writer a first log started ahead
+mode = mode.removesuffix("_spare")
+if spare:
+    McapLogger(sys.argv[1] + ".first", fields, spare=True).close()
+    ahead = __import__("runlog.writer").writer._spare.proc.pid
+lg = McapLogger(sys.argv[1], fields, batch=100, spare=spare)
+assert not spare or lg._proc.pid == ahead
 if mode == "atexit":
     for i in range(333):
         lg.record(i * 1e-3, i, -i)
@@ -548,8 +554,9 @@ def test_the_writer_yields_while_logging_and_not_while_closing(tmp_path, monkeyp
         p.wait()
 
 
-def test_ctrl_c_of_the_process_group_leaves_a_readable_file(tmp_path):
-    proc, path = _start_script(tmp_path, "sigint")
+@pytest.mark.parametrize("spare", ["", "_spare"])
+def test_ctrl_c_of_the_process_group_leaves_a_readable_file(tmp_path, spare):
+    proc, path = _start_script(tmp_path, "sigint" + spare)
     try:
         line = proc.stdout.readline()
         assert line.startswith("ready"), proc.stderr.read()
@@ -565,8 +572,9 @@ def test_ctrl_c_of_the_process_group_leaves_a_readable_file(tmp_path):
     assert log.metadata["end"]["status"] == "interrupted"
 
 
-def test_sigkill_of_the_logging_process_leaves_a_complete_file(tmp_path):
-    proc, path = _start_script(tmp_path, "kill")
+@pytest.mark.parametrize("spare", ["", "_spare"])
+def test_sigkill_of_the_logging_process_leaves_a_complete_file(tmp_path, spare):
+    proc, path = _start_script(tmp_path, "kill" + spare)
     try:
         line = proc.stdout.readline()
         assert line.startswith("ready"), proc.stderr.read()
@@ -585,8 +593,9 @@ def test_sigkill_of_the_logging_process_leaves_a_complete_file(tmp_path):
     assert log.metadata["end"]["status"] == "eof"
 
 
-def test_never_closed_logger_is_finished_at_exit(tmp_path):
-    proc, path = _start_script(tmp_path, "atexit")
+@pytest.mark.parametrize("spare", ["", "_spare"])
+def test_never_closed_logger_is_finished_at_exit(tmp_path, spare):
+    proc, path = _start_script(tmp_path, "atexit" + spare)
     out, err = proc.communicate(timeout=20)
     assert proc.returncode == 0, err
     log = _check_ticks(path, at_least=333, exactly=333)
@@ -1004,3 +1013,102 @@ def test_close_waits_for_the_writers_exit_and_no_longer_than_its_timeout():
     finally:
         p.kill()
         p.wait()
+
+
+def _gone(pid: int) -> bool:
+    stat = Path(f"/proc/{pid}/stat")
+    try:
+        return stat.read_text().rsplit(")", 1)[1].split()[0] == "Z"
+    except (FileNotFoundError, ProcessLookupError):
+        return True
+
+
+def test_a_spare_writer_boots_ahead_and_writes_the_next_log(tmp_path):
+    import runlog.writer as W
+    W._drop_spare()
+    first = McapLogger(tmp_path / "a.mcap", FIELDS, spare=True)
+    assert W._spare is not None
+    ahead = W._spare.proc.pid
+    assert ahead != first._proc.pid
+    first.record_rows(_rows(100, 1))
+    first.close()
+    second = McapLogger(tmp_path / "b.mcap", FIELDS, spare=True)
+    assert second._proc.pid == ahead                   # the writer that booted during the first log
+    nxt = W._spare.proc.pid
+    second.record_rows(_rows(300, 2))
+    second.event(0.2, "note", "from a spare")
+    second.close()
+    assert _gone(ahead)                                # it exited with its file finished, and was reaped
+    for name, n, seed in (("a", 100, 1), ("b", 300, 2)):
+        log = read_log(tmp_path / f"{name}.mcap")
+        assert log.complete and log.metadata["end"]["status"] == "closed"
+        np.testing.assert_array_equal(read_ticks(tmp_path / f"{name}.mcap")["gap"], _rows(n, seed)[:, 1:4])
+    W._drop_spare()                                    # a spare let go exits and writes nothing
+    assert W._spare is None and _gone(nxt)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.mcap", "b.mcap"]
+
+
+def test_a_dead_spare_is_replaced_by_a_writer_started_there_and_then(tmp_path):
+    import runlog.writer as W
+    W._drop_spare()
+    McapLogger(tmp_path / "a.mcap", FIELDS, spare=True).close()
+    dead = W._spare.proc
+    dead.kill()
+    dead.wait()
+    lg = McapLogger(tmp_path / "b.mcap", FIELDS, spare=True)
+    assert lg._proc.pid != dead.pid
+    lg.record_rows(_rows(50, 3))
+    lg.close()
+    np.testing.assert_array_equal(read_ticks(tmp_path / "b.mcap")["mu"], _rows(50, 3)[:, 4])
+    W._drop_spare()
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs os.fork")
+def test_a_forked_process_leaves_its_parents_spare_alone(tmp_path):
+    import runlog.writer as W
+    W._drop_spare()
+    McapLogger(tmp_path / "a.mcap", FIELDS, spare=True).close()
+    ahead = W._spare.proc.pid
+    pid = os.fork()
+    if pid == 0:                                       # the child starts a writer of its own
+        code = 1
+        try:
+            ok = W._spare is None
+            with McapLogger(tmp_path / "child.mcap", FIELDS, spare=True) as lg:
+                ok = ok and lg._proc.pid != ahead
+                lg.record_rows(_rows(20, 4))
+            code = 0 if ok else 1
+        finally:
+            os._exit(code)
+    _, status = os.waitpid(pid, 0)
+    assert os.waitstatus_to_exitcode(status) == 0
+    assert not _gone(ahead)                            # the child's exit did not end the parent's spare
+    with McapLogger(tmp_path / "b.mcap", FIELDS, spare=True) as lg:
+        assert lg._proc.pid == ahead
+        lg.record_rows(_rows(30, 5))
+    np.testing.assert_array_equal(read_ticks(tmp_path / "child.mcap")["mu"], _rows(20, 4)[:, 4])
+    np.testing.assert_array_equal(read_ticks(tmp_path / "b.mcap")["mu"], _rows(30, 5)[:, 4])
+    W._drop_spare()
+
+
+def test_a_spare_left_when_its_process_ends_goes_with_it(tmp_path):
+    script = tmp_path / "spare_exit.py"
+    script.write_text(textwrap.dedent("""
+        import sys
+        from runlog import McapLogger, Field
+        import runlog.writer as W
+        McapLogger(sys.argv[1], [Field("t")], spare=True).close()
+        print(W._spare.proc.pid, flush=True)
+        if sys.argv[2] == "kill":
+            import os, signal
+            os.kill(os.getpid(), signal.SIGKILL)
+    """))
+    for how in ("exit", "kill"):
+        out = subprocess.run([sys.executable, str(script), str(tmp_path / f"{how}.mcap"), how], capture_output=True,
+                             text=True, env=_child_env(), timeout=60)
+        pid = int(out.stdout.split()[0])
+        t_end = time.monotonic() + 10
+        while not _gone(pid) and time.monotonic() < t_end:
+            time.sleep(0.02)
+        assert _gone(pid), how
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["exit.mcap", "kill.mcap", "spare_exit.py"]
