@@ -268,7 +268,8 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
                             attachments=rig.attachments(),
                             backlog_max_bytes=(cfg.log.backlog_mb << 20) if realtime else 0,
                             chunk_size=REALTIME_LOG_CHUNK_BYTES if realtime else 1 << 20,
-                            **({"batch": REALTIME_BLOCK_TICKS, "hold_messages": True} if realtime else {}),
+                            **({"batch": REALTIME_BLOCK_TICKS, "hold_messages": True} if realtime else
+                               {"spare": True}),   # headless: the next run's writer boots during this one
                             metadata={"run": {"name": name, "rig_kind": cfg.rig.kind, "rig_url": cfg.rig.url,
                                               "realtime": str(realtime), "rig": json.dumps(rig.describe()),
                                               "y_amp_m": repr(y_amp),
