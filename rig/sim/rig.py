@@ -29,7 +29,7 @@ import numpy as np
 from models_mjcf import model_path
 from rig.driver import Command, DriverError, Measurement, RigDriver, SafetyStop, Status
 from rig.limits import Limits, limit_flags_py
-from rig.sim import profiler
+from rig.sim.profiler import hold_off as hold_profiler_off, release as release_profiler
 from rig.sim.drives import make_drive
 from rig.sim.events import ScenarioPlan, scenario_setter
 from rig.sim.sensors import SensorModel
@@ -170,8 +170,8 @@ class SimRig(RigDriver):
         self._demand = float(self.data.sensordata[self._sid_pos])   # command := state
         self._status |= Status.ENABLED
         self._meas.status = self._status
-        profiler.hold_off()          # MuJoCo's profiler took half of each step (rig.sim.profiler)
-        self._profiler_held = weakref.finalize(self, profiler.release)   # a rig dropped active lets go too
+        hold_profiler_off()          # MuJoCo's profiler took half of each step (rig.sim.profiler)
+        self._profiler_held = weakref.finalize(self, release_profiler)   # a rig dropped active lets go too
 
     def _on_deactivate(self) -> None:
         held, self._profiler_held = getattr(self, "_profiler_held", None), None
