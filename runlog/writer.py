@@ -73,6 +73,7 @@ import socket
 import struct
 import subprocess
 import sys
+import threading
 import time
 import weakref
 from collections.abc import Mapping, Sequence
@@ -288,11 +289,14 @@ class _Spare:
 
 #: the spare writer of this process (:class:`_Spare`), started by the last ``McapLogger(spare=True)``
 _spare: _Spare | None = None
+#: loggers may be made in several threads (a sweep's worker): one of them takes a spare, one starts it
+_spare_lock = threading.Lock()
 
 
 def _take_spare() -> "_Spare | None":
     global _spare
-    s, _spare = _spare, None
+    with _spare_lock:
+        s, _spare = _spare, None
     if s is not None and s.owner != os.getpid():
         s.forget()
         s = None
@@ -301,17 +305,21 @@ def _take_spare() -> "_Spare | None":
 
 def _start_spare() -> None:
     global _spare
-    if _spare is None and hasattr(socket, "send_fds"):
-        try:
-            _spare = _Spare()
-        except OSError:              # no spare is no error: the next logger starts its writer itself
-            _spare = None
+    if not hasattr(socket, "send_fds"):
+        return
+    with _spare_lock:
+        if _spare is None:
+            try:
+                _spare = _Spare()
+            except OSError:          # no spare is no error: the next logger starts its writer itself
+                _spare = None
 
 
 def _drop_spare() -> None:
     """Let this process's spare writer go, and reap it (at exit; a test that wants none)."""
     global _spare
-    s, _spare = _spare, None
+    with _spare_lock:
+        s, _spare = _spare, None
     if s is None:
         return
     if s.owner != os.getpid():
@@ -326,7 +334,8 @@ def _drop_spare() -> None:
 
 
 def _forget_spare_after_fork() -> None:
-    global _spare
+    global _spare, _spare_lock
+    _spare_lock = threading.Lock()   # a fork may have caught another thread holding it
     s, _spare = _spare, None
     if s is not None:
         s.forget()

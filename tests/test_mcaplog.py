@@ -1112,3 +1112,30 @@ def test_a_spare_left_when_its_process_ends_goes_with_it(tmp_path):
             time.sleep(0.02)
         assert _gone(pid), how
     assert sorted(p.name for p in tmp_path.iterdir()) == ["exit.mcap", "kill.mcap", "spare_exit.py"]
+
+
+def test_loggers_made_in_several_threads_never_share_a_spare(tmp_path):
+    import threading
+    import runlog.writer as W
+    W._drop_spare()
+    pids, errors = [], []
+
+    def worker(k):
+        try:
+            for j in range(4):
+                with McapLogger(tmp_path / f"t{k}_{j}.mcap", FIELDS, spare=True) as lg:
+                    pids.append(lg._proc.pid)
+                    lg.record_rows(_rows(40, 10 * k + j))
+        except Exception as e:      # noqa: BLE001 - reported below
+            errors.append(e)
+    threads = [threading.Thread(target=worker, args=(k,)) for k in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    assert not errors
+    assert len(pids) == 16 and len(set(pids)) == 16         # one writer per log
+    for k in range(4):
+        for j in range(4):
+            np.testing.assert_array_equal(read_ticks(tmp_path / f"t{k}_{j}.mcap")["mu"], _rows(40, 10 * k + j)[:, 4])
+    W._drop_spare()
