@@ -36,7 +36,7 @@ The spare writer
 ----------------
 A writer's start (a new interpreter importing numpy and the codec) took
 0.10-0.16 s here, in every constructor. ``McapLogger(spare=True)`` (the
-runner's headless runs) takes the writer that the previous such logger of
+runner's runs when more follow in the process, ``writer_ahead``) takes the writer that the previous such logger of
 this process started ahead, booted and waiting for its file descriptor on a
 Unix socket (:class:`_Spare`), and starts the next one.
 

@@ -219,7 +219,8 @@ def _keep_index(layout, keep) -> dict:
 def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, *, p_gu=None,
                     realtime: bool = False, log: bool | None = None, progress=None, rig: RigDriver | None = None,
                     identify_only: bool = False, meta: dict | None = None, y_amp: float | None = None,
-                    compiled: bool | None = None, live=None, keep: tuple[str, ...] = ()) -> RunResult:
+                    compiled: bool | None = None, live=None, keep: tuple[str, ...] = (),
+                    writer_ahead: bool = False) -> RunResult:
     """Run one hybrid test.
 
     Parameters
@@ -239,6 +240,11 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
     keep : tick fields (names of :func:`runner.build.tick_fields`) to keep in memory: every tick the log
         gets, in ``RunResult.series`` as :func:`runlog.read_ticks` would read them back (what a study
         plots, without reading its log again). An unknown name is a ValueError that names it.
+    writer_ahead : headless, start the next run's log writer during this run (``McapLogger(spare=True)``,
+        docs/logging.md), and take the one the run before started: for callers that run several runs
+        in one process (a study's or a sweep's workers). Its start (~0.14 s of a new interpreter's
+        imports) then costs no wait, but it shares the machine with this run's first 0.14 s; a single
+        run (``rig run``, a benchmark) leaves it off. Never in real time.
 
     Returns
     -------
@@ -269,7 +275,7 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
                             backlog_max_bytes=(cfg.log.backlog_mb << 20) if realtime else 0,
                             chunk_size=REALTIME_LOG_CHUNK_BYTES if realtime else 1 << 20,
                             **({"batch": REALTIME_BLOCK_TICKS, "hold_messages": True} if realtime else
-                               {"spare": True}),   # headless: the next run's writer boots during this one
+                               {"spare": bool(writer_ahead)}),
                             metadata={"run": {"name": name, "rig_kind": cfg.rig.kind, "rig_url": cfg.rig.url,
                                               "realtime": str(realtime), "rig": json.dumps(rig.describe()),
                                               "y_amp_m": repr(y_amp),
