@@ -208,7 +208,7 @@ def _run_one(spec: RunSpec) -> tuple[str, RunResult, float, Any]:
             try:
                 res = run_hybrid_test(spec.cfg, spec.out, p_gu=spec.p_gu, realtime=spec.realtime,
                                       identify_only=spec.identify_only, meta=spec.meta, y_amp=spec.y_amp,
-                                      live=_LIVE, keep=spec.keep, writer_ahead=True)   # more runs follow
+                                      live=_LIVE, keep=spec.keep, keep_writer=True)   # more runs follow
                 break
             except IdentificationIncomplete as e:
                 if attempt == spec.attempts:

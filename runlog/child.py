@@ -62,7 +62,8 @@ import numpy as np
 __all__ = [
     "FRAME", "JSON_HEAD", "CDR_HEADER", "CDR_LE", "MAGIC", "MESSAGE_HEAD", "tick_record",
     "K_CONFIG", "K_TICKS", "K_CHANNEL", "K_JSON", "K_ATTACH", "K_META", "K_END",
-    "FrameReader", "McapFile", "compressor", "lower_priority", "software_metadata", "child_main", "spare_main",
+    "FrameReader", "McapFile", "compressor", "lower_priority", "software_metadata", "child_main", "write_file",
+    "spare_main",
 ]
 
 # --------------------------------------------------------------------------- wire format
@@ -550,16 +551,27 @@ def child_main(out_fd: int, inp_fd: int = 0) -> int:
     lower_priority()
     if hasattr(signal, "SIGTSTP"):
         signal.signal(signal.SIGTSTP, signal.SIG_IGN)
+    code, _ = write_file(out_fd, FrameReader(inp_fd), ready_fd=1)
+    return code
 
-    inp = FrameReader(inp_fd)
+
+def write_file(out_fd: int, inp: FrameReader, ready_fd: int, at_end: bool = False) -> tuple[int, bool]:
+    """One log: frames from ``inp`` into an MCAP file on ``out_fd``, which it closes.
+
+    Says ``R`` on ``ready_fd`` once the file is open. Reads until end of file of the pipe, or, with
+    ``at_end``, until the log's end frame (a kept writer, which then serves the next log: the frames
+    of the next log come after it on the same pipe). Returns ``(exit code, whether the pipe ended)``.
+    """
     out: McapFile | None = None
     tick_cid, width = 0, 0
     end: dict[str, Any] | None = None
     error = ""
+    eof = False
     t0_ns = time.time_ns()
     try:
         frame = inp.next()
         if frame is None:
+            eof = True
             raise EOFError("no configuration received")
         kind, body = frame
         if kind != K_CONFIG:
@@ -571,15 +583,17 @@ def child_main(out_fd: int, inp_fd: int = 0) -> int:
         tick_cid = out.add_channel(cfg["topic"], "cdr",
                                    out.add_schema(cfg["schema_name"], "ros2msg", cfg["schema"].encode()))
         try:
-            os.write(1, b"R")  # ready: the parent may stop waiting
+            os.write(ready_fd, b"R")  # ready: the parent may stop waiting
         except OSError:
             pass  # the parent did not wait
-        os.dup2(os.open(os.devnull, os.O_WRONLY), 1)
+        if ready_fd == 1:
+            os.dup2(os.open(os.devnull, os.O_WRONLY), 1)
         json_cids: dict[int, int] = {}
 
         while True:
             frame = inp.next()
             if frame is None:
+                eof = True
                 break  # end of file; a partial last frame (parent died mid-write) is dropped
             kind, body = frame
             if kind == K_TICKS:
@@ -604,6 +618,8 @@ def child_main(out_fd: int, inp_fd: int = 0) -> int:
                 out.add_metadata(m["name"], m["data"])
             elif kind == K_END:
                 end = json.loads(body)
+                if at_end:
+                    break
             else:
                 raise ValueError(f"protocol error: unknown frame kind {kind}")
     except Exception as e:  # finish the file with what we have
@@ -626,34 +642,44 @@ def child_main(out_fd: int, inp_fd: int = 0) -> int:
             finally:
                 out.finish()
         os.close(out_fd)
-    return 1 if error else 0
+    return (1 if error else 0), (eof or bool(error))
 
 
 def spare_main() -> int:
-    """A spare writer (``runlog.writer._Spare``): wait for the log's file descriptor, then :func:`child_main`.
+    """A kept writer (``runlog.writer._Spare``): log after log, each file's descriptor from the socket.
 
-    Standard output is a Unix socket to the logging process; the descriptor comes over it
-    (SCM_RIGHTS), and "ready" goes back on it. End of file there before a descriptor came (the
-    logging process ended, forked away from us, or let us go) is a quiet exit: nothing was logged.
+    Standard output is a Unix socket to the logging process. For each log the descriptor comes over
+    it (SCM_RIGHTS), ``R`` goes back once the file is open, and ``D`` with the exit code once the
+    file is finished at the log's end frame. End of file of the socket before a descriptor came
+    (the logging process ended, was killed, forked away from us, or let us go) is a quiet exit; end
+    of file of the pipe mid-log finishes that file (``eof``) and exits, as any writer.
     """
     import socket
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     if hasattr(signal, "SIGTSTP"):
         signal.signal(signal.SIGTSTP, signal.SIG_IGN)
-    lower_priority()
     import mcap.records  # noqa: F401 - what McapFile and the default codec import, loaded before the wait
     compressor("lz4")
-    sock = socket.socket(fileno=1)
-    try:
-        _, fds, _, _ = socket.recv_fds(sock, 1, 1)
-    except OSError:
-        fds = []
-    finally:
-        sock.detach()              # fd 1 stays the socket: child_main says "R" on it
-    if not fds:
-        return 0
-    return child_main(fds[0])
+    sock_fd = os.dup(1)
+    os.dup2(os.open(os.devnull, os.O_WRONLY), 1)   # nothing printed can reach the socket
+    sock = socket.socket(fileno=sock_fd)
+    inp = FrameReader(0)
+    while True:
+        lower_priority()
+        try:
+            _, fds, _, _ = socket.recv_fds(sock, 1, 1)
+        except OSError:
+            fds = []
+        if not fds:
+            return 0
+        code, gone = write_file(fds[0], inp, ready_fd=sock_fd, at_end=True)
+        if gone:
+            return code
+        try:
+            os.write(sock_fd, b"D" + bytes([code]))
+        except OSError:
+            return code
 
 
 if __name__ == "__main__":

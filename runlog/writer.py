@@ -32,13 +32,14 @@ in :mod:`runlog.child` (the only module the writer process loads). In order:
 (the pending ticks go first, so the file stays in time order) and ``K_END``
 (how the log ended) from :meth:`McapLogger.close`.
 
-The spare writer
-----------------
+The kept writer
+---------------
 A writer's start (a new interpreter importing numpy and the codec) took
-0.10-0.16 s here, in every constructor. ``McapLogger(spare=True)`` (the
-runner's runs when more follow in the process, ``writer_ahead``) takes the writer that the previous such logger of
-this process started ahead, booted and waiting for its file descriptor on a
-Unix socket (:class:`_Spare`), and starts the next one.
+0.10-0.16 s here, in every constructor. ``McapLogger(keep_writer=True)``
+(the runner's runs when more follow in the process) writes through the
+writer the previous such log of this process kept: that writer finished its
+file at the end frame, said so, and waits on a Unix socket for the next file
+descriptor (:class:`_Spare`).
 
 What survives what
 ------------------
@@ -235,15 +236,17 @@ if hasattr(os, "register_at_fork"):
 
 
 class _Spare:
-    """A writer process started ahead of its log: booted (Python, numpy, the codec) and waiting for its file.
+    """A writer process kept for the next log: booted (Python, numpy, the codec) and waiting for its file.
 
     A writer's start is a new interpreter importing numpy and the codec: ~0.14 s on this project's VM,
     which every headless run waited for in :class:`McapLogger`'s constructor (a study's runs are a
-    second or less each). A logger made with ``spare=True`` takes the spare that the one before it
-    started, if it is still there, and starts the next: the spare boots while a run runs. It waits in
-    ``recvmsg`` on a Unix socket (its standard output) for the file descriptor of its log
-    (SCM_RIGHTS), then runs as any writer, and says ready on the same socket. It exits on end of file
-    there: when this process ends or forks away from it, or :func:`_drop_spare` closes it.
+    second or less each). A writer started for ``McapLogger(keep_writer=True)`` serves one log after
+    another: it waits in ``recvmsg`` on a Unix socket for the file descriptor of its next log
+    (SCM_RIGHTS), says ready on the socket, writes the file from the frames of its standard input,
+    finishes it at the log's end frame and says done (``D`` and its exit code), and waits again. The
+    logger gives it back to this module when it closes (:func:`_put_back`), and the next logger takes
+    it. It exits on end of file: of its socket before a file came (this process ends, is killed, or
+    lets it go), or of its pipe mid-file (then it finishes the file first, as any writer).
     """
 
     def __init__(self) -> None:
@@ -262,7 +265,7 @@ class _Spare:
         self.owner = os.getpid()
 
     def hand(self, out_fd: int) -> bool:
-        """Give the spare its file; False when it is gone (then it is dropped, and nothing was sent)."""
+        """Give the writer its next file; False when it is gone (then it is let go, and nothing was sent)."""
         if self.proc.poll() is not None:
             self.close()
             return False
@@ -274,22 +277,31 @@ class _Spare:
         return True
 
     def close(self) -> None:
-        """Let the spare go: it sees end of file and exits without writing anything."""
+        """Let the writer go: it sees end of file and exits (finishing a file it has, first)."""
         for f in (self.sock, self.proc.stdin):
             try:
                 f.close()
             except OSError:
                 pass
 
+    def reap(self, timeout: float = 5.0) -> None:
+        """:meth:`close`, and wait for the exit (kill after ``timeout`` s)."""
+        self.close()
+        try:
+            self.proc.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+
     def forget(self) -> None:
-        """In a forked child: close this process's copies only (the parent's spare stays the parent's)."""
+        """In a forked child: close this process's copies only (the parent's writer stays the parent's)."""
         self.close()
         self.proc.returncode = 0     # not our child here: never wait for it nor warn about it
 
 
-#: the spare writer of this process (:class:`_Spare`), started by the last ``McapLogger(spare=True)``
+#: the kept writer of this process (:class:`_Spare`), idle, given back by the last ``McapLogger(keep_writer=True)``
 _spare: _Spare | None = None
-#: loggers may be made in several threads (a sweep's worker): one of them takes a spare, one starts it
+#: loggers may be made in several threads (a sweep's worker): one of them takes the kept writer
 _spare_lock = threading.Lock()
 
 
@@ -303,20 +315,18 @@ def _take_spare() -> "_Spare | None":
     return s
 
 
-def _start_spare() -> None:
+def _put_back(s: _Spare) -> None:
+    """A writer done with its log becomes this process's kept writer (or goes, if there is one already)."""
     global _spare
-    if not hasattr(socket, "send_fds"):
-        return
     with _spare_lock:
-        if _spare is None:
-            try:
-                _spare = _Spare()
-            except OSError:          # no spare is no error: the next logger starts its writer itself
-                _spare = None
+        if _spare is None and s.owner == os.getpid():
+            _spare, s = s, None
+    if s is not None:
+        s.reap()
 
 
 def _drop_spare() -> None:
-    """Let this process's spare writer go, and reap it (at exit; a test that wants none)."""
+    """Let this process's kept writer go, and reap it (at exit; a test that wants none)."""
     global _spare
     with _spare_lock:
         s, _spare = _spare, None
@@ -325,12 +335,7 @@ def _drop_spare() -> None:
     if s.owner != os.getpid():
         s.forget()
         return
-    s.close()
-    try:
-        s.proc.wait(timeout=5.0)
-    except subprocess.TimeoutExpired:
-        s.proc.kill()
-        s.proc.wait()
+    s.reap()
 
 
 def _forget_spare_after_fork() -> None:
@@ -406,13 +411,15 @@ class McapLogger:
         and a drain of the driver's events several of them in a row. At most
         :data:`HOLD_MAX_BYTES` are held (then they are written). What is held
         is lost only if this process is killed with SIGKILL, as the backlog.
-    spare : bool
-        Take the writer that the last logger made with ``spare=True`` in this
-        process started ahead (:class:`_Spare`), and start one for the next:
-        the next log's writer boots while this one runs, instead of in the
-        next constructor (~0.14 s a log here). Headless runs set it; a
-        real-time run does not (a writer booting beside a 10 kHz loop is
-        CPU taken from it). The file is the same either way.
+    keep_writer : bool
+        Write through the writer process this process kept from its last
+        such log, if any, and keep the writer when this log closes: it
+        finishes the file, says so, and waits for the next (:class:`_Spare`).
+        A writer's start (~0.14 s here: a new interpreter importing numpy and
+        the codec) is then paid once per process, not once per log. For
+        callers that log run after run in one process (a study's or a sweep's
+        workers); never in real time. The file, and what survives what, are
+        the same.
 
     Attributes
     ----------
@@ -445,7 +452,7 @@ class McapLogger:
         ready_timeout: float = 30.0,
         backlog_max_bytes: int = 0,
         hold_messages: bool = False,
-        spare: bool = False,
+        keep_writer: bool = False,
     ) -> None:
         fields = list(fields)
         if not fields:
@@ -500,11 +507,21 @@ class McapLogger:
 
         # --- output file opened here so that path errors surface in the caller
         out_fd = os.open(self._path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
-        self._ready: Any = None  # where the writer says "R": its stdout pipe, or a spare's socket
+        self._ready: Any = None  # where the writer says "R": its stdout pipe (a kept writer: its socket)
+        self._kept: _Spare | None = None  # the kept writer this log goes through (keep_writer)
         try:
-            taken = _take_spare() if spare else None
-            if taken is not None and taken.hand(out_fd):
-                self._proc, self._ready = taken.proc, taken.sock
+            kept = None
+            if keep_writer and hasattr(socket, "send_fds"):
+                kept = _take_spare()
+                if kept is None or not kept.hand(out_fd):
+                    try:                # the first log of the process (or its writer died): start one
+                        kept = _Spare()
+                    except OSError:
+                        kept = None
+                    if kept is not None and not kept.hand(out_fd):
+                        kept = None
+            if kept is not None:
+                self._kept, self._proc = kept, kept.proc
             else:
                 # child.py runs as a script: the writer imports numpy and mcap
                 # only, whatever the package __init__ files grow to import
@@ -534,8 +551,6 @@ class McapLogger:
                               metadata, config_toml, attachments)
             if wait_ready:
                 self._wait_ready(ready_timeout)
-            if spare:
-                _start_spare()       # the next log's writer boots while this one runs
         except BaseException:
             try:
                 self.close(status="exception", reason="failed to open the log")
@@ -544,12 +559,17 @@ class McapLogger:
             raise
 
     def _wait_ready(self, timeout: float) -> None:
-        out, self._ready = self._ready, None
-        try:
+        if self._kept is not None:                 # its socket stays: "done" comes back on it
+            out = self._kept.sock
             r, _, _ = select.select([out], [], [], timeout)
-            ok = bool(r) and os.read(out.fileno(), 1) == b"R"
-        finally:
-            out.close()
+            ok = bool(r) and out.recv(1) == b"R"
+        else:
+            out, self._ready = self._ready, None
+            try:
+                r, _, _ = select.select([out], [], [], timeout)
+                ok = bool(r) and os.read(out.fileno(), 1) == b"R"
+            finally:
+                out.close()
         if not ok:
             try:  # end of file on stdout: the writer is exiting; its exit code comes at once
                 code = self._proc.wait(timeout=1.0) if r else self._proc.poll()  # type: ignore[union-attr]
@@ -1044,7 +1064,10 @@ class McapLogger:
             _LIVE.discard(self)
             self._fd = -1
             proc, self._proc = self._proc, None
-            if proc is not None:
+            kept, self._kept = self._kept, None
+            if kept is not None and proc is not None:
+                self._close_kept(kept, timeout)
+            elif proc is not None:
                 for f in (proc.stdin, proc.stdout, self._ready):
                     try:
                         if f is not None:
@@ -1069,6 +1092,34 @@ class McapLogger:
                 if code != 0:
                     raise McapWriterError(f"the MCAP writer for {self._path} exited with code {code}")
 
+    def _close_kept(self, kept: _Spare, timeout: float) -> None:
+        """Wait for the kept writer's "done" (it finished the file at the end frame), and give it back."""
+        normal_priority(kept.proc.pid)           # the run is over: its writer need not yield any more
+        try:
+            r, _, _ = select.select([kept.sock], [], [], timeout)
+            done = kept.sock.recv(2) if r else b""
+        except BaseException:
+            # interrupted while waiting (Ctrl-C): let the writer go, it finishes the file on its own;
+            # reap it so it does not linger as a zombie
+            try:
+                kept.reap(timeout)
+            finally:
+                raise
+        if len(done) == 2 and done[:1] == b"D":
+            _put_back(kept)
+            if done[1]:
+                raise McapWriterError(f"the MCAP writer for {self._path} ended the file with an error "
+                                      f"(code {done[1]}; see its stderr)")
+            return
+        if not r:                                 # no answer in time
+            kept.proc.kill()
+            kept.reap()
+            raise McapWriterError(f"the MCAP writer for {self._path} did not finish in {timeout} s")
+        kept.reap(timeout)                         # it exited instead (end of file: it is gone)
+        code = kept.proc.returncode
+        if code != 0:
+            raise McapWriterError(f"the MCAP writer for {self._path} exited with code {code}")
+
     def _closed_record(self, *_: Any) -> None:
         raise McapWriterError(f"MCAP logger for {self._path} is closed")
 
@@ -1080,6 +1131,9 @@ class McapLogger:
 
     def _forget_after_fork(self) -> None:
         proc = self._proc
+        if self._kept is not None:
+            self._kept.forget()                    # our copies of its pipe and socket
+            self._kept = None
         if proc is not None:
             for f in (proc.stdin, proc.stdout, self._ready):
                 try:

@@ -220,7 +220,7 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
                     realtime: bool = False, log: bool | None = None, progress=None, rig: RigDriver | None = None,
                     identify_only: bool = False, meta: dict | None = None, y_amp: float | None = None,
                     compiled: bool | None = None, live=None, keep: tuple[str, ...] = (),
-                    writer_ahead: bool = False) -> RunResult:
+                    keep_writer: bool = False) -> RunResult:
     """Run one hybrid test.
 
     Parameters
@@ -240,11 +240,10 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
     keep : tick fields (names of :func:`runner.build.tick_fields`) to keep in memory: every tick the log
         gets, in ``RunResult.series`` as :func:`runlog.read_ticks` would read them back (what a study
         plots, without reading its log again). An unknown name is a ValueError that names it.
-    writer_ahead : headless, start the next run's log writer during this run (``McapLogger(spare=True)``,
-        docs/logging.md), and take the one the run before started: for callers that run several runs
-        in one process (a study's or a sweep's workers). Its start (~0.14 s of a new interpreter's
-        imports) then costs no wait, but it shares the machine with this run's first 0.14 s; a single
-        run (``rig run``, a benchmark) leaves it off. Never in real time.
+    keep_writer : headless, log through the writer process kept by the run before in this process, and
+        keep it for the next (``McapLogger(keep_writer=True)``, docs/logging.md): a writer's start
+        (~0.14 s of a new interpreter's imports) is then paid once per process. For callers that run
+        run after run in one process (a study's or a sweep's workers). Never in real time.
 
     Returns
     -------
@@ -275,7 +274,7 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
                             backlog_max_bytes=(cfg.log.backlog_mb << 20) if realtime else 0,
                             chunk_size=REALTIME_LOG_CHUNK_BYTES if realtime else 1 << 20,
                             **({"batch": REALTIME_BLOCK_TICKS, "hold_messages": True} if realtime else
-                               {"spare": bool(writer_ahead)}),
+                               {"keep_writer": bool(keep_writer)}),
                             metadata={"run": {"name": name, "rig_kind": cfg.rig.kind, "rig_url": cfg.rig.url,
                                               "realtime": str(realtime), "rig": json.dumps(rig.describe()),
                                               "y_amp_m": repr(y_amp),

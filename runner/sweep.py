@@ -311,7 +311,7 @@ def run_point(job: dict) -> dict:
     logs = job["logs"]
     tmp = tempfile.mkdtemp(prefix="sweep-") if logs != "none" else None
     try:
-        res = run_hybrid_test(cfg, tmp, writer_ahead=True)   # a worker runs point after point
+        res = run_hybrid_test(cfg, tmp, keep_writer=True)   # a worker runs point after point
         seconds = time.perf_counter() - t0
         kind = outcome(res.stop_reason, res.metrics, job["sync_gap_rel"])
         log = None

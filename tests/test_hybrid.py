@@ -146,28 +146,27 @@ def test_log_holds_every_field_of_every_tick(numerical_cfg, numerical_p_gu, tmp_
     assert summary and summary[-1][1]["stop_reason"] == "completed"
 
 
-def test_runs_in_a_row_log_through_a_writer_started_ahead_and_a_single_run_starts_none(numerical_cfg, numerical_p_gu,
-                                                                                      tmp_path):
+def test_runs_in_a_row_log_through_one_kept_writer_and_a_single_run_keeps_none(numerical_cfg, numerical_p_gu,
+                                                                              tmp_path, monkeypatch):
     import runlog.writer as W
     from runlog import read_log
     W._drop_spare()
-    cfg = numerical_cfg("run.duration_s=0.2", "run.name=a")
-    run_hybrid_test(cfg, tmp_path, p_gu=numerical_p_gu)
-    assert W._spare is None                                    # a single run starts no writer ahead
-    run_hybrid_test(numerical_cfg("run.duration_s=0.2", "run.name=b"), tmp_path, p_gu=numerical_p_gu,
-                    writer_ahead=True)
-    ahead = W._spare.proc
-    res = run_hybrid_test(numerical_cfg("run.duration_s=0.2", "run.name=c"), tmp_path, p_gu=numerical_p_gu,
-                          writer_ahead=True)
-    assert ahead.poll() == 0                                   # it wrote c's log, finished it and exited
-    assert W._spare is not None and W._spare.proc.pid != ahead.pid
+    started = []
+    init = W._Spare.__init__
+    monkeypatch.setattr(W._Spare, "__init__", lambda self: (started.append(1), init(self))[1])
+    run_hybrid_test(numerical_cfg("run.duration_s=0.2", "run.name=a"), tmp_path, p_gu=numerical_p_gu)
+    assert W._spare is None and not started                    # a single run keeps none
+    for name in "bc":
+        run_hybrid_test(numerical_cfg("run.duration_s=0.2", f"run.name={name}"), tmp_path, p_gu=numerical_p_gu,
+                        keep_writer=True)
+    assert len(started) == 1 and W._spare.proc.poll() is None   # c wrote through the writer b kept
     for name in "abc":
         log = read_log(tmp_path / f"{name}.mcap")
         assert log.complete and len(log.ticks["t"]) == 2000 and log.metadata["end"]["status"] == "closed"
-    assert res.stop_reason == "completed"
     rt = run_hybrid_test(numerical_cfg("run.duration_s=0.05", "run.name=d"), tmp_path, p_gu=numerical_p_gu,
-                         realtime=True, writer_ahead=True)
-    assert rt.stop_reason == "completed" and W._spare.proc.poll() is None   # real time never takes one
+                         realtime=True, keep_writer=True)
+    assert rt.stop_reason == "completed" and len(started) == 1    # real time never takes it
+    assert read_log(tmp_path / "d.mcap").complete
     W._drop_spare()
 
 

@@ -456,13 +456,13 @@ signal.signal(signal.SIGINT, signal.default_int_handler)
 from runlog import McapLogger, Field
 fields = [Field("t", unit="s"), Field("x", 2)]
 mode = sys.argv[2]
-spare = mode.endswith("_spare")     # the logger under test takes the writer a first log started ahead
+spare = mode.endswith("_spare")     # the logger under test writes through the writer a first log kept
 mode = mode.removesuffix("_spare")
 if spare:
-    McapLogger(sys.argv[1] + ".first", fields, spare=True).close()
-    ahead = __import__("runlog.writer").writer._spare.proc.pid
-lg = McapLogger(sys.argv[1], fields, batch=100, spare=spare)
-assert not spare or lg._proc.pid == ahead
+    McapLogger(sys.argv[1] + ".first", fields, keep_writer=True).close()
+    kept = __import__("runlog.writer").writer._spare.proc.pid
+lg = McapLogger(sys.argv[1], fields, batch=100, keep_writer=spare)
+assert not spare or lg._proc.pid == kept
 if mode == "atexit":
     for i in range(333):
         lg.record(i * 1e-3, i, -i)
@@ -1023,39 +1023,39 @@ def _gone(pid: int) -> bool:
         return True
 
 
-def test_a_spare_writer_boots_ahead_and_writes_the_next_log(tmp_path):
+def test_a_kept_writer_writes_log_after_log_and_goes_when_let_go(tmp_path):
     import runlog.writer as W
     W._drop_spare()
-    first = McapLogger(tmp_path / "a.mcap", FIELDS, spare=True)
-    assert W._spare is not None
-    ahead = W._spare.proc.pid
-    assert ahead != first._proc.pid
-    first.record_rows(_rows(100, 1))
-    first.close()
-    second = McapLogger(tmp_path / "b.mcap", FIELDS, spare=True)
-    assert second._proc.pid == ahead                   # the writer that booted during the first log
-    nxt = W._spare.proc.pid
-    second.record_rows(_rows(300, 2))
-    second.event(0.2, "note", "from a spare")
-    second.close()
-    assert _gone(ahead)                                # it exited with its file finished, and was reaped
-    for name, n, seed in (("a", 100, 1), ("b", 300, 2)):
-        log = read_log(tmp_path / f"{name}.mcap")
+    pid = None
+    for k, n in enumerate((100, 300, 50)):
+        lg = McapLogger(tmp_path / f"{k}.mcap", FIELDS, keep_writer=True)
+        pid = pid or lg._proc.pid
+        assert lg._proc.pid == pid                      # one writer process for the three logs
+        lg.record_rows(_rows(n, k))
+        lg.event(0.01, "note", f"log {k}")
+        lg.close()
+        assert W._spare is not None and W._spare.proc.pid == pid and W._spare.proc.poll() is None
+        log = read_log(tmp_path / f"{k}.mcap")             # finished when close() returned
         assert log.complete and log.metadata["end"]["status"] == "closed"
-        np.testing.assert_array_equal(read_ticks(tmp_path / f"{name}.mcap")["gap"], _rows(n, seed)[:, 1:4])
-    W._drop_spare()                                    # a spare let go exits and writes nothing
-    assert W._spare is None and _gone(nxt)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.mcap", "b.mcap"]
+        assert log.metadata["end"]["ticks_written"] == str(n)
+        np.testing.assert_array_equal(read_ticks(tmp_path / f"{k}.mcap")["gap"], _rows(n, k)[:, 1:4])
+    W._drop_spare()                                     # let go: it exits and writes nothing more
+    assert W._spare is None and _gone(pid)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["0.mcap", "1.mcap", "2.mcap"]
+    plain = McapLogger(tmp_path / "p.mcap", FIELDS)     # without keep_writer: its own, which exits at close
+    ppid = plain._proc.pid
+    plain.close()
+    assert W._spare is None and _gone(ppid)
 
 
-def test_a_dead_spare_is_replaced_by_a_writer_started_there_and_then(tmp_path):
+def test_a_dead_kept_writer_is_replaced_by_a_writer_started_there_and_then(tmp_path):
     import runlog.writer as W
     W._drop_spare()
-    McapLogger(tmp_path / "a.mcap", FIELDS, spare=True).close()
+    McapLogger(tmp_path / "a.mcap", FIELDS, keep_writer=True).close()
     dead = W._spare.proc
     dead.kill()
     dead.wait()
-    lg = McapLogger(tmp_path / "b.mcap", FIELDS, spare=True)
+    lg = McapLogger(tmp_path / "b.mcap", FIELDS, keep_writer=True)
     assert lg._proc.pid != dead.pid
     lg.record_rows(_rows(50, 3))
     lg.close()
@@ -1064,40 +1064,40 @@ def test_a_dead_spare_is_replaced_by_a_writer_started_there_and_then(tmp_path):
 
 
 @pytest.mark.skipif(not hasattr(os, "fork"), reason="needs os.fork")
-def test_a_forked_process_leaves_its_parents_spare_alone(tmp_path):
+def test_a_forked_process_leaves_its_parents_kept_writer_alone(tmp_path):
     import runlog.writer as W
     W._drop_spare()
-    McapLogger(tmp_path / "a.mcap", FIELDS, spare=True).close()
-    ahead = W._spare.proc.pid
+    McapLogger(tmp_path / "a.mcap", FIELDS, keep_writer=True).close()
+    kept = W._spare.proc.pid
     pid = os.fork()
     if pid == 0:                                       # the child starts a writer of its own
         code = 1
         try:
             ok = W._spare is None
-            with McapLogger(tmp_path / "child.mcap", FIELDS, spare=True) as lg:
-                ok = ok and lg._proc.pid != ahead
+            with McapLogger(tmp_path / "child.mcap", FIELDS, keep_writer=True) as lg:
+                ok = ok and lg._proc.pid != kept
                 lg.record_rows(_rows(20, 4))
             code = 0 if ok else 1
         finally:
             os._exit(code)
     _, status = os.waitpid(pid, 0)
     assert os.waitstatus_to_exitcode(status) == 0
-    assert not _gone(ahead)                            # the child's exit did not end the parent's spare
-    with McapLogger(tmp_path / "b.mcap", FIELDS, spare=True) as lg:
-        assert lg._proc.pid == ahead
+    assert not _gone(kept)                             # the child's exit did not end the parent's writer
+    with McapLogger(tmp_path / "b.mcap", FIELDS, keep_writer=True) as lg:
+        assert lg._proc.pid == kept
         lg.record_rows(_rows(30, 5))
     np.testing.assert_array_equal(read_ticks(tmp_path / "child.mcap")["mu"], _rows(20, 4)[:, 4])
     np.testing.assert_array_equal(read_ticks(tmp_path / "b.mcap")["mu"], _rows(30, 5)[:, 4])
     W._drop_spare()
 
 
-def test_a_spare_left_when_its_process_ends_goes_with_it(tmp_path):
+def test_a_kept_writer_goes_with_its_process(tmp_path):
     script = tmp_path / "spare_exit.py"
     script.write_text(textwrap.dedent("""
         import sys
         from runlog import McapLogger, Field
         import runlog.writer as W
-        McapLogger(sys.argv[1], [Field("t")], spare=True).close()
+        McapLogger(sys.argv[1], [Field("t")], keep_writer=True).close()
         print(W._spare.proc.pid, flush=True)
         if sys.argv[2] == "kill":
             import os, signal
@@ -1114,18 +1114,24 @@ def test_a_spare_left_when_its_process_ends_goes_with_it(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["exit.mcap", "kill.mcap", "spare_exit.py"]
 
 
-def test_loggers_made_in_several_threads_never_share_a_spare(tmp_path):
+def test_loggers_open_at_once_in_several_threads_never_share_a_writer(tmp_path):
     import threading
     import runlog.writer as W
     W._drop_spare()
-    pids, errors = [], []
+    lock, active, pids, errors = threading.Lock(), set(), [], []
 
     def worker(k):
         try:
             for j in range(4):
-                with McapLogger(tmp_path / f"t{k}_{j}.mcap", FIELDS, spare=True) as lg:
-                    pids.append(lg._proc.pid)
+                with McapLogger(tmp_path / f"t{k}_{j}.mcap", FIELDS, keep_writer=True) as lg:
+                    with lock:
+                        assert lg._proc.pid not in active     # no other open log writes through it
+                        active.add(lg._proc.pid)
+                        pids.append(lg._proc.pid)
                     lg.record_rows(_rows(40, 10 * k + j))
+                    time.sleep(0.01)
+                    with lock:
+                        active.discard(lg._proc.pid)
         except Exception as e:      # noqa: BLE001 - reported below
             errors.append(e)
     threads = [threading.Thread(target=worker, args=(k,)) for k in range(4)]
@@ -1134,7 +1140,7 @@ def test_loggers_made_in_several_threads_never_share_a_spare(tmp_path):
     for t in threads:
         t.join(60)
     assert not errors
-    assert len(pids) == 16 and len(set(pids)) == 16         # one writer per log
+    assert len(pids) == 16 and len(set(pids)) < 16              # writers were kept and used again
     for k in range(4):
         for j in range(4):
             np.testing.assert_array_equal(read_ticks(tmp_path / f"t{k}_{j}.mcap")["mu"], _rows(40, 10 * k + j)[:, 4])
