@@ -55,32 +55,29 @@ def installed() -> bool:
 
 def hold_off() -> None:
     """Clear ``mjcb_time`` for one more holder (the first one saves what was installed)."""
-    global _holders, _saved
-    slot = _the_slot()
-    if slot is None:
-        return
-    with _lock:
-        if _holders == 0:
-            _saved = slot.value
-            slot.value = None
-        _holders += 1
+    _holders_by(+1)
 
 
 def release() -> None:
     """One holder fewer; the last one puts back what :func:`hold_off` found. Extra calls do nothing."""
+    _holders_by(-1)
+
+
+def _holders_by(step: int) -> None:
     global _holders, _saved
     slot = _the_slot()
     if slot is None:
         return
     with _lock:
         if _holders == 0:
-            return
-        _holders -= 1
+            if step < 0:
+                return
+            _saved, slot.value = slot.value, None
+        _holders += step
         if _holders == 0:
-            slot.value = _saved
-            _saved = None
+            slot.value, _saved = _saved, None
 
 
 def state() -> dict:
-    """What the log and the benchmarks record: whether the profiler can be held off, is installed, holders."""
+    """Whether the profiler can be held off here, whether it is installed now, and how many hold it off."""
     return {"controllable": _the_slot() is not None, "installed": installed(), "holders": _holders}
