@@ -509,6 +509,7 @@ class McapLogger:
         out_fd = os.open(self._path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
         self._ready: Any = None  # where the writer says "R": its stdout pipe (a kept writer: its socket)
         self._kept: _Spare | None = None  # the kept writer this log goes through (keep_writer)
+        self._kept_ready = False  # its "R" is read (wait_ready)
         try:
             kept = None
             if keep_writer and hasattr(socket, "send_fds"):
@@ -560,9 +561,9 @@ class McapLogger:
 
     def _wait_ready(self, timeout: float) -> None:
         if self._kept is not None:                 # its socket stays: "done" comes back on it
-            out = self._kept.sock
-            r, _, _ = select.select([out], [], [], timeout)
-            ok = bool(r) and out.recv(1) == b"R"
+            got, _ = _recv_exactly(self._kept.sock, 1, timeout)
+            ok = self._kept_ready = got == b"R"
+            r = bool(got) or self._kept.proc.poll() is not None
         else:
             out, self._ready = self._ready, None
             try:
@@ -1095,9 +1096,9 @@ class McapLogger:
     def _close_kept(self, kept: _Spare, timeout: float) -> None:
         """Wait for the kept writer's "done" (it finished the file at the end frame), and give it back."""
         normal_priority(kept.proc.pid)           # the run is over: its writer need not yield any more
+        want = b"D" if self._kept_ready else b"RD"  # a logger made without wait_ready has its "R" unread
         try:
-            r, _, _ = select.select([kept.sock], [], [], timeout)
-            done = kept.sock.recv(2) if r else b""
+            got, eof = _recv_exactly(kept.sock, len(want) + 1, timeout)
         except BaseException:
             # interrupted while waiting (Ctrl-C): let the writer go, it finishes the file on its own;
             # reap it so it does not linger as a zombie
@@ -1105,17 +1106,16 @@ class McapLogger:
                 kept.reap(timeout)
             finally:
                 raise
-        if len(done) == 2 and done[:1] == b"D":
-            _put_back(kept)
-            if done[1]:
-                raise McapWriterError(f"the MCAP writer for {self._path} ended the file with an error "
-                                      f"(code {done[1]}; see its stderr)")
+        if len(got) == len(want) + 1 and got.startswith(want):
+            _put_back(kept)                          # done: the file is finished, the writer waits
+            if got[-1]:
+                raise McapWriterError(f"the MCAP writer for {self._path} ended the file with code {got[-1]}")
             return
-        if not r:                                 # no answer in time
+        if not eof:                                  # no answer in time (or not the protocol's)
             kept.proc.kill()
             kept.reap()
             raise McapWriterError(f"the MCAP writer for {self._path} did not finish in {timeout} s")
-        kept.reap(timeout)                         # it exited instead (end of file: it is gone)
+        kept.reap(timeout)                           # it exited instead: its exit code says how
         code = kept.proc.returncode
         if code != 0:
             raise McapWriterError(f"the MCAP writer for {self._path} exited with code {code}")
@@ -1169,6 +1169,21 @@ class McapLogger:
     def __repr__(self) -> str:
         state = "closed" if self._closed else "open"
         return f"<McapLogger {self._path} {state} width={self.width} ticks={self.ticks}>"
+
+
+def _recv_exactly(sock: socket.socket, n: int, timeout: float) -> tuple[bytes, bool]:
+    """Up to ``n`` bytes from ``sock`` within ``timeout`` s, and whether the socket reached end of file."""
+    got = b""
+    end = time.monotonic() + timeout
+    while len(got) < n:
+        r, _, _ = select.select([sock], [], [], max(0.0, end - time.monotonic()))
+        if not r:
+            return got, False
+        chunk = sock.recv(n - len(got))
+        if not chunk:
+            return got, True
+        got += chunk
+    return got, False
 
 
 def _taken(views, n: int) -> None:

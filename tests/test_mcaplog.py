@@ -1145,3 +1145,33 @@ def test_loggers_open_at_once_in_several_threads_never_share_a_writer(tmp_path):
         for j in range(4):
             np.testing.assert_array_equal(read_ticks(tmp_path / f"t{k}_{j}.mcap")["mu"], _rows(40, 10 * k + j)[:, 4])
     W._drop_spare()
+
+
+def test_a_kept_writer_without_wait_ready_and_one_that_hangs_at_close(tmp_path):
+    import runlog.writer as W
+    W._drop_spare()
+    lg = McapLogger(tmp_path / "a.mcap", FIELDS, keep_writer=True, wait_ready=False)   # its "R" never read
+    pid = lg._proc.pid
+    lg.record_rows(_rows(60, 6))
+    lg.close()
+    assert W._spare is not None and W._spare.proc.pid == pid          # kept all the same
+    with McapLogger(tmp_path / "b.mcap", FIELDS, keep_writer=True) as lg2:
+        assert lg2._proc.pid == pid
+        lg2.record_rows(_rows(70, 7))
+    for name, n, seed in (("a", 60, 6), ("b", 70, 7)):
+        np.testing.assert_array_equal(read_ticks(tmp_path / f"{name}.mcap")["mu"], _rows(n, seed)[:, 4])
+    hung = McapLogger(tmp_path / "c.mcap", FIELDS, keep_writer=True)
+    hung.record_rows(_rows(10, 8))
+    os.kill(pid, signal.SIGSTOP)                                      # never says done
+    try:
+        t0 = time.monotonic()
+        with pytest.raises(McapWriterError, match="did not finish in 0.5 s"):
+            hung.close(timeout=0.5)
+        assert time.monotonic() - t0 < 10
+    finally:
+        try:
+            os.kill(pid, signal.SIGCONT)
+        except ProcessLookupError:
+            pass
+    assert _gone(pid) and W._spare is None                            # killed, reaped, not kept
+    W._drop_spare()
