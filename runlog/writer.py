@@ -226,13 +226,34 @@ _LIVE: "weakref.WeakSet[McapLogger]" = weakref.WeakSet()
 
 def _after_fork_in_child() -> None:
     # A forked child must not keep the pipe open (the writer would never see
-    # EOF) and must not write into it.
+    # EOF) and must not write into it; nor take its parent's kept writer.
+    global _spare, _spare_lock
     for lg in list(_LIVE):
         lg._forget_after_fork()
+    _spare_lock = threading.Lock()   # a fork may have caught another thread holding it
+    s, _spare = _spare, None
+    if s is not None:
+        s.forget()
 
 
 if hasattr(os, "register_at_fork"):
     os.register_at_fork(after_in_child=_after_fork_in_child)
+
+
+def _writer_process(arg: str, stdout: Any, pass_fds: tuple = ()) -> subprocess.Popen:
+    """Start ``runlog/child.py --writer-child ARG`` with its frames' pipe as standard input.
+
+    child.py runs as a script: the writer imports numpy and mcap only, whatever the package
+    ``__init__`` files grow to import.
+    """
+    return subprocess.Popen(
+        [sys.executable, "-c", _BOOT, str(_CHILD), "--writer-child", arg],
+        env={**os.environ, **_CHILD_ENV},
+        stdin=subprocess.PIPE,
+        stdout=stdout,
+        pass_fds=pass_fds,
+        process_group=0,  # Ctrl-C in the terminal goes to the foreground group only
+    )
 
 
 class _Spare:
@@ -252,10 +273,7 @@ class _Spare:
     def __init__(self) -> None:
         ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
         try:
-            self.proc = subprocess.Popen(
-                [sys.executable, "-c", _BOOT, str(_CHILD), "--writer-child", "spare"],
-                env={**os.environ, **_CHILD_ENV}, stdin=subprocess.PIPE, stdout=theirs.fileno(),
-                process_group=0)
+            self.proc = _writer_process("spare", stdout=theirs.fileno())
         except BaseException:
             ours.close()
             raise
@@ -315,6 +333,18 @@ def _take_spare() -> "_Spare | None":
     return s
 
 
+def _kept_writer_for(out_fd: int) -> "_Spare | None":
+    """The kept writer, handed ``out_fd``; a new one if there is none or it is gone; None if none starts."""
+    s = _take_spare()
+    if s is not None and s.hand(out_fd):
+        return s
+    try:
+        s = _Spare()
+    except OSError:
+        return None
+    return s if s.hand(out_fd) else None
+
+
 def _put_back(s: _Spare) -> None:
     """A writer done with its log becomes this process's kept writer (or goes, if there is one already)."""
     global _spare
@@ -327,27 +357,11 @@ def _put_back(s: _Spare) -> None:
 
 def _drop_spare() -> None:
     """Let this process's kept writer go, and reap it (at exit; a test that wants none)."""
-    global _spare
-    with _spare_lock:
-        s, _spare = _spare, None
-    if s is None:
-        return
-    if s.owner != os.getpid():
-        s.forget()
-        return
-    s.reap()
-
-
-def _forget_spare_after_fork() -> None:
-    global _spare, _spare_lock
-    _spare_lock = threading.Lock()   # a fork may have caught another thread holding it
-    s, _spare = _spare, None
+    s = _take_spare()
     if s is not None:
-        s.forget()
+        s.reap()
 
 
-if hasattr(os, "register_at_fork"):
-    os.register_at_fork(after_in_child=_forget_spare_after_fork)
 atexit.register(_drop_spare)
 
 _BOOT = "import runpy, sys; f = sys.argv.pop(1); sys.argv[0] = f; runpy.run_path(f, run_name='__main__')"
@@ -511,29 +525,11 @@ class McapLogger:
         self._kept: _Spare | None = None  # the kept writer this log goes through (keep_writer)
         self._kept_ready = False  # its "R" is read (wait_ready)
         try:
-            kept = None
-            if keep_writer and hasattr(socket, "send_fds"):
-                kept = _take_spare()
-                if kept is None or not kept.hand(out_fd):
-                    try:                # the first log of the process (or its writer died): start one
-                        kept = _Spare()
-                    except OSError:
-                        kept = None
-                    if kept is not None and not kept.hand(out_fd):
-                        kept = None
+            kept = _kept_writer_for(out_fd) if keep_writer and hasattr(socket, "send_fds") else None
             if kept is not None:
                 self._kept, self._proc = kept, kept.proc
-            else:
-                # child.py runs as a script: the writer imports numpy and mcap
-                # only, whatever the package __init__ files grow to import
-                self._proc = subprocess.Popen(
-                    [sys.executable, "-c", _BOOT, str(_CHILD), "--writer-child", str(out_fd)],
-                    env={**os.environ, **_CHILD_ENV},
-                    stdin=subprocess.PIPE,
-                    stdout=subprocess.PIPE,  # one byte "ready", then closed
-                    pass_fds=(out_fd,),
-                    process_group=0,  # Ctrl-C in the terminal goes to the foreground group only
-                )
+            else:   # stdout: one byte "ready", then closed
+                self._proc = _writer_process(str(out_fd), stdout=subprocess.PIPE, pass_fds=(out_fd,))
                 self._ready = self._proc.stdout
         finally:
             os.close(out_fd)
