@@ -547,12 +547,17 @@ def child_main(out_fd: int, inp_fd: int = 0) -> int:
         Exit code: 0, or 1 when an error cut the stream short (the file is
         finished all the same, with ``writer_error`` in the ``end`` record).
     """
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _ignore_terminal_signals()
     lower_priority()
-    if hasattr(signal, "SIGTSTP"):
-        signal.signal(signal.SIGTSTP, signal.SIG_IGN)
     code, _ = write_file(out_fd, FrameReader(inp_fd), ready_fd=1)
     return code
+
+
+def _ignore_terminal_signals() -> None:
+    """Ctrl-C (SIGINT) is for the logging process, which then closes the log; SIGTSTP likewise."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if hasattr(signal, "SIGTSTP"):
+        signal.signal(signal.SIGTSTP, signal.SIG_IGN)
 
 
 def write_file(out_fd: int, inp: FrameReader, ready_fd: int, at_end: bool = False) -> tuple[int, bool]:
@@ -656,9 +661,7 @@ def spare_main() -> int:
     """
     import socket
 
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    if hasattr(signal, "SIGTSTP"):
-        signal.signal(signal.SIGTSTP, signal.SIG_IGN)
+    _ignore_terminal_signals()
     import mcap.records  # noqa: F401 - what McapFile and the default codec import, loaded before the wait
     compressor("lz4")
     sock_fd = os.dup(1)
