@@ -146,8 +146,9 @@ def test_an_active_rig_runs_without_mujocos_profiler_and_gives_it_back():
     import mujoco
     from rig.sim import profiler
     gc.collect()                                      # rigs other tests left active let go when collected
-    assert profiler.state() == {"controllable": True, "installed": True, "holders": 0}          # the C global is found in the wheel's library
     mujoco.set_mjcb_time(None)                        # the package's default timer (4.2 installs one)
+    # the C global is found in the wheel's library, a timer is in it, nothing holds it off
+    assert profiler.state() == {"controllable": True, "installed": True, "holders": 0}
     assert profiler.installed()
     a, b = _rig(), _rig()
     for r in (a, b):

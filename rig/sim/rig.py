@@ -103,6 +103,7 @@ class SimRig(RigDriver):
         self.limits = Limits.symmetric(lim.position_m, lim.force_n, lim.velocity_m_s)
         self.pos_limit = lim.position_m
         self.scenario = ScenarioPlan(rig.events, self._resolve)   # every target resolved now, not mid-run
+        self._profiler_held = None                    # while active: the finalizer that releases the profiler
         self._meas = Measurement(position=np.zeros(1), force=np.zeros(1))
         self._events: list[tuple[float, str, str]] = []
         self._reset_state()
@@ -174,9 +175,8 @@ class SimRig(RigDriver):
         self._profiler_held = weakref.finalize(self, release_profiler)   # a rig dropped active lets go too
 
     def _on_deactivate(self) -> None:
-        held, self._profiler_held = getattr(self, "_profiler_held", None), None
-        if held is not None:
-            held()                   # profiler.release(), once
+        held, self._profiler_held = self._profiler_held, None
+        held()                       # profiler.release(), once
         self._status &= ~Status.ENABLED
         self._meas.status = self._status
 
