@@ -34,10 +34,11 @@ Both count the **late command** the same way, as the target's ``commands_late``
 (docs/hil-protocol.md section 1) counts it: the answer to sample k is late when the
 target reads it after it has sent sample k + 1. The share is late answers per
 sample sent. The link's host also sends repeats, which the floor's never does:
-on a tick whose measurement has not come within ``late_tolerance_s`` (half a
-period) UdpRigDriver repeats its last command (R3), and when the target's
-sample was merely late (a stall of the target over half a period) that repeat
-arrives after the next sample and ``commands_late`` counts it. The target
+on a tick whose measurement has not come within ``late_tolerance_s`` (0.85
+of a period, ``rig.hil.udp.LATE_TOLERANCE_SHARE``; half a period before
+2026-12-25) UdpRigDriver repeats its last command (R3), and when the target's
+sample was merely late (a stall of the target over that) the repeat arrives
+after the next sample and ``commands_late`` counts it. The target
 tells those apart (its summary's ``late_repeats``: a command answering a
 sample no newer than one read before it); the link's ``late`` is
 ``commands_late - late_repeats``, the late answers, and ``commands_late``

@@ -279,3 +279,48 @@ def test_the_host_takes_a_punctual_sample_at_once_and_reads_a_backlog_to_its_new
     assert d._pump(now[0] + 10 * MS, lambda: d._rx_sample > used, now[0])
     assert d._rx_sample == 4 and q.reads == 1 + 4 and not q.queue
     assert d.counters["late"] >= 1 and d.counters["rx_measurements"] == 4
+
+
+class _TimedSock:
+    """A non-blocking socket's receive side whose datagrams arrive at given times of a fake clock that
+    moves 1 us at every reading."""
+
+    def __init__(self, arrivals):
+        self.arrivals = list(arrivals)       # [(t_ns, data)]
+        self.now = 0
+
+    def clock(self) -> int:
+        self.now += 1_000
+        return self.now
+
+    def recv_into(self, buf):
+        if not self.arrivals or self.arrivals[0][0] > self.now:
+            raise BlockingIOError
+        data = self.arrivals.pop(0)[1]
+        buf[:len(data)] = data
+        return len(data)
+
+
+@pytest.mark.parametrize("tolerance_s, taken", [(None, True), (0.5e-3, False)])
+def test_a_sample_late_by_most_of_a_period_is_answered_not_repeated_over(tolerance_s, taken):
+    """The answer to sample k is due at the target by sample k + 1: the host waits for k for
+    LATE_TOLERANCE_SHARE of a period by default, so a sample 0.7 period late is taken and answered,
+    not given up for a repeat of the last command (whose tick would hold up the answer). With a
+    tolerance of half a period the same sample is too late: the tick repeats sample 0 (STALE)."""
+    from rig.hil.udp import LATE_TOLERANCE_SHARE
+    assert 0.7 < LATE_TOLERANCE_SHARE < 1.0
+    d = _host()
+    d.late_tolerance_s = tolerance_s
+    d._tol_ns = d._tolerance_ns()
+    d.sock = sock = _TimedSock([(MS + 7 * MS // 10, _meas(1))])    # due at 1 ms, comes at 1.7 ms
+    d.clock = sock.clock
+    d._spin_ns = 10 * MS                                           # spin (the fake socket has no select)
+    d._used_sample = d._rx_sample = 0
+    d._fresh = True
+    m = d.read()
+    if taken:
+        assert d._used_sample == 1 and not m.status & Status.STALE
+        assert d.counters["lost"] == 0 and d.counters["late"] == 0
+    else:
+        assert d._used_sample == 0 and m.status & Status.STALE
+        assert d.counters["lost"] == 1

@@ -33,6 +33,9 @@ from testconfig import ConfigError, load_config
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 DT = 0.001
+#: the host's late tolerance of the tests whose target delays measurements by 0.8 ms: half a period, so
+#: that such a measurement comes past it (the default, 0.85 of a period, would take it on time)
+TOLERANCE_S = 0.5 * DT
 
 
 def sets(*items: str) -> list[str]:
@@ -406,7 +409,7 @@ def test_scattered_late_measurements_are_few_events_that_count_every_one(tmp_pat
 
     faults = sets("target.faults.late=0.3", "target.faults.late_s=0.0008", "target.faults.seed=4")
     with emulator(tmp_path, *faults) as (url, proc, log):
-        d = driver(url)
+        d = driver(url, late_tolerance_s=TOLERANCE_S)
         d.configure()
         d.activate()
         tick(d, 2000)                                       # 2 s at 1 kHz
@@ -441,14 +444,14 @@ def test_scattered_late_measurements_are_few_events_that_count_every_one(tmp_pat
 
 # -- hostile traffic -----------------------------------------------------------------------
 def test_garbage_duplicates_reordering_and_foreign_packets_are_dropped(tmp_path):
-    # late_s 0.8 ms: past the host's tolerance (half a period), before the next sample, so a delayed
+    # late_s 0.8 ms: past the host's tolerance (TOLERANCE_S), before the next sample, so a delayed
     # measurement is counted late (delayed by 3 ms it came after newer ones: reordered, and the late
     # count rested on the machine's jitter; 0 in 3 of 12 runs on a noisy VM)
     faults = sets("target.faults.garbage=0.05", "target.faults.foreign=0.05", "target.faults.dup=0.05",
                   "target.faults.reorder=0.05", "target.faults.late=0.02", "target.faults.late_s=0.0008",
                   "target.faults.seed=3")
     with emulator(tmp_path, *faults) as (url, proc, log):
-        d = driver(url)
+        d = driver(url, late_tolerance_s=TOLERANCE_S)
         d.configure()
         d.activate()
         host, port = parse_url(url)[:2]

@@ -18,9 +18,9 @@ Policy on the hot path (each case is counted in :meth:`stats` and reported in
 :meth:`events`):
 
 * **lost**: no new measurement by the tick's deadline (expected arrival of
-  the sample plus ``late_tolerance_s``, default half a period): the last
-  measurement is repeated with :attr:`Status.STALE` (``t`` advanced by one
-  period per tick). After ``max_lost`` consecutive lost ticks or
+  the sample plus ``late_tolerance_s``, default :data:`LATE_TOLERANCE_SHARE`
+  of a period): the last measurement is repeated with :attr:`Status.STALE`
+  (``t`` advanced by one period per tick). After ``max_lost`` consecutive lost ticks or
   ``max_outage_s`` without any valid packet, :class:`SafetyStop`.
 * **late**: a measurement read after its deadline is counted; it is used if
   it is the newest one (flagged STALE when its tick has already passed).
@@ -56,7 +56,7 @@ from rig.hil.protocol import MsgType, ProtocolError, Result, TargetState, Trip
 from rig.pacing import BlockArray
 from testconfig.schema import HIL_URL_OPTIONS, parse_hil_url
 
-__all__ = ["UdpRigDriver", "parse_url"]
+__all__ = ["UdpRigDriver", "parse_url", "LATE_TOLERANCE_SHARE"]
 
 _RECV_MAX = 2048
 _PUMP_MAX = 100_000      # datagrams handled by one pump call at most (bounds every wait)
@@ -71,6 +71,14 @@ _HELD = int(Status.DEMAND_HELD)
 #: own check then sees at most twice that, with a projection step), for at most twice the gap's samples
 #: plus one; a step the host asks for outside a rejoin reaches the target as it is (and trips it)
 REJOIN_RATE_SHARE = 0.4
+#: the default ``late_tolerance_s`` [periods]. The answer to sample k is due at the target by its next
+#: sample, one period after k (docs/hil-protocol.md section 1), so the host waits for k as long as an
+#: answer can still make it, and keeps the rest of the period for the tick that repeats its last command
+#: when k does not come (R3): 15 us at 10 kHz, where such a tick costs ~8 us here. At half a period, a
+#: target sample 50-85 us late at 10 kHz found the host busy with that repeat, and its answer came after
+#: the next sample: on loopback 83 % of the late answers (677 of 815 in one 30 s run) followed a repeat,
+#: and 0.85 had 0.57x the late answers and 0.49x the late commands of 0.5 (six alternating 15 s runs)
+LATE_TOLERANCE_SHARE = 0.85
 _TRIPS = int(P.TRIP_FLAGS)
 _MEASUREMENT = int(MsgType.MEASUREMENT)
 
@@ -98,7 +106,8 @@ class UdpRigDriver(RigDriver):
     handshake_timeout_s : wait this long for each acknowledgement before
         sending the request again (``handshake_attempts`` times).
     late_tolerance_s : a measurement is late when it arrives this long after
-        its expected arrival (default: half a period).
+        its expected arrival, and a tick without it repeats the last command
+        (default: :data:`LATE_TOLERANCE_SHARE` of a period, 85 us at 10 kHz).
     max_lost : consecutive lost ticks before :class:`SafetyStop` (default: the
         ticks of ``max_outage_s`` at the target's period, at least 50).
     max_outage_s : time without any valid packet before :class:`SafetyStop`.
@@ -145,6 +154,8 @@ class UdpRigDriver(RigDriver):
         self.handshake_timeout_s = opt(handshake_timeout_s, "handshake_ms", 1e-3, 0.1)
         self.handshake_attempts = int(handshake_attempts)
         self.late_tolerance_s = opt(late_tolerance_s, "late_ms", 1e-3, None)
+        if self.late_tolerance_s is not None and not self.late_tolerance_s >= 0:
+            raise ValueError(f"HIL target {url!r}: late tolerance must be >= 0 s, got {self.late_tolerance_s!r}")
         self._max_lost_given = max_lost is not None or "max_lost" in opts
         self.max_lost = int(opt(max_lost, "max_lost", 1, 50))
         self.max_outage_s = opt(max_outage_s, "max_outage_ms", 1e-3, 0.05)
@@ -522,8 +533,7 @@ class UdpRigDriver(RigDriver):
         self._dt_ns = int(h.dt_ns)
         if not self._max_lost_given:     # the outage limit in ticks: 50 ticks are only 5 ms at 10 kHz
             self.max_lost = max(50, int(math.ceil(self.max_outage_s / self.dt - 1e-9)))
-        tol = self.late_tolerance_s if self.late_tolerance_s is not None else 0.5 * self.dt
-        self._tol_ns = int(round(tol * 1e9))
+        self._tol_ns = self._tolerance_ns()
         n = self.n_iface
         self._meas = Measurement(position=np.zeros(n), force=np.zeros(n))
         self.applied_demand = np.zeros(n)
@@ -538,6 +548,12 @@ class UdpRigDriver(RigDriver):
             self._new_since_tick = 0
         self._event("hil.session", f"session 0x{self.sid:08x} with {h.name or 'target'} at {self.url}: "
                                    f"dt = {self.dt * 1e3:g} ms, n_iface = {n}, watchdog = {h.watchdog_ns * 1e-6:g} ms")
+
+    def _tolerance_ns(self) -> int:
+        """The late tolerance at the target's period [ns]: ``late_tolerance_s``, or :data:`LATE_TOLERANCE_SHARE`
+        of the period."""
+        tol = self.late_tolerance_s if self.late_tolerance_s is not None else LATE_TOLERANCE_SHARE * self.dt
+        return int(round(tol * 1e9))
 
     def _on_activate(self) -> None:
         self._pump(self.clock())                        # what queued up while inactive
