@@ -296,11 +296,7 @@ class _Spare:
 
     def close(self) -> None:
         """Let the writer go: it sees end of file and exits (finishing a file it has, first)."""
-        for f in (self.sock, self.proc.stdin):
-            try:
-                f.close()
-            except OSError:
-                pass
+        _close_quietly(self.sock, self.proc.stdin)
 
     def reap(self, timeout: float = 5.0) -> None:
         """:meth:`close`, and wait for the exit (kill after ``timeout`` s)."""
@@ -315,6 +311,16 @@ class _Spare:
         """In a forked child: close this process's copies only (the parent's writer stays the parent's)."""
         self.close()
         self.proc.returncode = 0     # not our child here: never wait for it nor warn about it
+
+
+def _close_quietly(*files: Any) -> None:
+    """Close each of ``files`` that is not None; an OSError closing one does not keep the others open."""
+    for f in files:
+        try:
+            if f is not None:
+                f.close()
+        except OSError:
+            pass
 
 
 #: the kept writer of this process (:class:`_Spare`), idle, given back by the last ``McapLogger(keep_writer=True)``
@@ -521,7 +527,6 @@ class McapLogger:
 
         # --- output file opened here so that path errors surface in the caller
         out_fd = os.open(self._path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
-        self._ready: Any = None  # where the writer says "R": its stdout pipe (a kept writer: its socket)
         self._kept: _Spare | None = None  # the kept writer this log goes through (keep_writer)
         self._kept_ready = False  # its "R" is read (wait_ready)
         try:
@@ -530,7 +535,6 @@ class McapLogger:
                 self._kept, self._proc = kept, kept.proc
             else:   # stdout: one byte "ready", then closed
                 self._proc = _writer_process(str(out_fd), stdout=subprocess.PIPE, pass_fds=(out_fd,))
-                self._ready = self._proc.stdout
         finally:
             os.close(out_fd)
         self._fd = self._proc.stdin.fileno()  # type: ignore[union-attr]
@@ -561,7 +565,7 @@ class McapLogger:
             ok = self._kept_ready = got == b"R"
             r = bool(got) or self._kept.proc.poll() is not None
         else:
-            out, self._ready = self._ready, None
+            out = self._proc.stdout  # type: ignore[union-attr]
             try:
                 r, _, _ = select.select([out], [], [], timeout)
                 ok = bool(r) and os.read(out.fileno(), 1) == b"R"
@@ -1065,13 +1069,7 @@ class McapLogger:
             if kept is not None and proc is not None:
                 self._close_kept(kept, timeout)
             elif proc is not None:
-                for f in (proc.stdin, proc.stdout, self._ready):
-                    try:
-                        if f is not None:
-                            f.close()
-                    except OSError:
-                        pass
-                self._ready = None
+                _close_quietly(proc.stdin, proc.stdout)
                 normal_priority(proc.pid)    # the run is over: its writer need not yield any more
                 try:
                     code = wait_exit(proc, timeout)
@@ -1131,13 +1129,7 @@ class McapLogger:
             self._kept.forget()                    # our copies of its pipe and socket
             self._kept = None
         if proc is not None:
-            for f in (proc.stdin, proc.stdout, self._ready):
-                try:
-                    if f is not None:
-                        f.close()  # our copy of the pipe: the writer must still see EOF
-                except OSError:
-                    pass
-            self._ready = None
+            _close_quietly(proc.stdin, proc.stdout)   # our copy of the pipe: the writer must still see EOF
             proc.returncode = 0  # not our child here: never wait for it nor warn about it
         self._fd = -1
         self._closed = True
