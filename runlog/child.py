@@ -37,9 +37,10 @@ The process
   then closes the log; it also runs in its own process group;
 * runs at SCHED_IDLE, else nice 19 (:func:`lower_priority`), and gets the normal policy
   back when the log is closed (:func:`normal_priority`, where the system allows it);
-* reads the pipe non-blocking and sleeps 5 ms when it is empty
-  (:class:`FrameReader`): a reader blocked in ``read`` is woken by every
-  write, which cost the parent 15-100 us per ``os.write`` on a VM;
+* reads the pipe non-blocking and sleeps when it is empty
+  (:class:`FrameReader`), 5 ms or the log's ``poll_s`` (a headless loop's
+  0.5 ms): a reader blocked in ``read`` is woken by every write, which cost
+  the parent 15-100 us per ``os.write`` on a VM;
 * writes, last, the ``end`` metadata: how the log ended (``closed``,
   ``exception``, ``atexit``, ``interrupted``, or ``eof`` when the pipe closed
   without a goodbye), ``ticks_written``, ``writer_seconds`` (life time of the
@@ -584,6 +585,7 @@ def write_file(out_fd: int, inp: FrameReader, ready_fd: int, at_end: bool = Fals
         cfg = json.loads(body)
         # the parent opened (and truncated) the file, so that path errors surface there
         out = McapFile(out_fd, cfg["compression"], int(cfg["chunk_size"]))
+        inp.poll = float(cfg.get("poll_s", inp.poll))     # this log's sleep on an empty pipe
         width = int(cfg["width"])
         tick_cid = out.add_channel(cfg["topic"], "cdr",
                                    out.add_schema(cfg["schema_name"], "ros2msg", cfg["schema"].encode()))

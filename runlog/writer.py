@@ -25,7 +25,7 @@ Framing (parent -> child)
 -------------------------
 Frames are ``<kind u32><length u32>`` + payload; the layout constants live
 in :mod:`runlog.child` (the only module the writer process loads). In order:
-``K_CONFIG`` (JSON: topic, schema, width, compression, chunk size),
+``K_CONFIG`` (JSON: topic, schema, width, compression, chunk size, the writer's poll),
 ``K_META`` for ``software`` (looked up once per process), ``fields`` and
 ``logger`` and the caller's records, ``K_ATTACH`` for the attachments, then
 ``K_TICKS`` batches, ``K_CHANNEL`` + ``K_JSON`` for low-rate JSON messages
@@ -93,7 +93,7 @@ from runlog.child import (FRAME, JSON_HEAD, K_ATTACH, K_CHANNEL, K_CONFIG, K_END
                           software_metadata)
 from runlog.fields import DEFAULT_SCHEMA_NAME, DEFAULT_TOPIC, Field, schema_text
 
-__all__ = ["McapLogger", "McapWriterError"]
+__all__ = ["McapLogger", "McapWriterError", "HEADLESS_POLL_S"]
 
 _CHILD = Path(__file__).resolve().with_name("child.py")
 #: the ``software`` metadata, looked up once per process: it takes 30-100 ms (importlib.metadata), which
@@ -102,6 +102,12 @@ _software = functools.cache(software_metadata)
 _MAX_FRAME = 1 << 24  # bytes of tick rows in one frame of record_rows()
 #: the most bytes of messages a logger with ``hold_messages`` holds before it writes them
 HOLD_MAX_BYTES = 64 << 10
+#: the writer's sleep on an empty pipe for a headless loop [s] (``McapLogger(poll_s=...)``): that loop
+#: makes a tick row (~250 bytes) every ~1 us, so the 1 MiB pipe is full ~5 ms after the writer last
+#: read it, and with the default 5 ms sleep the loop waited on it (the numerical case on this project's
+#: VM: 1.24x the bare step with the log on, 0.99x with it off, medians of 8 alternating runs each;
+#: 1.07x at 1 ms, 1.05x at 0.3 ms). Waking every 0.5 ms costs the writer's idle core ~1 % of its time.
+HEADLESS_POLL_S = 0.0005
 #: with a backlog held, a hand-over that finds the pipe empty offers it one write of at most this
 #: many of the oldest held bytes (at 16-row blocks of a 10 kHz tick, up to 40 MB/s; the tick makes 2)
 BACKLOG_OFFER_BYTES = 64 << 10
@@ -440,6 +446,12 @@ class McapLogger:
         callers that log run after run in one process (a study's or a sweep's
         workers); never in real time. The file, and what survives what, are
         the same.
+    poll_s : float
+        How long the writer sleeps when the pipe is empty [s] (it reads the pipe
+        non-blocking: :class:`runlog.child.FrameReader`). The default, 5 ms, wakes it
+        rarely, for a real-time loop whose cores it shares. A headless loop fills
+        the 1 MiB pipe in ~5 ms, and waited for a writer that slept: it sets
+        :data:`HEADLESS_POLL_S`. In (0, 1].
 
     Attributes
     ----------
@@ -473,6 +485,7 @@ class McapLogger:
         backlog_max_bytes: int = 0,
         hold_messages: bool = False,
         keep_writer: bool = False,
+        poll_s: float = 0.005,
     ) -> None:
         fields = list(fields)
         if not fields:
@@ -495,6 +508,8 @@ class McapLogger:
             raise ValueError("compression must be 'lz4', 'zstd' or 'none'")
         if not isinstance(backlog_max_bytes, int) or isinstance(backlog_max_bytes, bool) or backlog_max_bytes < 0:
             raise ValueError(f"backlog_max_bytes must be an int >= 0, got {backlog_max_bytes!r}")
+        if isinstance(poll_s, bool) or not isinstance(poll_s, (int, float)) or not 0 < poll_s <= 1:
+            raise ValueError(f"poll_s must be a number of seconds in (0, 1], got {poll_s!r}")
 
         self._path = Path(path)
         self._fields = tuple(fields)
@@ -549,7 +564,7 @@ class McapLogger:
 
         try:
             self._send_header(fields, topic, schema_name, compression, chunk_size, batch,
-                              metadata, config_toml, attachments)
+                              metadata, config_toml, attachments, float(poll_s))
             if wait_ready:
                 self._wait_ready(ready_timeout)
         except BaseException:
@@ -582,7 +597,7 @@ class McapLogger:
             )
 
     def _send_header(self, fields, topic, schema_name, compression, chunk_size, batch,
-                     metadata, config_toml, attachments) -> None:
+                     metadata, config_toml, attachments, poll_s) -> None:
         # header frames (buffered in the pipe while the child starts)
         schema = schema_text(fields, schema_name)
         self._send(
@@ -595,6 +610,7 @@ class McapLogger:
                     "width": self.width,
                     "compression": compression,
                     "chunk_size": int(chunk_size),
+                    "poll_s": poll_s,
                 }
             ).encode(),
         )

@@ -268,13 +268,14 @@ def run_hybrid_test(cfg: TestConfig, out_dir: str | pathlib.Path | None = None, 
     log_path = log_path_of(cfg, out_dir, log)
     if log_path is not None:
         from runlog import McapLogger
+        from runlog.writer import HEADLESS_POLL_S
         log_path.parent.mkdir(parents=True, exist_ok=True)
         logger = McapLogger(log_path, tick_fields(layout), config_toml=dump_toml(cfg),
                             attachments=rig.attachments(),
                             backlog_max_bytes=(cfg.log.backlog_mb << 20) if realtime else 0,
                             chunk_size=REALTIME_LOG_CHUNK_BYTES if realtime else 1 << 20,
                             **({"batch": REALTIME_BLOCK_TICKS, "hold_messages": True} if realtime else
-                               {"keep_writer": bool(keep_writer)}),
+                               {"keep_writer": bool(keep_writer), "poll_s": HEADLESS_POLL_S}),
                             metadata={"run": {"name": name, "rig_kind": cfg.rig.kind, "rig_url": cfg.rig.url,
                                               "realtime": str(realtime), "rig": json.dumps(rig.describe()),
                                               "y_amp_m": repr(y_amp),

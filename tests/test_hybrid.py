@@ -603,3 +603,17 @@ def test_an_unexpected_exception_is_on_record_and_raised(numerical_cfg, numerica
     assert (summary["stop_reason"], summary["message"]) == ("error", "ZeroDivisionError: a bug in the rig's code")
     events = [m for _, m in read_json_channel(log, "/events") if m["kind"] == "error"]
     assert [m["message"] for m in events] == ["ZeroDivisionError: a bug in the rig's code"]
+
+
+def test_a_headless_log_asks_its_writer_to_poll_often_a_realtime_one_does_not(numerical_cfg, numerical_p_gu,
+                                                                                 tmp_path, monkeypatch):
+    """A headless loop fills the log's pipe in milliseconds: its writer must not sleep 5 ms on it."""
+    import runlog
+    from runlog.writer import HEADLESS_POLL_S
+
+    asked = []
+    real = runlog.McapLogger
+    monkeypatch.setattr(runlog, "McapLogger", lambda *a, **k: (asked.append(k.get("poll_s")), real(*a, **k))[1])
+    run_hybrid_test(numerical_cfg("run.duration_s=0.05", "run.name=h"), tmp_path, p_gu=numerical_p_gu)
+    run_hybrid_test(numerical_cfg("run.duration_s=0.05", "run.name=r"), tmp_path, p_gu=numerical_p_gu, realtime=True)
+    assert asked == [HEADLESS_POLL_S, None] and HEADLESS_POLL_S < 0.005

@@ -1175,3 +1175,29 @@ def test_a_kept_writer_without_wait_ready_and_one_that_hangs_at_close(tmp_path):
             pass
     assert _gone(pid) and W._spare is None                            # killed, reaped, not kept
     W._drop_spare()
+
+
+def test_poll_s_is_checked_and_named(tmp_path):
+    for bad in (0, -0.001, 2.0, "0.001", True):
+        with pytest.raises(ValueError, match="poll_s"):
+            McapLogger(tmp_path / "p.mcap", FIELDS, poll_s=bad)
+
+
+def test_the_writer_sleeps_as_long_as_the_log_asks(tmp_path):
+    """The header's ``poll_s`` becomes the writer's sleep on an empty pipe, for that log only."""
+    from runlog.child import FRAME, K_CONFIG, FrameReader, write_file
+
+    r, w = os.pipe()
+    cfg = {"topic": "/ticks", "schema_name": "T", "schema": "float64 t\n", "width": 1, "compression": "none",
+           "chunk_size": 1 << 20, "poll_s": 0.0007}
+    body = json.dumps(cfg).encode()
+    os.write(w, FRAME.pack(K_CONFIG, len(body)) + body)
+    os.close(w)
+    inp = FrameReader(r)
+    assert inp.poll == 0.005                                  # the default, for a real-time loop
+    out = os.open(tmp_path / "one.mcap", os.O_WRONLY | os.O_CREAT, 0o644)
+    ready_r, ready_w = os.pipe()
+    code, ended = write_file(out, inp, ready_fd=ready_w)
+    os.close(r), os.close(ready_w), os.close(ready_r)
+    assert (code, ended) == (0, True) and inp.poll == 0.0007
+    assert read_log(tmp_path / "one.mcap").metadata["end"]["status"] == "eof"
