@@ -617,3 +617,41 @@ def test_a_headless_log_asks_its_writer_to_poll_often_a_realtime_one_does_not(nu
     run_hybrid_test(numerical_cfg("run.duration_s=0.05", "run.name=h"), tmp_path, p_gu=numerical_p_gu)
     run_hybrid_test(numerical_cfg("run.duration_s=0.05", "run.name=r"), tmp_path, p_gu=numerical_p_gu, realtime=True)
     assert asked == [HEADLESS_POLL_S, None] and HEADLESS_POLL_S < 0.005
+
+
+@pytest.mark.parametrize("compiled", [False, True])
+def test_only_a_glitch_as_long_as_hold_min_glitch_s_holds(numerical_cfg, compiled):
+    """With adaptation.hold_min_glitch_s = 3 ms (30 ticks at 10 kHz), a skip of 2 samples and a held demand
+    hold nothing; a skip of 30 holds its 30 missed ticks and hold_after_glitch_s after them."""
+    c = build_controller(numerical_cfg("adaptation.hold_after_glitch_s=0.002", "adaptation.hold_min_glitch_s=0.003",
+                                       "supervisor.p_lim=-1e-6"), compiled=compiled)
+    assert c.hold_ticks == 20 and c.hold_min_ticks == 30
+    assert c.glitch_hold_ticks(29) == 0                       # identification: never
+    c.start_adaptation(np.array([[0.5, -0.2], [0.2, 0.5]]))
+    assert [c.glitch_hold_ticks(n) for n in (0, 1, 29, 30, 31)] == [0, 0, 0, 50, 51]
+
+    def tick(k):
+        return c.step(np.full(1, 1e-3 * math.sin(300.0 * k * c.dt)), np.full(1, 0.3))
+    for k in range(500):
+        tick(k)
+    c.skip(2, np.full(1, 0.3))
+    c.hold_adaptation()
+    tick(502)
+    assert not c.supervisor.held and c.supervisor.held_ticks == 0 and c.mu_bar > 0.0
+    c.skip(30, np.full(1, 0.3))
+    theta = c.theta.copy()
+    for k in range(533, 553):
+        tick(k)
+        assert c.supervisor.held and c.mu_bar == 0.0
+    np.testing.assert_array_equal(c.theta, theta)
+    tick(553)
+    assert c.supervisor.held_ticks == 50 and not c.supervisor.held and c.mu_bar > 0.0
+
+
+def test_hold_min_glitch_s_is_checked(numerical_cfg):
+    from controller.hybrid import HybridController
+    with pytest.raises(ValueError, match="hold_min_glitch_s"):
+        numerical_cfg("adaptation.hold_min_glitch_s=-0.001")
+    c = build_controller(numerical_cfg(), compiled=False)
+    with pytest.raises(ValueError, match="hold_min_glitch_s"):
+        HybridController(c.virtual, c.omega0, c.f_ext_amp, c.dt, c.params, hold_min_glitch_s=float("nan"))
