@@ -186,7 +186,7 @@ class CompiledController(KernelOwner):
         r = self.ref
         self.dt, self.n_iface, self.omega0, self.omegas = r.dt, r.n_iface, r.omega0, r.omegas
         self.layout, self.basis, self.virtual, self.params = r.layout, r.basis, r.virtual, r.params
-        self.hold_ticks, self.hold_min_ticks = r.hold_ticks, r.hold_min_ticks
+        self.hold_ticks = r.hold_ticks
         self._fitted_at = -1              # the kernel's tick when the identifier's fit was last valid
         self._pack()
 
@@ -240,18 +240,12 @@ class CompiledController(KernelOwner):
         if self.ref.reid is not None:
             compiled("the re-identification's restart", K.restart, k)
 
-    def glitch_hold_ticks(self, missed: int = 0) -> int:
-        return self.ref.glitch_hold_ticks(missed)     # (the phase is the reference's)
-
     def skip(self, n: int, force) -> None:
-        n = int(n)
-        K.skip(self.kernel, n, np.atleast_1d(np.asarray(force, dtype=float)),
-               self.hold_ticks if self.glitch_hold_ticks(n) else 0)
+        K.skip(self.kernel, int(n), np.atleast_1d(np.asarray(force, dtype=float)), self.hold_ticks)
 
     def hold_adaptation(self) -> None:
-        n = self.glitch_hold_ticks(0)
-        if n:
-            K.hold(self.kernel, n)
+        if self.hold_ticks:
+            K.hold(self.kernel, self.hold_ticks)
 
     # -- the signals of the last tick -------------------------------------------------
     k = property(lambda self: int(self.kernel.n[K.N_K]))

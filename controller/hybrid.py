@@ -78,14 +78,6 @@ class HybridController:
         keeps ``a_mu`` and ``a_gamma``. 0: never (the paper's algorithm). The
         budget of :meth:`~controller.supervisor.PowerFlowSupervisor.hold` is
         ten such holds, refilled at ``hold_share_max`` per tick.
-    hold_min_glitch_s : float
-        Only a glitch at least this long holds the adaptation [s]: a skip of
-        that many samples without a measurement, or more (a target that held
-        its demand is a glitch of one sample). 0: every glitch holds. Over a
-        link whose target projects a late command for a few milliseconds
-        (``rig serve``'s ``target.extrapolate_s``), the short glitches are
-        covered there, and the violations that cost Algorithm 1 its gain
-        came after the long stalls only.
     hold_share_max : float
         Largest long-run share of held ticks, in [0, 1).
     reidentify : ReidentifyParams or None
@@ -107,7 +99,7 @@ class HybridController:
     def __init__(self, virtual: VirtualSubstructure, omega0: float, f_ext_amp, dt: float,
                  supervisor: SupervisorParams, supervised: bool = True, n_harmonics: int = 1,
                  peak_q: float | None = 2.0, gap_rate_cutoff_hz: float = 0.0, ramp_s: float = 0.0,
-                 hold_after_glitch_s: float = 0.0, hold_share_max: float = 0.5, hold_min_glitch_s: float = 0.0,
+                 hold_after_glitch_s: float = 0.0, hold_share_max: float = 0.5,
                  reidentify: ReidentifyParams | None = None, compensator=None,
                  passivity_alpha_max: float | None = None, f_ext_seq: np.ndarray | None = None):
         self.virtual = virtual
@@ -121,9 +113,6 @@ class HybridController:
         if not (math.isfinite(hold_after_glitch_s) and hold_after_glitch_s >= 0.0):
             raise ValueError(f"hold_after_glitch_s must be >= 0 s, got {hold_after_glitch_s!r}")
         self.hold_ticks = int(math.ceil(hold_after_glitch_s / self.dt - 1e-9))
-        if not (math.isfinite(hold_min_glitch_s) and hold_min_glitch_s >= 0.0):
-            raise ValueError(f"hold_min_glitch_s must be >= 0 s, got {hold_min_glitch_s!r}")
-        self.hold_min_ticks = max(1, int(math.ceil(hold_min_glitch_s / self.dt - 1e-9)))
         self.comp = compensator
         if compensator is not None and reidentify is not None:
             raise ValueError("reidentify: re-identifies the harmonic filter's P_gu, not a compensator's")
@@ -299,8 +288,7 @@ class HybridController:
         Algorithm 1 with the next measurement, which tells what they were
         (:meth:`_missed_power`). The adaptation then holds over the missed
         ticks and for ``hold_after_glitch_s`` after them (the rig projected or
-        held its demand meanwhile; the transient that follows is the link's),
-        when there are at least ``hold_min_glitch_s`` of them.
+        held its demand meanwhile; the transient that follows is the link's).
         The demands computed for the missed ticks are never applied (the
         target held its last demand); ``u`` is left at the last one sent.
         """
@@ -325,17 +313,6 @@ class HybridController:
         if count > 0:
             self.hold_adaptation(count)
 
-    def glitch_hold_ticks(self, missed: int = 0) -> int:
-        """The ticks a glitch of ``missed`` samples without a measurement holds the adaptation (0: none).
-
-        ``missed = 0`` is a target that held its demand: a glitch of one sample. The missed ticks are
-        held first (their Algorithm 1 comes with the next measurement), then ``hold_after_glitch_s``;
-        nothing outside the adaptation phase, or for a glitch shorter than ``hold_min_glitch_s``.
-        """
-        if self.phase != ADAPTATION or not self.hold_ticks or max(1, int(missed)) < self.hold_min_ticks:
-            return 0
-        return self.hold_ticks + int(missed)
-
     def hold_adaptation(self, missed: int = 0) -> None:
         """Hold ``theta`` and Algorithm 1 for ``hold_after_glitch_s`` from the next tick.
 
@@ -345,9 +322,8 @@ class HybridController:
         ``missed``, its missed ticks, held first (their Algorithm 1 comes with
         the next measurement).
         """
-        n = self.glitch_hold_ticks(missed)
-        if n:
-            self.supervisor.hold(n)
+        if self.phase == ADAPTATION and self.hold_ticks:
+            self.supervisor.hold(self.hold_ticks + missed)
 
     def step(self, y_exp: np.ndarray, force: np.ndarray, row: np.ndarray | None = None) -> np.ndarray:
         """Process one tick's measurement; return the actuator demand ``u`` [m].

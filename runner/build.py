@@ -52,7 +52,6 @@ def build_controller(cfg: TestConfig, compiled: bool | None = None):
         n_harmonics=cfg.adaptation.n_harmonics, peak_q=pf.q if pf.enabled else None,
         gap_rate_cutoff_hz=cfg.gap_rate.cutoff_hz, ramp_s=cfg.excitation.ramp_s,
         hold_after_glitch_s=cfg.adaptation.hold_after_glitch_s, hold_share_max=cfg.adaptation.hold_share_max,
-        hold_min_glitch_s=cfg.adaptation.hold_min_glitch_s,
         reidentify=reidentify_params(cfg),
         compensator=make_compensator(comp.kind, comp.params, cfg.virtual.n_iface, dt),
         passivity_alpha_max=pas.alpha_max if pas.enabled else None, f_ext_seq=excitation_sequence(cfg))

@@ -592,8 +592,8 @@ def _run_phase_python(rig, cmd, ctrl, rows: _Rows, pacer, n_ticks, stats, cfg: T
             if m.t - t_prev > 1.5 * dt:        # the rig's clock ran ahead (samples missed)
                 missed = int(round((m.t - t_prev) / dt)) - 1
                 n_skipped += missed
-                held = ctrl.glitch_hold_ticks(min(missed, n_ticks - 1 - ctrl.k))
                 ctrl.skip(min(missed, n_ticks - 1 - ctrl.k), m.force)
+                held = ctrl.hold_ticks if ctrl.phase == ADAPTATION else 0
                 if skips.hit(ctrl.k, missed):
                     rows.event_later(m.t, "skip", f"{missed} rig sample(s) without a measurement: virtual "
                                      "substructure advanced with the force interpolated between the measurements "

@@ -283,8 +283,6 @@ class Adaptation(Section):
                                        "target that held its demand) hold theta, a_mu and a_gamma this long "
                                        "(0: never, the paper's algorithm)", unit="s", ge=0)
     hold_share_max: float = param(0.5, "largest long-run share of held ticks", ge=0, lt=1)
-    hold_min_glitch_s: float = param(0.0, "only a glitch at least this long holds (samples without a measurement; "
-                                     "a held demand is one sample; 0: every glitch)", unit="s", ge=0)
 
 
 @dataclass(frozen=True, kw_only=True)
