@@ -152,6 +152,11 @@ def main() -> int:
         "ratio_loop_over_c_level": med(loop) / med(c),
         "ratio_loop_over_profiler_off_python_bare": med(loop) / med(py_off),
         "ratio_loop_over_profiler_off_c_level": med(loop) / med(c_off),
+        # each repeat's loop against the bare steps measured just before it: a bare step on this VM ran
+        # 1.3-1.4x slower while a process spun on the other vCPU, and as slow for seconds at a time with
+        # the other vCPU idle (the host's load), so a ratio of medians can pair a slow spell with a fast one
+        "ratio_loop_over_profiler_off_python_bare_median_of_repeats": med(x / y for x, y in zip(loop, py_off)),
+        "ratio_loop_over_profiler_off_c_level_median_of_repeats": med(x / y for x, y in zip(loop, c_off)),
         **({"live_loop_us_per_tick_median": med(live_loop), "live_loop_us_per_tick_all": [round(x, 3) for x in live_loop],
             "ratio_live_over_loop": med(live_loop) / med(loop), "live_published": live.published,
             "live_dropped": live.dropped} if live is not None else {}),
