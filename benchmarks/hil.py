@@ -302,15 +302,15 @@ def run_link(rate: float, seconds: float, watchdog_ms: float) -> dict:
             n = int(round(seconds * rate))
             cmd = Command(position_demand=np.zeros(1))
             ticks = 0
-            d.configure()
-            d.activate()
-            cpu_t0, cpu0, wall0 = _cpu_s(p.pid), time.process_time(), time.perf_counter()
             w = 2 * math.pi * 5.0                    # a 5 Hz sine in the rig's time, as the loop keeps it,
             t0 = None                                # from 0 at the first tick (the demand starts at rest)
             reaction = np.zeros(n, np.int64)         # arrival of the measurement used -> its command sent [ns]
             clock = time.perf_counter_ns
-            gc.collect()
-            gc.disable()                             # as the loop does in real time (runner.loop)
+            d.configure()
+            gc.collect()                             # before the drive is on: a collection here took over
+            gc.disable()                             # the 20 ms watchdog (as the loop does in real time)
+            d.activate()                             # the target's watchdog runs from here: the loop next
+            cpu_t0, cpu0, wall0 = _cpu_s(p.pid), time.process_time(), time.perf_counter()
             try:
                 for i in range(n):
                     m = d.read()

@@ -2,7 +2,7 @@
 """Benchmark: the run logger's cost to the loop and the writer's throughput. Prints one JSON object.
 
     python benchmarks/log.py [--ticks 600000] [--width 25] [--batch 256]
-                             [--compression lz4|zstd|none] [--rate HZ] [--out FILE]
+                             [--compression lz4|zstd|none] [--poll-ms 5] [--rate HZ] [--out FILE]
 
 Phases, each of ``--ticks`` ticks of ``t`` + ``width - 1`` random-walk doubles:
 
@@ -58,7 +58,7 @@ def throughput(a, fields, walk, out: str) -> dict:
     """Phase 1: record() cost, end-to-end throughput, file size, the child's rate, read time."""
     pc = time.perf_counter
     t_open = pc()
-    lg = McapLogger(out, fields, batch=a.batch, compression=a.compression)
+    lg = McapLogger(out, fields, batch=a.batch, compression=a.compression, poll_s=a.poll_ms * 1e-3)
     t_start = pc()
     rec = lg.record
     rows = [tuple(r) for r in walk.tolist()]
@@ -106,7 +106,7 @@ def rows_handover(a, fields, walk, out: str) -> dict:
     pc = time.perf_counter
     n = a.ticks - a.ticks % a.batch
     block = np.empty((a.batch, a.width))
-    lg = McapLogger(out, fields, batch=a.batch, compression=a.compression)
+    lg = McapLogger(out, fields, batch=a.batch, compression=a.compression, poll_s=a.poll_ms * 1e-3)
     spent = 0.0
     for j in range(0, n, a.batch):
         block[:, 0] = np.arange(j, j + a.batch) * 1e-4
@@ -141,7 +141,7 @@ def writer_alone(a, fields, walk, out: str) -> dict:
 def worst_block(a, fields, walk, out: str) -> dict:
     """Phase 4: every record() timed, paced or burst."""
     pc = time.perf_counter
-    lg = McapLogger(out, fields, batch=a.batch, compression=a.compression)
+    lg = McapLogger(out, fields, batch=a.batch, compression=a.compression, poll_s=a.poll_ms * 1e-3)
     rec = lg.record
     rows = [tuple(r) for r in walk.tolist()]
     worst = [0.0, 0.0]  # calls that only pack / calls that also write a batch to the pipe
@@ -179,6 +179,9 @@ def main(argv=None) -> int:
     ap.add_argument("--width", type=int, default=25, help="float64 values per tick, t included")
     ap.add_argument("--batch", type=int, default=256, help="ticks per pipe write")
     ap.add_argument("--compression", default="lz4", choices=["lz4", "zstd", "none"])
+    ap.add_argument("--poll-ms", type=float, default=5.0,
+                    help="the writer's sleep on an empty pipe [ms] (5: the default and real time; a headless "
+                         "run of the runner uses 0.5)")
     ap.add_argument("--rate", type=float, default=0.0,
                     help="pace the worst-block phase at this tick rate [Hz] (0: as fast as possible)")
     ap.add_argument("--out", default="", help="keep the phase-1 log here")
@@ -201,6 +204,7 @@ def main(argv=None) -> int:
             "width": a.width,
             "batch": a.batch,
             "compression": a.compression,
+            "writer_poll_ms": a.poll_ms,
         }
         res.update(throughput(a, fields, walk, a.out or os.path.join(tmp, "throughput.mcap")))
         res.update(rows_handover(a, fields, walk, os.path.join(tmp, "rows.mcap")))
