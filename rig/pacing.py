@@ -28,6 +28,21 @@ Overrun policy
       the loop stops through its safe-stop path. The tick that trips is
       recorded first.
 
+Phase
+    A machine's periodic interrupt (a VM's timer tick: ~25-30 us every 4 ms
+    on this project's VM) phase-locks to a schedule whose period divides its
+    own: when it falls on the deadlines it makes one tick in 40 late at
+    10 kHz (p99 lateness 13-27 us) for as long as the run lasts, and when it
+    falls between them, while the pacer spins, it costs nothing (p99
+    0.1-0.3 us). So when :data:`DODGE_COUNT` ticks in a row of those late by
+    :data:`DODGE_LATE_S` or more fall within :data:`DODGE_WINDOW_S` (or 12
+    periods, if longer), the schedule moves on by half a period (one period
+    is 1.5 periods long) and :attr:`Pacer.phase_shifts` counts it;
+    ``dodge=False`` keeps the schedule. (Measured with a bare pacer at 10 kHz,
+    twenty alternating 2 s runs each way: p99 lateness over 1 us in one run
+    of twenty with it (3.9 us), in four without it (1.7-14.3 us); the median
+    0.11 us both ways, p99.9 no different.)
+
 Per-tick lateness and compute time live in preallocated numpy blocks (no
 allocation on the hot path except one block every ``block`` ticks);
 :meth:`Pacer.stats` summarizes them.
@@ -44,7 +59,15 @@ import numpy as np
 
 from rig.driver import SafetyStop
 
-__all__ = ["Pacer", "TickTiming", "OverrunStop", "BlockArray", "summary_us", "pin_cpu", "unpin", "pinned"]
+__all__ = ["Pacer", "TickTiming", "OverrunStop", "BlockArray", "summary_us", "pin_cpu", "unpin", "pinned",
+           "DODGE_LATE_S", "DODGE_COUNT", "DODGE_WINDOW_S"]
+
+#: a tick this late [s] or more counts towards a stall on the deadlines (the module docstring's "Phase")
+DODGE_LATE_S = 5e-6
+#: this many such ticks within DODGE_WINDOW_S [s] move the schedule on by half a period: a 4 ms interrupt
+#: on the deadlines makes 10 in 40 ms; this VM's other stalls ~0.2-1 (5-25 a second)
+DODGE_COUNT = 6
+DODGE_WINDOW_S = 0.04
 
 
 class OverrunStop(SafetyStop):
@@ -189,6 +212,9 @@ class Pacer:
         the HIL emulator reads its socket there, so that a datagram is read
         when it arrives, not at the next deadline.
     block : per-tick records grow by blocks of this many ticks.
+    dodge : move the schedule on by half a period when late ticks recur at a
+        fixed spacing (see the module docstring: a periodic interrupt on the
+        deadlines).
 
     See the module docstring for the overrun policy.
     """
@@ -197,7 +223,7 @@ class Pacer:
                  tolerance_s: float | None = None,
                  clock: Callable[[], int] = time.perf_counter_ns,
                  sleep: Callable[[float], None] = time.sleep, poll: Callable[[], None] | None = None,
-                 block: int = 1 << 16):
+                 block: int = 1 << 16, dodge: bool = True):
         if not rate_hz > 0:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz!r}")
         if spin_s < 0:
@@ -221,6 +247,9 @@ class Pacer:
         # one spin iteration costs well over 10 ns; a clock that does not advance is a bug
         self._max_iter = 10_000_000 + self._spin_ns // 10
         self._block = block
+        self.dodge = bool(dodge)
+        self._dodge_ns = int(round(DODGE_LATE_S * 1e9))
+        self._dodge_window = max(12, int(round(DODGE_WINDOW_S * self.rate_hz)))   # [ticks]
         self.timing = TickTiming()
         self._t0: int | None = None
         self._reset_counters()
@@ -231,6 +260,9 @@ class Pacer:
         self.skipped_total = 0       # deadlines passed over without a tick
         self.consecutive = 0         # current run of late ticks
         self.max_consecutive = 0     # longest run of late ticks seen
+        self.phase_shifts = 0        # times the schedule moved on by half a period (dodge)
+        self._late_ks = [-(1 << 62)] * DODGE_COUNT   # the last ticks late by DODGE_LATE_S (a ring)
+        self._late_i = 0
         self._k_next = 0
         self._t_start = 0
         self._lateness = BlockArray(np.int64, self._block)
@@ -309,6 +341,8 @@ class Pacer:
             start = self._sleep_until(due) if behind < 0 else now
             lateness = start - due
             late = lateness > self._tol_ns
+            if lateness >= self._dodge_ns and self.dodge:
+                self._periodic_stall(k)
         self._k_next = k + 1
         self._t_start = start
         self.ticks += 1
@@ -331,6 +365,16 @@ class Pacer:
         else:
             self.consecutive = 0
         return tm
+
+    def _periodic_stall(self, k: int) -> None:
+        """Tick ``k`` was late by a stall: DODGE_COUNT of them within the window move the schedule on."""
+        ks, i = self._late_ks, self._late_i
+        ks[i] = k
+        self._late_i = i = (i + 1) % DODGE_COUNT
+        if k - ks[i] <= self._dodge_window:          # ks[i]: the oldest of the last DODGE_COUNT
+            self._t0 += self._period_int // 2          # every later deadline half a period on
+            self.phase_shifts += 1
+            ks[:] = [-(1 << 62)] * DODGE_COUNT
 
     def mark_done(self) -> None:
         """Record the compute time of the current tick (from :meth:`wait`'s return to now)."""
@@ -357,6 +401,7 @@ class Pacer:
             "overruns": self.overruns,
             "skipped_total": self.skipped_total,
             "max_consecutive_overruns": self.max_consecutive,
+            "phase_shifts": self.phase_shifts,
             "tolerance_us": round(self.tolerance_s * 1e6, 3),
             "spin_us": round(self.spin_s * 1e6, 3),
             "lateness": summary_us(lat),

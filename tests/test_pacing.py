@@ -249,3 +249,42 @@ def test_pinned_pins_the_process_and_gives_its_cpus_back():
     previous, note = pin_cpu(cpu + 1000)
     assert previous is None and "may run on CPUs" in note and os.sched_getaffinity(0) == before
     assert pin_cpu(-1) == (None, "not pinned") and os.sched_getaffinity(0) == before
+
+
+class StallClock(FakeClock):
+    """A FakeClock frozen for ``stall_ns`` every ``every_ns`` from ``first_ns`` on (a VM's timer tick)."""
+
+    def __init__(self, first_ns: int, every_ns: int, stall_ns: int, t0: int = 1_000_000_000):
+        super().__init__(t0)
+        self.first, self.every, self.stall = first_ns, every_ns, stall_ns
+
+    def clock(self) -> int:
+        into = (self.now - self.first) % self.every
+        if self.now >= self.first and into < self.stall:
+            self.now += self.stall - into            # the process did not run meanwhile
+        return self.now
+
+
+@pytest.mark.parametrize("dodge", [True, False])
+def test_a_periodic_stall_on_the_deadlines_is_dodged_by_half_a_period(dodge):
+    """A 25 us stall every 4 ms starting 5 us before every 40th deadline of a 10 kHz schedule: without the
+    dodge each of those ticks is 20 us late for the whole run; with it the schedule moves on by half a
+    period after DODGE_COUNT of them, and the stall falls between two deadlines from then on."""
+    from rig.pacing import DODGE_COUNT
+    fc = StallClock(first_ns=1_004_000_000 - 5_000, every_ns=4_000_000, stall_ns=25_000)   # from deadline 40
+    p = Pacer(10_000.0, clock=fc.clock, sleep=fc.sleep, spin_s=0.0, dodge=dodge, max_consecutive_overruns=10)
+    p.start()
+    for _ in range(4000):
+        p.wait()
+        fc.advance(3e-6)
+        p.mark_done()
+    lat = p.lateness_ns()
+    late = np.flatnonzero(lat >= 5_000)
+    assert (p.ticks, p.skipped_total, p.overruns) == (4000, 0, 0)   # within tolerance: late, not overruns
+    assert np.all(lat >= 0)
+    if dodge:
+        assert p.phase_shifts == 1 and late.tolist() == [40 * j for j in range(1, DODGE_COUNT + 1)]
+        assert np.all(lat[late] == 20_000) and p.stats()["phase_shifts"] == 1
+        assert p.deadline_ns(3999) == 1_000_000_000 + 3999 * 100_000 + 50_000
+    else:
+        assert p.phase_shifts == 0 and late.tolist() == list(range(40, 4000, 40))
