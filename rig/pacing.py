@@ -212,9 +212,9 @@ class Pacer:
         the HIL emulator reads its socket there, so that a datagram is read
         when it arrives, not at the next deadline.
     block : per-tick records grow by blocks of this many ticks.
-    dodge : move the schedule on by half a period when late ticks recur at a
-        fixed spacing (see the module docstring: a periodic interrupt on the
-        deadlines).
+    dodge : move the schedule on by half a period when stalls keep landing
+        on the deadlines (:data:`DODGE_COUNT` ticks late by :data:`DODGE_LATE_S`
+        within :data:`DODGE_WINDOW_S`; the module docstring's "Phase").
 
     See the module docstring for the overrun policy.
     """

@@ -105,8 +105,9 @@ HOLD_MAX_BYTES = 64 << 10
 #: the writer's sleep on an empty pipe for a headless loop [s] (``McapLogger(poll_s=...)``): that loop
 #: makes a tick row (~250 bytes) every ~1 us, so the 1 MiB pipe is full ~5 ms after the writer last
 #: read it, and with the default 5 ms sleep the loop waited on it (the numerical case on this project's
-#: VM: 1.24x the bare step with the log on, 0.99x with it off, medians of 8 alternating runs each;
-#: 1.07x at 1 ms, 1.05x at 0.3 ms). Waking every 0.5 ms costs the writer's idle core ~1 % of its time.
+#: VM, each run against the bare step measured beside it, medians of 8 alternating runs: 1.40x with the
+#: log at 5 ms, 1.08x at 0.5 ms, 1.00x without the log; 1.07x at 1 ms and 1.05x at 0.3 ms in another
+#: round). Waking every 0.5 ms costs the writer's idle core ~1 % of its time.
 HEADLESS_POLL_S = 0.0005
 #: with a backlog held, a hand-over that finds the pipe empty offers it one write of at most this
 #: many of the oldest held bytes (at 16-row blocks of a 10 kHz tick, up to 40 MB/s; the tick makes 2)
