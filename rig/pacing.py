@@ -81,13 +81,16 @@ class TickTiming:
     ``k`` is the index of the deadline served (``t0 + k * period``),
     ``lateness_s`` the tick's start time minus its deadline (after a skip:
     minus the first missed deadline), ``skipped`` the number of deadlines
-    passed over at this tick, ``late`` whether the tick counts as an overrun.
+    passed over at this tick, ``late`` whether the tick counts as an overrun,
+    ``shifted`` whether the schedule moved on by half a period after it (the
+    module docstring's "Phase").
     """
 
     k: int = -1
     lateness_s: float = 0.0
     skipped: int = 0
     late: bool = False
+    shifted: bool = False
 
 
 class BlockArray:
@@ -325,6 +328,7 @@ class Pacer:
         now = self._clock()
         behind = now - due
         skipped = 0
+        shifted = False
         if behind > self._period_int:
             # more than one period late: skip to the next deadline in the future
             n = int(behind // P) + 1
@@ -342,14 +346,14 @@ class Pacer:
             lateness = start - due
             late = lateness > self._tol_ns
             if lateness >= self._dodge_ns and self.dodge:
-                self._periodic_stall(k)
+                shifted = self._periodic_stall(k)
         self._k_next = k + 1
         self._t_start = start
         self.ticks += 1
         self._lateness.append(lateness)
         self._compute.append(-1)
         tm = self.timing
-        tm.k, tm.lateness_s, tm.skipped, tm.late = k, lateness * 1e-9, skipped, late
+        tm.k, tm.lateness_s, tm.skipped, tm.late, tm.shifted = k, lateness * 1e-9, skipped, late, shifted
         if skipped:
             self.skipped_total += skipped
         if late:
@@ -366,8 +370,8 @@ class Pacer:
             self.consecutive = 0
         return tm
 
-    def _periodic_stall(self, k: int) -> None:
-        """Tick ``k`` was late by a stall: DODGE_COUNT of them within the window move the schedule on."""
+    def _periodic_stall(self, k: int) -> bool:
+        """Tick ``k`` was late by a stall: DODGE_COUNT of them within the window move the schedule on (True)."""
         ks, i = self._late_ks, self._late_i
         ks[i] = k
         self._late_i = i = (i + 1) % DODGE_COUNT
@@ -375,6 +379,8 @@ class Pacer:
             self._t0 += self._period_int // 2          # every later deadline half a period on
             self.phase_shifts += 1
             ks[:] = [-(1 << 62)] * DODGE_COUNT
+            return True
+        return False
 
     def mark_done(self) -> None:
         """Record the compute time of the current tick (from :meth:`wait`'s return to now)."""

@@ -40,7 +40,7 @@ import numpy as np
 from controller.record import ADAPTATION, IDENTIFICATION, STOPPED
 from rig.driver import Command, DriverError, Episode, RigDriver, SafetyStop, Status, episode_samples
 from rig.limits import FORCE, POSITION, VELOCITY, limit_flags_py
-from rig.pacing import pin_cpu, unpin
+from rig.pacing import DODGE_COUNT, DODGE_LATE_S, DODGE_WINDOW_S, pin_cpu, unpin
 from runner.build import build_controller, make_rig, p_gu_of, tick_fields, warm_kernels, with_identification_error
 from runner.metrics import metrics_for, y_amp_vir
 from testconfig import TestConfig, dump_toml
@@ -413,6 +413,18 @@ def _live_model(cfg: TestConfig, rig) -> tuple[str | None, str | None]:
     return path, getattr(cfg.rig.drive_params, "joint", None)
 
 
+def _pacing_events(rows: _Rows, timing, t: float) -> None:
+    """The pacer's skip-ahead and its move of the schedule at this tick, as events at rig time ``t`` [s]."""
+    lateness = timing.lateness_s
+    if timing.skipped:
+        rows.event_later(t, "overrun", f"tick {lateness * 1e6:.0f} us late: {timing.skipped} deadline(s) skipped, "
+                         "no catch-up burst", skipped=timing.skipped, lateness_s=lateness)
+    if timing.shifted:
+        rows.event_later(t, "phase_shift", f"tick {lateness * 1e6:.0f} us late, {DODGE_COUNT} ticks late by "
+                         f"{DODGE_LATE_S * 1e6:g} us or more within {DODGE_WINDOW_S * 1e3:g} ms: stalls keep landing "
+                         "on the deadlines, the schedule moved on by half a period", lateness_s=lateness)
+
+
 def _identified(controller, logger, t: float) -> np.ndarray:
     """P_gu fitted from the identification phase; logged on /identification with H_u and the fit quality."""
     p_gu, H = controller.identifier.result()
@@ -506,10 +518,8 @@ def _run_phase_compiled(rig, ctrl, rows: _Rows, pacer, n_ticks, stats, cfg, prog
             if pacer is not None and due:
                 timing = pacer.wait()
                 lateness = timing.lateness_s
-                if timing.skipped:           # on record once this tick's command is out
-                    rows.event_later(rig.read().t, "overrun", f"tick {lateness * 1e6:.0f} us late: "
-                                     f"{timing.skipped} deadline(s) skipped, no catch-up burst",
-                                     skipped=timing.skipped, lateness_s=lateness)
+                if timing.skipped or timing.shifted:     # on record once this tick's command is out
+                    _pacing_events(rows, timing, rig.read().t)
                 free = rows.free()[:1]
             elif pacer is not None:          # the block before stopped without a tick (a noise block, an
                 free = free[:1]              # event due): this deadline's tick, and its lateness, are still to come
@@ -579,10 +589,8 @@ def _run_phase_python(rig, cmd, ctrl, rows: _Rows, pacer, n_ticks, stats, cfg: T
             if pacer is not None:
                 timing = pacer.wait()
                 lateness = timing.lateness_s
-                if timing.skipped:                # every skip-ahead is on record (once the command is out)
-                    rows.event_later(rig.read().t, "overrun", f"tick {lateness * 1e6:.0f} us late: "
-                                     f"{timing.skipped} deadline(s) skipped, no catch-up burst",
-                                     skipped=timing.skipped, lateness_s=lateness)
+                if timing.skipped or timing.shifted:     # every one on record (once the command is out)
+                    _pacing_events(rows, timing, rig.read().t)
             m = read()                         # a HIL target's sample: waits for it (the clock master)
             t0 = perf()                        # the tick's compute starts with its measurement in hand
             if m.status & stale_flag:          # no new sample in time: hold the demand

@@ -617,3 +617,25 @@ def test_a_headless_log_asks_its_writer_to_poll_often_a_realtime_one_does_not(nu
     run_hybrid_test(numerical_cfg("run.duration_s=0.05", "run.name=h"), tmp_path, p_gu=numerical_p_gu)
     run_hybrid_test(numerical_cfg("run.duration_s=0.05", "run.name=r"), tmp_path, p_gu=numerical_p_gu, realtime=True)
     assert asked == [HEADLESS_POLL_S, None] and HEADLESS_POLL_S < 0.005
+
+
+def test_in_real_time_every_move_of_the_pacers_schedule_is_an_event(numerical_cfg, numerical_p_gu, tmp_path,
+                                                                    monkeypatch):
+    """A move of the schedule by half a period (rig.pacing, "Phase") is on record in /events, each one."""
+    import rig.pacing as RP
+    from runlog import read_json_channel
+    real_wait = RP.Pacer.wait
+
+    def wait(self):
+        tm = real_wait(self)
+        if tm.k in (100, 300):                     # as if stalls had kept landing on these deadlines
+            tm.shifted = True
+        return tm
+    monkeypatch.setattr(RP.Pacer, "wait", wait)
+    monkeypatch.setattr(RP.Pacer, "_periodic_stall", lambda self, k: False)   # no move of a busy machine's own
+    cfg = numerical_cfg("run.dt=1e-3", "run.duration_s=0.5", "run.name=rt_shift",
+                        "realtime.max_consecutive_overruns=1000000000")
+    res = run_hybrid_test(cfg, tmp_path, p_gu=numerical_p_gu, realtime=True)
+    assert res.stop_reason == "completed", res.message
+    shifts = [m for _, m in read_json_channel(res.log_path, "/events") if m["kind"] == "phase_shift"]
+    assert len(shifts) == 2 and "half a period" in shifts[0]["message"]
