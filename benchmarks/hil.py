@@ -179,7 +179,7 @@ def floor_target(rate: float, seconds: float, work_us: float = 0.0) -> int:
             drain()
 
     pacer = Pacer(rate, spin_s=_SPIN_NS * 1e-9, max_consecutive_overruns=n + 1, clock=clock, sleep=sleep,
-                  poll=drain)
+                  poll=drain, dodge=False)                 # as rig serve's target
     without = 0
     gc.disable()
     cpu0, wall0 = time.process_time(), time.perf_counter()
