@@ -34,7 +34,7 @@ Phase
     own: when it falls on the deadlines it makes one tick in 40 late at
     10 kHz (p99 lateness 13-27 us) for as long as the run lasts, and when it
     falls between them, while the pacer spins, it costs nothing (p99
-    0.1-0.3 us). So when :data:`DODGE_COUNT` ticks in a row of those late by
+    0.1-0.3 us). So when the last :data:`DODGE_COUNT` ticks late by
     :data:`DODGE_LATE_S` or more fall within :data:`DODGE_WINDOW_S` (or 12
     periods, if longer), the schedule moves on by half a period (one period
     is 1.5 periods long) and :attr:`Pacer.phase_shifts` counts it;
@@ -264,8 +264,7 @@ class Pacer:
         self.consecutive = 0         # current run of late ticks
         self.max_consecutive = 0     # longest run of late ticks seen
         self.phase_shifts = 0        # times the schedule moved on by half a period (dodge)
-        self._late_ks = [-(1 << 62)] * DODGE_COUNT   # the last ticks late by DODGE_LATE_S (a ring)
-        self._late_i = 0
+        self._forget_stalls()
         self._k_next = 0
         self._t_start = 0
         self._lateness = BlockArray(np.int64, self._block)
@@ -370,6 +369,10 @@ class Pacer:
             self.consecutive = 0
         return tm
 
+    def _forget_stalls(self) -> None:
+        self._late_ks = [-(1 << 62)] * DODGE_COUNT   # the last ticks late by DODGE_LATE_S (a ring)
+        self._late_i = 0
+
     def _periodic_stall(self, k: int) -> bool:
         """Tick ``k`` was late by a stall: DODGE_COUNT of them within the window move the schedule on (True)."""
         ks, i = self._late_ks, self._late_i
@@ -378,7 +381,7 @@ class Pacer:
         if k - ks[i] <= self._dodge_window:          # ks[i]: the oldest of the last DODGE_COUNT
             self._t0 += self._period_int // 2          # every later deadline half a period on
             self.phase_shifts += 1
-            ks[:] = [-(1 << 62)] * DODGE_COUNT
+            self._forget_stalls()
             return True
         return False
 
