@@ -288,3 +288,26 @@ def test_a_periodic_stall_on_the_deadlines_is_dodged_by_half_a_period(dodge):
         assert p.deadline_ns(3999) == 1_000_000_000 + 3999 * 100_000 + 50_000
     else:
         assert p.phase_shifts == 0 and late.tolist() == list(range(40, 4000, 40))
+
+
+def test_rig_serve_keeps_one_period_between_samples_through_a_stall_on_its_deadlines():
+    """rig serve's pacer (Emulator._session_pacer, target.spin_s as configured, draining the link while
+    it spins) does not move its schedule: the same stall as above makes every 40th sample 20 us late,
+    and every sample stays on the grid of one period from the first."""
+    from rig.hil.target.serve import Emulator
+    fc = StallClock(first_ns=1_004_000_000 - 5_000, every_ns=4_000_000, stall_ns=25_000)
+    e = Emulator(lambda: None, clock=fc.clock, quiet=True)
+    e.dt = 1e-4
+    e._poll_sleep = fc.sleep
+    e._drain = lambda: fc.advance(1e-6)              # a drain of the socket while spinning: 1 us
+    p = e._session_pacer()
+    assert p.spin_s == e.settings.spin_s > 0
+    p.start()
+    for _ in range(4000):
+        p.wait()
+        fc.advance(3e-6)
+        p.mark_done()
+    lat = p.lateness_ns()
+    assert p.phase_shifts == 0 and p.stats()["phase_shifts"] == 0
+    assert np.flatnonzero(lat >= 5_000).tolist() == list(range(40, 4000, 40))
+    assert p.deadline_ns(3999) == 1_000_000_000 + 3999 * 100_000

@@ -312,14 +312,20 @@ class Emulator:
         if not stepped:
             pacer.mark_done()
 
+    def _session_pacer(self) -> Pacer:
+        """The pacer of a session: the rig's ``dt``, ``target.spin_s``, sleeping and spinning on the link.
+
+        ``dodge=False``: the samples keep one period apart. This target's lateness is mostly its own drain
+        of a command that came just before a deadline (5-20 us), not a stall phase-locked to the deadlines,
+        and the pacer's half-period move (:mod:`rig.pacing`, "Phase") fired 5-840 times a 16 s session on it.
+        """
+        st = self.settings
+        return Pacer(1.0 / self.dt, spin_s=st.spin_s, max_consecutive_overruns=st.max_consecutive_overruns,
+                     clock=self.clock, sleep=self._poll_sleep, poll=self._drain, dodge=False)
+
     def _session(self) -> None:
         s = self.session
-        st = self.settings
-        # dodge=False: the samples keep one period apart. This target's lateness is mostly its own drain
-        # of a command that came just before a deadline (5-20 us), not a stall phase-locked to the deadlines,
-        # and the pacer's half-period move (rig.pacing, "Phase") fired 5-840 times a 16 s session on it
-        pacer = Pacer(1.0 / self.dt, spin_s=st.spin_s, max_consecutive_overruns=st.max_consecutive_overruns,
-                      clock=self.clock, sleep=self._poll_sleep, poll=self._drain, dodge=False)
+        pacer = self._session_pacer()
         check_every = max(1, int(0.01 / self.dt))
         self.stepped_samples = 0
         self._off_schedule = False
