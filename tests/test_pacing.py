@@ -265,20 +265,30 @@ class StallClock(FakeClock):
         return self.now
 
 
+def deadline_stall() -> StallClock:
+    """A 25 us stall every 4 ms, starting 5 us before every 40th deadline of a 10 kHz schedule from 1 s."""
+    return StallClock(first_ns=1_004_000_000 - 5_000, every_ns=4_000_000, stall_ns=25_000)
+
+
+def run_ticks(p: Pacer, fc: FakeClock, n: int = 4000, work_s: float = 3e-6) -> np.ndarray:
+    """``n`` ticks of ``work_s`` each on ``p``; their lateness [ns]."""
+    p.start()
+    for _ in range(n):
+        p.wait()
+        fc.advance(work_s)
+        p.mark_done()
+    return p.lateness_ns()
+
+
 @pytest.mark.parametrize("dodge", [True, False])
 def test_a_periodic_stall_on_the_deadlines_is_dodged_by_half_a_period(dodge):
     """A 25 us stall every 4 ms starting 5 us before every 40th deadline of a 10 kHz schedule: without the
     dodge each of those ticks is 20 us late for the whole run; with it the schedule moves on by half a
     period after DODGE_COUNT of them, and the stall falls between two deadlines from then on."""
     from rig.pacing import DODGE_COUNT
-    fc = StallClock(first_ns=1_004_000_000 - 5_000, every_ns=4_000_000, stall_ns=25_000)   # from deadline 40
+    fc = deadline_stall()
     p = Pacer(10_000.0, clock=fc.clock, sleep=fc.sleep, spin_s=0.0, dodge=dodge, max_consecutive_overruns=10)
-    p.start()
-    for _ in range(4000):
-        p.wait()
-        fc.advance(3e-6)
-        p.mark_done()
-    lat = p.lateness_ns()
+    lat = run_ticks(p, fc)
     late = np.flatnonzero(lat >= 5_000)
     assert (p.ticks, p.skipped_total, p.overruns) == (4000, 0, 0)   # within tolerance: late, not overruns
     assert np.all(lat >= 0)
@@ -295,19 +305,14 @@ def test_rig_serve_keeps_one_period_between_samples_through_a_stall_on_its_deadl
     it spins) does not move its schedule: the same stall as above makes every 40th sample 20 us late,
     and every sample stays on the grid of one period from the first."""
     from rig.hil.target.serve import Emulator
-    fc = StallClock(first_ns=1_004_000_000 - 5_000, every_ns=4_000_000, stall_ns=25_000)
+    fc = deadline_stall()
     e = Emulator(lambda: None, clock=fc.clock, quiet=True)
     e.dt = 1e-4
     e._poll_sleep = fc.sleep
     e._drain = lambda: fc.advance(1e-6)              # a drain of the socket while spinning: 1 us
     p = e._session_pacer()
     assert p.spin_s == e.settings.spin_s > 0
-    p.start()
-    for _ in range(4000):
-        p.wait()
-        fc.advance(3e-6)
-        p.mark_done()
-    lat = p.lateness_ns()
+    lat = run_ticks(p, fc)
     assert p.phase_shifts == 0 and p.stats()["phase_shifts"] == 0
     assert np.flatnonzero(lat >= 5_000).tolist() == list(range(40, 4000, 40))
     assert p.deadline_ns(3999) == 1_000_000_000 + 3999 * 100_000
