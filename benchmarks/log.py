@@ -54,11 +54,17 @@ def _walk(width: int, n: int = 4096) -> np.ndarray:
     return np.cumsum(rng.normal(size=(n, width - 1)) * 1e-3, axis=0)
 
 
+def _logger(a, fields, out: str) -> McapLogger:
+    """The logger every phase that goes through the writer process opens (``--batch``, ``--compression``,
+    ``--poll-ms``)."""
+    return McapLogger(out, fields, batch=a.batch, compression=a.compression, poll_s=a.poll_ms * 1e-3)
+
+
 def throughput(a, fields, walk, out: str) -> dict:
     """Phase 1: record() cost, end-to-end throughput, file size, the child's rate, read time."""
     pc = time.perf_counter
     t_open = pc()
-    lg = McapLogger(out, fields, batch=a.batch, compression=a.compression, poll_s=a.poll_ms * 1e-3)
+    lg = _logger(a, fields, out)
     t_start = pc()
     rec = lg.record
     rows = [tuple(r) for r in walk.tolist()]
@@ -106,7 +112,7 @@ def rows_handover(a, fields, walk, out: str) -> dict:
     pc = time.perf_counter
     n = a.ticks - a.ticks % a.batch
     block = np.empty((a.batch, a.width))
-    lg = McapLogger(out, fields, batch=a.batch, compression=a.compression, poll_s=a.poll_ms * 1e-3)
+    lg = _logger(a, fields, out)
     spent = 0.0
     for j in range(0, n, a.batch):
         block[:, 0] = np.arange(j, j + a.batch) * 1e-4
@@ -141,7 +147,7 @@ def writer_alone(a, fields, walk, out: str) -> dict:
 def worst_block(a, fields, walk, out: str) -> dict:
     """Phase 4: every record() timed, paced or burst."""
     pc = time.perf_counter
-    lg = McapLogger(out, fields, batch=a.batch, compression=a.compression, poll_s=a.poll_ms * 1e-3)
+    lg = _logger(a, fields, out)
     rec = lg.record
     rows = [tuple(r) for r in walk.tolist()]
     worst = [0.0, 0.0]  # calls that only pack / calls that also write a batch to the pipe
