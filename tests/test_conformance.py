@@ -341,10 +341,18 @@ def _disabled_not_counted(self, sup, data, addr, now):
         self.counters["commands_received"] = n0
 
 
-def _held_on_enable_sample(self, sup, position, force, rig_status, t, now):
-    if self.state == TargetState.ENABLED and self.k_sent + 1 == self.enable_k:
-        self.enable_k -= 1
-    return sup(position, force, rig_status, t, now)
+def _held_on_enable_sample(self, sup, position, force, rig_status, t, now, last_drain=None):
+    def off_by_one():
+        if self.state == TargetState.ENABLED and self.k_sent + 1 == self.enable_k:
+            self.enable_k -= 1
+
+    def drain():                                  # (an ENABLE read in the drain inside measure)
+        r = last_drain()
+        off_by_one()
+        return r
+
+    off_by_one()
+    return sup(position, force, rig_status, t, now, None if last_drain is None else drain)
 
 
 def _sticky_saturation(self, sup, now):
@@ -384,10 +392,10 @@ def _estop_ignored_when_disabled(self, sup, trip, flags, reason, now, immediate=
     return sup(trip, flags, reason, now, immediate)
 
 
-def _no_ramp_end_status(self, sup, position, force, rig_status, t, now):
+def _no_ramp_end_status(self, sup, *args):
     self._was_ramping = self.state == TargetState.RAMPING
     try:
-        return sup(position, force, rig_status, t, now)
+        return sup(*args)
     finally:
         self._was_ramping = False
 
@@ -431,8 +439,8 @@ def _bye_ack_says_enabled(self, sup, msg, now, result=Result.OK, reason=""):
     return sup(msg, now, result, reason)
 
 
-def _held_counted_when_ramping(self, sup, position, force, rig_status, t, now):
-    r = sup(position, force, rig_status, t, now)
+def _held_counted_when_ramping(self, sup, *args):
+    r = sup(*args)
     if self.state == TargetState.RAMPING:
         self.counters["samples_without_command"] += 1
     return r
@@ -486,8 +494,8 @@ BROKEN: dict[str, Broken] = {b_name: b for b_name, b in {
     "seq-skips": Broken("wire-seq", "the target's seq skips a value every 50 packets",
                         _session(_next_seq=_skip_seq)),
     "t-sample-off": Broken("wire-samples", "t_sample_ns is 5 us late",
-                           _session(measure=lambda self, sup, pos, force, st, t, now: sup(pos, force, st, t + 5000,
-                                                                                         now))),
+                           _session(measure=lambda self, sup, pos, force, st, t, *rest: sup(pos, force, st, t + 5000,
+                                                                                           *rest))),
     "stamp-at-sample": Broken("arrival", "datagrams are read and stamped only at each sample (issue 11, 8)",
                               setup=_stamp_at_sample),
     "target-type-foreign": Broken("validation", "a packet of a target type counts as foreign",

@@ -395,6 +395,106 @@ def test_a_late_repeat_is_counted_late_and_told_apart_from_a_late_answer():
     assert summary["late_repeats"] == 1 and summary["counters"]["commands_late"] == 2
 
 
+def test_an_answer_read_in_measure_s_last_drain_is_on_time_and_used_for_its_sample():
+    """``Session.measure``'s ``last_drain`` runs after the sample's checks and before the MEASUREMENT is
+    decided: an answer to the last sample read there is not late, the MEASUREMENT does not say the
+    demand is held, it echoes the answer, and its send time and the answer's dwell are the drain's
+    clock. The same answer read after the MEASUREMENT went out is late."""
+    for in_drain in (True, False):
+        s, h = opened()
+        tick(s, 0)
+        s.datagram(h.enable(0), HOST, 10)
+        take(s)
+        tick(s, 1 * MS)                                         # sample 1 sent
+        answer = h.command(2 * MS + 100, 1, [1e-4])            # sent 0.1 us after sample 2
+
+        def drain():
+            s.datagram(answer, HOST, 2 * MS + 300)               # read 0.3 us after the checks' clock
+            return 2 * MS + 500
+        s.measure([0.0], [0.0], 0, 2 * MS, 2 * MS, drain if in_drain else None)
+        if not in_drain:
+            s.datagram(answer, HOST, 2 * MS + 300)
+        s.shape(2 * MS)
+        m, = [m for m, _, _ in take(s) if m.msg_type == MsgType.MEASUREMENT]
+        assert m.sample == 2
+        if in_drain:
+            assert s.counters["commands_late"] == 0 and s.counters["samples_without_command"] == 0
+            assert not m.status & Status.DEMAND_HELD
+            assert (m.t_send_ns, m.echo_seq, m.echo_dwell_ns) == (2 * MS + 500, h.seq, 200)
+            assert s.demand == pytest.approx([1e-4])               # the answer to 1 is applied over 2 -> 3
+        else:
+            assert s.counters["commands_late"] == 1 and s.counters["samples_without_command"] == 1
+            assert m.status & Status.DEMAND_HELD and m.t_send_ns == 2 * MS
+
+
+class _TickLink:
+    """A link for :meth:`Emulator._tick`: what was queued is handed over when drained; what is sent is kept."""
+
+    def __init__(self, clock):
+        self.clock, self.queued, self.sent = clock, [], []
+
+    def drain(self, handle):
+        queued, self.queued = self.queued, []
+        for data in queued:
+            handle(data, HOST, self.clock())
+
+    def flush(self, now_ns):
+        pass
+
+    def send(self, data, addr):
+        self.sent.append(bytes(data))
+
+    reply = send
+
+
+def test_rig_serve_reads_an_answer_that_comes_while_the_rig_is_read_before_it_sends_the_next_sample():
+    """``rig serve``'s sample drains the link after the rig is read (``Session.measure``'s ``last_drain``):
+    a host whose answer to sample k arrives while the target reads the rig for k + 1 is on time every
+    sample. Drained before the rig is read, as before, every one of those answers was late."""
+    from types import SimpleNamespace
+
+    from rig.driver import Command
+    from rig.hil.target.serve import Emulator
+
+    now = [0]
+
+    def clock():
+        now[0] += 1_000                                      # 1 us a call
+        return now[0]
+    s, h = opened()
+    s.datagram(h.enable(0), HOST, 10)
+    take(s)
+    e = Emulator(lambda: None, clock=clock, quiet=True)
+    link = e.link = _TickLink(clock)
+    e.session, e.cmd = s, Command(position_demand=np.zeros(1), enable=False)
+    written = []
+
+    class Rig:
+        def read(self):                                      # the host answers the last sample meanwhile
+            if s.k_sent >= 0:
+                link.queued.append(h.command(now[0], s.k_sent, [1e-5 * s.k_sent]))
+            return SimpleNamespace(position=np.zeros(1), force=np.zeros(1), status=0, t=now[0] * 1e-9)
+
+        def write(self, cmd):
+            written.append(cmd.position_demand[0])
+
+        def events(self):
+            return []
+    e.rig = Rig()
+    pacer = SimpleNamespace(wait=lambda: None, mark_done=lambda: None)
+    for _ in range(50):
+        e._tick(pacer)
+    c = s.counters
+    assert s.k_sent == 49 and c["commands_received"] == 49                   # samples 0-49, answers to 0-48
+    assert c["commands_late"] == 0 and c["samples_without_command"] == 0
+    meas = [P.unpack(d) for d in link.sent if P.peek_header(d).msg_type == MsgType.MEASUREMENT]
+    assert [m.sample for m in meas] == list(range(50))
+    assert all(not m.status & Status.DEMAND_HELD for m in meas[1:])
+    assert all(m.echo_dwell_ns >= 0 for m in meas)
+    # each sample's answer, read while the next one was taken, is applied from that one on
+    assert written[2:] == pytest.approx([1e-5 * (k - 1) for k in range(2, 50)], abs=1e-15)
+
+
 def test_measure_queues_the_measurement_and_shape_then_sets_the_demand_as_sample_does():
     """``rig serve`` sends a sample's MEASUREMENT between :meth:`Session.measure` and
     :meth:`Session.shape`: the packet is complete before the demand is shaped, and the pair decides

@@ -235,6 +235,11 @@ class Emulator:
     def _drain(self) -> None:
         self.link.drain(self._datagram)
 
+    def _last_drain(self) -> int:
+        """The drain just before a MEASUREMENT is packed; the clock after it [ns] (its send time)."""
+        self.link.drain(self._datagram)
+        return self.clock()
+
     def _poll_sleep(self, seconds: float) -> None:
         """The pacer's sleep: wait on the socket, handle what arrives."""
         if self.link.wait(seconds):
@@ -263,8 +268,14 @@ class Emulator:
                 return
 
     def _tick(self, pacer: Pacer) -> None:
-        """One sample: wait for it (the pacer's deadline, or in stepped timing the host's answer), drain
-        the link, read the rig, the session's step, send, write the rig."""
+        """One sample: wait for it (the pacer's deadline, or in stepped timing the host's answer), read
+        the rig, check the sample, drain the link, send the MEASUREMENT, shape the demand, write the rig.
+
+        The link is drained after the rig is read and the sample checked, just before the MEASUREMENT
+        is decided and packed (:meth:`Session.measure`'s ``last_drain``): an answer that comes in while
+        the rig is read is on time, and the window in which an answer is late though it came before
+        the MEASUREMENT went out is the packing alone.
+        """
         s = self.session
         stepped = self._stepped and s.awaits_answer
         if stepped:
@@ -276,13 +287,13 @@ class Emulator:
                 pacer.rebase()
                 self._off_schedule = False
             pacer.wait()
-        self._drain()
         clock, link = self.clock, self.link
         now = clock()
         link.flush(now)
         rig = self.rig
         m = rig.read()
-        s.measure(m.position.tolist(), m.force.tolist(), int(m.status), int(round(m.t * 1e9)), now)
+        s.measure(m.position.tolist(), m.force.tolist(), int(m.status), int(round(m.t * 1e9)), now,
+                  self._last_drain)
         out = s.outbox                       # the MEASUREMENT goes out before the demand is shaped
         for data, addr, reply in out:        # and the rig steps: the host's answer is due one period on
             if reply:

@@ -585,7 +585,8 @@ class Session:
         self.measure(position, force, rig_status, t_sample_ns, now_ns)
         return self.shape(now_ns)
 
-    def measure(self, position: list, force: list, rig_status: int, t_sample_ns: int, now_ns: int) -> None:
+    def measure(self, position: list, force: list, rig_status: int, t_sample_ns: int, now_ns: int,
+                last_drain: Callable[[], int] | None = None) -> None:
         """Sample k = :attr:`k_sent` + 1 was taken: check it, put its MEASUREMENT in the outbox.
 
         Parameters
@@ -593,7 +594,14 @@ class Session:
         position, force : the measured position [m] and force [N], one float per DOF.
         rig_status : the rig's own :class:`rig.driver.Status` flags (its interlocks trip the session).
         t_sample_ns : the rig's time of the sample [ns].
-        now_ns : the target's clock now [ns] (the MEASUREMENT's send time, the command's dwell).
+        now_ns : the target's clock now [ns] (the checks' time; without ``last_drain`` also the
+            MEASUREMENT's send time and the end of the command's dwell).
+        last_drain : called after the sample's checks, just before the MEASUREMENT is decided (demand
+            held or not) and packed; returns the clock after it [ns], the MEASUREMENT's send time. A
+            target drains its link here (handing each datagram to :meth:`datagram`), so that an answer
+            that arrives while the rig is read and the sample checked is on time, as the protocol
+            counts it (``commands_late``: older than the newest sample *sent* when it arrived).
+            None: the caller drained before the rig was read.
 
         Then :meth:`shape` the demand for the coming period.
         """
@@ -611,6 +619,8 @@ class Session:
             self.state = self.ramp_end
             self._log(f"ramp done at sample {k}: {self.state.name.lower()}")
             self._status(now_ns, reason=self.reason or "disabled")
+        if last_drain is not None:
+            now_ns = last_drain()
         status = self.status_word() | (rig_status & _TRIP_FLAGS)
         if not self.shaper.pending and self.state == TargetState.ENABLED and k > self.enable_k:
             self.counters["samples_without_command"] += 1
