@@ -300,14 +300,16 @@ class McapFile:
         data = b"".join(self._c_out)
         name = self.compression.encode()
         t0, t1 = max(self._c_t0, 0), self._c_t1
+        c_size, c_crc, c_index = self._c_size, self._c_crc, self._c_index
+        self._new_chunk()            # before the write: a failed write (a full disk) leaves no flushed compressor
         length = 8 + 8 + 8 + 4 + 4 + len(name) + 8 + len(data)
-        head = (_CHUNK_HEAD.pack(0x06, length, t0, t1, self._c_size, self._c_crc)
+        head = (_CHUNK_HEAD.pack(0x06, length, t0, t1, c_size, c_crc)
                 + _U32.pack(len(name)) + name + _U64.pack(len(data)))
         start = self.pos
         chunk_length = len(head) + len(data)
         parts, offsets, at = [head, data], {}, start + chunk_length
-        for cid in sorted(self._c_index):
-            entries = np.concatenate(self._c_index[cid]).astype("<u8", copy=False)
+        for cid in sorted(c_index):
+            entries = np.concatenate(c_index[cid]).astype("<u8", copy=False)
             rec = _INDEX_HEAD.pack(0x07, 2 + 4 + entries.nbytes, cid, entries.nbytes) + entries.tobytes()
             offsets[cid] = at
             at += len(rec)
@@ -316,8 +318,7 @@ class McapFile:
         self._chunk_indexes.append(ChunkIndex(
             message_start_time=t0, message_end_time=t1, chunk_start_offset=start, chunk_length=chunk_length,
             message_index_offsets=offsets, message_index_length=at - start - chunk_length,
-            compression=self.compression, compressed_size=len(data), uncompressed_size=self._c_size))
-        self._new_chunk()
+            compression=self.compression, compressed_size=len(data), uncompressed_size=c_size))
 
     def _counted(self, cid: int, n: int, t0: int, t1: int) -> int:
         """Count ``n`` messages of channel ``cid`` between log times ``t0`` and ``t1``; the first sequence."""
@@ -629,6 +630,10 @@ def write_file(out_fd: int, inp: FrameReader, ready_fd: int, at_end: bool = Fals
                     break
             else:
                 raise ValueError(f"protocol error: unknown frame kind {kind}")
+    except OSError as e:  # the file's own write failed (a full disk, a lost mount): no traceback of ours
+        error = f"{type(e).__name__}: {e}"
+        print(f"MCAP writer: writing the log failed at byte {out.pos if out is not None else 0}: {error}",
+              file=sys.stderr, flush=True)
     except Exception as e:  # finish the file with what we have
         import traceback
 
@@ -645,9 +650,15 @@ def write_file(out_fd: int, inp: FrameReader, ready_fd: int, at_end: bool = Fals
             if error:
                 end["writer_error"] = error
             try:
-                out.add_metadata("end", end)
-            finally:
-                out.finish()
+                try:
+                    out.add_metadata("end", end)
+                finally:
+                    out.finish()
+            except OSError as e:             # (the write that failed above fails again): the file stays cut short
+                error = error or f"{type(e).__name__}: {e}"
+                print(f"MCAP writer: the log could not be finished ({type(e).__name__}: {e}); it ends at byte "
+                      f"{out.pos} without its summary (readable up to its last whole chunk)",
+                      file=sys.stderr, flush=True)
         os.close(out_fd)
     return (1 if error else 0), (eof or bool(error))
 

@@ -1201,3 +1201,49 @@ def test_the_writer_sleeps_as_long_as_the_log_asks(tmp_path):
     os.close(r), os.close(ready_w), os.close(ready_r)
     assert (code, ended) == (0, True) and inp.poll == 0.0007
     assert read_log(tmp_path / "one.mcap").metadata["end"]["status"] == "eof"
+
+
+def test_a_full_disk_ends_the_writer_with_its_error_named_and_the_file_read_to_its_last_chunk(tmp_path, monkeypatch,
+                                                                                               capsys):
+    """The disk fills mid-log (the file's writes fail with ENOSPC from the 10th kB on): the writer
+    exits 1 with the error named in one line of its stderr (before, finishing the file flushed the
+    failed chunk's compressor again: "ValueError: No compression context supplied" hid it), and the
+    file reads as an unfinished log: every tick of its complete chunks, in order, and nothing else."""
+    import errno
+
+    from runlog.child import FRAME, K_CONFIG, K_TICKS, FrameReader, write_file
+
+    r, w = os.pipe()
+    cfg = {"topic": "/ticks", "schema_name": "T", "schema": "float64 t\n", "width": 1, "compression": "lz4",
+           "chunk_size": 4096}
+    body = json.dumps(cfg).encode()
+    t = np.arange(4000) * 1e-4
+    frames = [FRAME.pack(K_CONFIG, len(body)) + body]
+    for part in np.split(t, 40):
+        frames.append(FRAME.pack(K_TICKS, part.nbytes) + part.astype("<f8").tobytes())
+    os.write(w, b"".join(frames))                 # 33 kB: within the pipe's buffer
+    os.close(w)
+    path = tmp_path / "full.mcap"
+    out = os.open(path, os.O_WRONLY | os.O_CREAT, 0o644)
+    real, left = os.writev, [10_000]
+
+    def writev(fd, views):
+        n = sum(len(v) for v in views)
+        if fd == out:
+            if n > left[0]:
+                left[0] = 0                       # full: every write from here fails
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+            left[0] -= n
+        return real(fd, views)
+    monkeypatch.setattr(os, "writev", writev)
+    ready_r, ready_w = os.pipe()
+    code, ended = write_file(out, FrameReader(r), ready_fd=ready_w)
+    monkeypatch.undo()
+    os.close(r), os.close(ready_w), os.close(ready_r)
+    err = capsys.readouterr().err
+    assert (code, ended) == (1, True)
+    assert "No space left on device" in err and "compression context" not in err and "Traceback" not in err
+    log = read_log(path, topic="/ticks")
+    assert not log.complete
+    got = np.concatenate([np.ravel(v) for v in log.ticks.values()])
+    assert 0 < got.size < t.size and np.array_equal(got, t[: got.size])
