@@ -630,9 +630,9 @@ def write_file(out_fd: int, inp: FrameReader, ready_fd: int, at_end: bool = Fals
                     break
             else:
                 raise ValueError(f"protocol error: unknown frame kind {kind}")
-    except OSError as e:  # the file's own write failed (a full disk, a lost mount): no traceback of ours
+    except OSError as e:  # a system call failed (the file's write: a full disk, a lost mount): no traceback of ours
         error = f"{type(e).__name__}: {e}"
-        print(f"MCAP writer: writing the log failed at byte {out.pos if out is not None else 0}: {error}",
+        print(f"MCAP writer: {error} (the log stops at byte {out.pos if out is not None else 0})",
               file=sys.stderr, flush=True)
     except Exception as e:  # finish the file with what we have
         import traceback
