@@ -573,6 +573,8 @@ def write_file(out_fd: int, inp: FrameReader, ready_fd: int, at_end: bool = Fals
     tick_cid, width = 0, 0
     end: dict[str, Any] | None = None
     error = ""
+    io_error = ""          # an OSError of the loop or of finishing (a full disk): one line on stderr, no traceback
+    unfinished = False     # finishing the file failed: no summary
     eof = False
     t0_ns = time.time_ns()
     try:
@@ -630,10 +632,8 @@ def write_file(out_fd: int, inp: FrameReader, ready_fd: int, at_end: bool = Fals
                     break
             else:
                 raise ValueError(f"protocol error: unknown frame kind {kind}")
-    except OSError as e:  # a system call failed (the file's write: a full disk, a lost mount): no traceback of ours
-        error = f"{type(e).__name__}: {e}"
-        print(f"MCAP writer: {error} (the log stops at byte {out.pos if out is not None else 0})",
-              file=sys.stderr, flush=True)
+    except OSError as e:  # a system call failed (the file's write: a full disk, a lost mount): reported below
+        error = io_error = f"{type(e).__name__}: {e}"
     except Exception as e:  # finish the file with what we have
         import traceback
 
@@ -655,10 +655,13 @@ def write_file(out_fd: int, inp: FrameReader, ready_fd: int, at_end: bool = Fals
                 finally:
                     out.finish()
             except OSError as e:             # (the write that failed above fails again): the file stays cut short
-                error = error or f"{type(e).__name__}: {e}"
-                print(f"MCAP writer: the log could not be finished ({type(e).__name__}: {e}); it ends at byte "
-                      f"{out.pos} without its summary (readable up to its last whole chunk)",
-                      file=sys.stderr, flush=True)
+                io_error = io_error or f"{type(e).__name__}: {e}"
+                error = error or io_error
+                unfinished = True
+        if io_error:
+            print(f"MCAP writer: {io_error}; the log ends at byte {out.pos if out is not None else 0}"
+                  + (" without its summary (readable up to its last whole chunk)" if unfinished else ""),
+                  file=sys.stderr, flush=True)
         os.close(out_fd)
     return (1 if error else 0), (eof or bool(error))
 

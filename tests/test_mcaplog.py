@@ -1243,6 +1243,7 @@ def test_a_full_disk_ends_the_writer_with_its_error_named_and_the_file_read_to_i
     err = capsys.readouterr().err
     assert (code, ended) == (1, True)
     assert "No space left on device" in err and "compression context" not in err and "Traceback" not in err
+    assert err.count("MCAP writer:") == 1                     # the error once, with where the file ends
     log = read_log(path, topic="/ticks")
     assert not log.complete
     got = np.concatenate([np.ravel(v) for v in log.ticks.values()])
