@@ -236,8 +236,8 @@ class Emulator:
         self.link.drain(self._datagram)
 
     def _last_drain(self) -> int:
-        """The drain just before a MEASUREMENT is packed; the clock after it [ns] (its send time)."""
-        self.link.drain(self._datagram)
+        """:meth:`_drain` just before a MEASUREMENT is packed; the clock after it [ns] (its send time)."""
+        self._drain()
         return self.clock()
 
     def _poll_sleep(self, seconds: float) -> None:
