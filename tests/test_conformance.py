@@ -341,7 +341,7 @@ def _disabled_not_counted(self, sup, data, addr, now):
         self.counters["commands_received"] = n0
 
 
-def _held_on_enable_sample(self, sup, position, force, rig_status, t, now, last_drain=None):
+def _held_on_enable_sample(self, sup, position, force, rig_status, t, now, last_drain=None, pending=None):
     def off_by_one():
         if self.state == TargetState.ENABLED and self.k_sent + 1 == self.enable_k:
             self.enable_k -= 1
@@ -352,7 +352,7 @@ def _held_on_enable_sample(self, sup, position, force, rig_status, t, now, last_
         return r
 
     off_by_one()
-    return sup(position, force, rig_status, t, now, None if last_drain is None else drain)
+    return sup(position, force, rig_status, t, now, None if last_drain is None else drain, pending)
 
 
 def _sticky_saturation(self, sup, now):

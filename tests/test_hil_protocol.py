@@ -5,6 +5,7 @@ from __future__ import annotations
 import pathlib
 import re
 import struct
+import time
 import zlib
 
 import numpy as np
@@ -425,6 +426,102 @@ def test_an_answer_read_in_measure_s_last_drain_is_on_time_and_used_for_its_samp
         else:
             assert s.counters["commands_late"] == 1 and s.counters["samples_without_command"] == 1
             assert m.status & Status.DEMAND_HELD and m.t_send_ns == 2 * MS
+
+
+def test_an_answer_that_comes_while_the_measurement_is_packed_is_read_and_the_packet_packed_again():
+    """``Session.measure``'s ``pending`` is asked once the MEASUREMENT is packed: a datagram that came
+    meanwhile is read (``last_drain`` again) and the packet packed again, so that an answer that came
+    while it was packed is on time and the MEASUREMENT says so. The packet not sent gives its seq back:
+    a STATUS that a datagram read there causes goes out first, and the seqs stay contiguous. A socket
+    that never empties is polled at most ``RECHECKS`` times; without ``pending`` the answer is late."""
+    from rig.hil.target.session import RECHECKS
+
+    for poll in (True, False):
+        s, h = opened()
+        tick(s, 0)
+        s.datagram(h.enable(0), HOST, 10)
+        take(s)
+        _, m1, _ = tick(s, 1 * MS)                                # sample 1 sent
+        answer = h.command(2 * MS + 100, 1, [1e-4])
+        drains = []
+
+        def drain():
+            drains.append(len(drains))
+            if len(drains) == 2:                                 # it came while the packet was packed
+                s.datagram(answer, HOST, 2 * MS + 700)
+            return 2 * MS + 500 + 1000 * (len(drains) - 1)
+        s.measure([0.0], [0.0], 0, 2 * MS, 2 * MS, drain, (lambda: len(drains) < 2) if poll else None)
+        if not poll:
+            s.datagram(answer, HOST, 2 * MS + 700)
+        s.shape(2 * MS)
+        m, = [m for m, _, _ in take(s) if m.msg_type == MsgType.MEASUREMENT]
+        assert m.sample == 2 and P.seq_diff(m.seq, m1.seq) == 1
+        if poll:
+            assert len(drains) == 2
+            assert s.counters["commands_late"] == 0 and s.counters["samples_without_command"] == 0
+            assert not m.status & Status.DEMAND_HELD
+            assert (m.t_send_ns, m.echo_seq, m.echo_dwell_ns) == (2 * MS + 1500, h.seq, 800)
+            assert s.demand == pytest.approx([1e-4])
+        else:
+            assert len(drains) == 1 and s.counters["commands_late"] == 1
+            assert m.status & Status.DEMAND_HELD and m.t_send_ns == 2 * MS + 500
+
+    # a DISABLE read in the second drain: its STATUS first, then the MEASUREMENT of the new state
+    s, h = opened()
+    tick(s, 0)
+    s.datagram(h.enable(0), HOST, 10)
+    take(s)
+    _, m1, _ = tick(s, 1 * MS)
+    n = [0]
+
+    def drain_disable():
+        n[0] += 1
+        if n[0] == 2:
+            s.datagram(h.disable(2 * MS + 200, ramp_ns=0), HOST, 2 * MS + 300)
+        return 2 * MS + 400
+    s.measure([0.0], [0.0], 0, 2 * MS, 2 * MS, drain_disable, lambda: n[0] < 2)
+    s.shape(2 * MS)
+    out = [m for m, _, _ in take(s)]
+    assert [m.msg_type for m in out] == [MsgType.STATUS, MsgType.MEASUREMENT]
+    assert [P.seq_diff(m.seq, m1.seq) for m in out] == [1, 2]
+    assert out[1].state == s.state != TargetState.ENABLED
+
+    # a flood: polled RECHECKS times, then sent as it stands
+    s, h = opened()
+    tick(s, 0)
+    calls = []
+    s.measure([0.0], [0.0], 0, MS, MS, lambda: calls.append(1) or MS + 100, lambda: True)
+    assert len(calls) == RECHECKS + 1
+    assert [m.msg_type for m, _, _ in take(s)] == [MsgType.MEASUREMENT]
+
+
+def test_the_link_tells_a_queued_datagram_without_reading_it():
+    """``UdpLink.pending``: False on an empty socket, True once a datagram is queued (and still True:
+    nothing is read), False again once drained; a socket that cannot be polled says False."""
+    import socket
+
+    from rig.hil.target.link import UdpLink
+
+    link = UdpLink.bind("127.0.0.1", 0)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        assert not link.pending()
+        tx.sendto(b"x", link.address)
+        deadline = time.monotonic() + 2.0
+        while not link.pending() and time.monotonic() < deadline:
+            time.sleep(0.001)
+        assert link.pending() and link.pending()
+        got = []
+        link.drain(lambda data, addr, now: got.append(bytes(data)))
+        assert got == [b"x"] and not link.pending()
+    finally:
+        tx.close()
+        link.close()
+
+    class NoFileno:
+        def setblocking(self, flag):
+            pass
+    assert UdpLink(NoFileno()).pending() is False
 
 
 class _TickLink:

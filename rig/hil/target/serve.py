@@ -272,9 +272,11 @@ class Emulator:
         the rig, check the sample, drain the link, send the MEASUREMENT, shape the demand, write the rig.
 
         The link is drained after the rig is read and the sample checked, just before the MEASUREMENT
-        is decided and packed (:meth:`Session.measure`'s ``last_drain``): an answer that comes in while
-        the rig is read is on time, and the window in which an answer is late though it came before
-        the MEASUREMENT went out is the packing alone.
+        is decided and packed (:meth:`Session.measure`'s ``last_drain``), and polled once it is packed
+        (``pending``: a datagram that came meanwhile is read and the packet packed again): an answer
+        that comes in while the rig is read, or while the MEASUREMENT is packed, is on time, and the
+        window in which an answer is late though it came before the MEASUREMENT went out is from
+        that poll to the send.
         """
         s = self.session
         stepped = self._stepped and s.awaits_answer
@@ -293,7 +295,7 @@ class Emulator:
         rig = self.rig
         m = rig.read()
         s.measure(m.position.tolist(), m.force.tolist(), int(m.status), int(round(m.t * 1e9)), now,
-                  self._last_drain)
+                  self._last_drain, getattr(link, "pending", None))
         out = s.outbox                       # the MEASUREMENT goes out before the demand is shaped
         for data, addr, reply in out:        # and the rig steps: the host's answer is due one period on
             if reply:

@@ -48,12 +48,15 @@ from rig.hil.protocol import MsgType, ProtocolError, Result, TargetState, Trip
 from rig.hil.target.shaping import DemandFault, Ramp, Shaper, ramp_samples
 from rig.limits import FORCE, POSITION, Limits, limit_flags_py
 
-__all__ = ["Session", "SessionParams", "TargetLimits", "ANNOUNCE_EVERY", "ENABLED_STATES"]
+__all__ = ["Session", "SessionParams", "TargetLimits", "ANNOUNCE_EVERY", "ENABLED_STATES", "RECHECKS"]
 
 #: the drive is on in these states
 ENABLED_STATES = (TargetState.ENABLED, TargetState.RAMPING)
 #: samples between repetitions of a trip STATUS the host has not reacted to
 ANNOUNCE_EVERY = 10
+#: times :meth:`Session.measure` packs a MEASUREMENT again for datagrams that came while it was packed
+#: (bounded: a flood cannot hold the sample)
+RECHECKS = 2
 _DEMAND_HELD = int(Status.DEMAND_HELD)
 _TRIP_FLAGS = P.TRIP_FLAGS
 _ENABLED = int(Status.ENABLED)
@@ -586,7 +589,7 @@ class Session:
         return self.shape(now_ns)
 
     def measure(self, position: list, force: list, rig_status: int, t_sample_ns: int, now_ns: int,
-                last_drain: Callable[[], int] | None = None) -> None:
+                last_drain: Callable[[], int] | None = None, pending: Callable[[], bool] | None = None) -> None:
         """Sample k = :attr:`k_sent` + 1 was taken: check it, put its MEASUREMENT in the outbox.
 
         Parameters
@@ -602,6 +605,11 @@ class Session:
             that arrives while the rig is read and the sample checked is on time, as the protocol
             counts it (``commands_late``: older than the newest sample *sent* when it arrived).
             None: the caller drained before the rig was read.
+        pending : with ``last_drain``, asked once the MEASUREMENT is packed: whether a datagram came
+            meanwhile (a poll of the socket, no read). If so, ``last_drain`` runs again and the packet
+            is packed again (at most :data:`RECHECKS` times), so that an answer is late only if it
+            came between that poll and the send, not while the packet was packed (2-3 us at 10 kHz
+            on the development VM). None: no second look.
 
         Then :meth:`shape` the demand for the coming period.
         """
@@ -621,23 +629,41 @@ class Session:
             self._status(now_ns, reason=self.reason or "disabled")
         if last_drain is not None:
             now_ns = last_drain()
-        status = self.status_word() | (rig_status & _TRIP_FLAGS)
-        if not self.shaper.pending and self.state == TargetState.ENABLED and k > self.enable_k:
+        for attempt in range(RECHECKS + 1):
+            seq = self.tx_seq
+            data, held = self._measurement(k, now_ns, t_sample_ns, rig_status, position, force)
+            if pending is None or last_drain is None or attempt == RECHECKS or not pending():
+                break
+            # a datagram came while the packet was packed: read it (its answer is on time) and pack
+            # again; the packet not sent gives its seq back, so that a STATUS the datagram causes goes
+            # out first with the next seq, the MEASUREMENT after it with the one after
+            self.tx_seq = seq
+            now_ns = last_drain()
+        if held:
             self.counters["samples_without_command"] += 1
+        self._send(data)
+        self.k_sent = k
+        self.prev_pos, self.prev_force = position, force
+
+    def _measurement(self, k: int, now_ns: int, t_sample_ns: int, rig_status: int, position: list,
+                     force: list) -> tuple[bytes, bool]:
+        """MEASUREMENT ``k`` as it stands at ``now_ns`` [ns] (its send time), and whether it holds the demand.
+
+        Nothing but :attr:`tx_seq` changes here: :meth:`measure` may pack it again.
+        """
+        status = self.status_word() | (rig_status & _TRIP_FLAGS)
+        held = not self.shaper.pending and self.state == TargetState.ENABLED and k > self.enable_k
+        if held:
             status |= _DEMAND_HELD           # the demand is projected or held from this sample on
         mp = self._mpack
         dwell = now_ns - self.echo_rx_ns if self.echo_t else 0
         if mp is not None:
-            data = mp.pack(self._next_seq(), now_ns, k, t_sample_ns, self.echo_t, dwell, self.echo_seq, status,
-                           self.state, self.counters["commands_late"], position, force, self.demand)
-        else:                                # (no session: only tests sample an idle session)
-            data = P.pack_measurement(self.sid, self._next_seq(), now_ns, sample=k, t_sample_ns=t_sample_ns,
-                                      echo_t_ns=self.echo_t, echo_dwell_ns=dwell, echo_seq=self.echo_seq,
-                                      status=status, state=self.state, commands_late=self.counters["commands_late"],
-                                      position=position, force=force, demand=self.demand)
-        self._send(data)
-        self.k_sent = k
-        self.prev_pos, self.prev_force = position, force
+            return mp.pack(self._next_seq(), now_ns, k, t_sample_ns, self.echo_t, dwell, self.echo_seq, status,
+                           self.state, self.counters["commands_late"], position, force, self.demand), held
+        return P.pack_measurement(self.sid, self._next_seq(), now_ns, sample=k, t_sample_ns=t_sample_ns,
+                                  echo_t_ns=self.echo_t, echo_dwell_ns=dwell, echo_seq=self.echo_seq,
+                                  status=status, state=self.state, commands_late=self.counters["commands_late"],
+                                  position=position, force=force, demand=self.demand), held  # (tests: no session)
 
     def shape(self, now_ns: int) -> bool:
         """After :meth:`measure`: set :attr:`demand` for the coming period [m]; return the drive's enable.
