@@ -431,7 +431,7 @@ def test_an_answer_read_in_measure_s_last_drain_is_on_time_and_used_for_its_samp
 def test_an_answer_that_comes_while_the_measurement_is_packed_is_read_and_the_packet_packed_again():
     """``Session.measure``'s ``pending`` is asked once the MEASUREMENT is packed: a datagram that came
     meanwhile is read (``last_drain`` again) and the packet packed again, so that an answer that came
-    while it was packed is on time and the MEASUREMENT says so. The packet not sent gives its seq back:
+    while it was packed is on time and the MEASUREMENT says so. Its seq is taken when it is sent:
     a STATUS that a datagram read there causes goes out first, and the seqs stay contiguous. A socket
     that never empties is polled at most ``RECHECKS`` times; without ``pending`` the answer is late."""
     from rig.hil.target.session import RECHECKS
@@ -537,6 +537,9 @@ class _TickLink:
 
     def flush(self, now_ns):
         pass
+
+    def pending(self):
+        return bool(self.queued)
 
     def send(self, data, addr):
         self.sent.append(bytes(data))

@@ -295,7 +295,7 @@ class Emulator:
         rig = self.rig
         m = rig.read()
         s.measure(m.position.tolist(), m.force.tolist(), int(m.status), int(round(m.t * 1e9)), now,
-                  self._last_drain, getattr(link, "pending", None))
+                  self._last_drain, link.pending)
         out = s.outbox                       # the MEASUREMENT goes out before the demand is shaped
         for data, addr, reply in out:        # and the rig steps: the host's answer is due one period on
             if reply:

@@ -629,18 +629,18 @@ class Session:
             self._status(now_ns, reason=self.reason or "disabled")
         if last_drain is not None:
             now_ns = last_drain()
+        recheck = pending if last_drain is not None else None
         for attempt in range(RECHECKS + 1):
-            seq = self.tx_seq
             data, held = self._measurement(k, now_ns, t_sample_ns, rig_status, position, force)
-            if pending is None or last_drain is None or attempt == RECHECKS or not pending():
+            if recheck is None or attempt == RECHECKS or not recheck():
                 break
             # a datagram came while the packet was packed: read it (its answer is on time) and pack
-            # again; the packet not sent gives its seq back, so that a STATUS the datagram causes goes
-            # out first with the next seq, the MEASUREMENT after it with the one after
-            self.tx_seq = seq
+            # again; the seq is taken only when the packet is sent, so a STATUS the datagram causes
+            # goes out first with the next seq, the MEASUREMENT after it with the one after
             now_ns = last_drain()
         if held:
             self.counters["samples_without_command"] += 1
+        self._next_seq()
         self._send(data)
         self.k_sent = k
         self.prev_pos, self.prev_force = position, force
@@ -649,7 +649,8 @@ class Session:
                      force: list) -> tuple[bytes, bool]:
         """MEASUREMENT ``k`` as it stands at ``now_ns`` [ns] (its send time), and whether it holds the demand.
 
-        Nothing but :attr:`tx_seq` changes here: :meth:`measure` may pack it again.
+        It carries the next seq, :attr:`tx_seq`, which :meth:`measure` takes when it sends it; nothing
+        changes here, so :meth:`measure` may pack it again.
         """
         status = self.status_word() | (rig_status & _TRIP_FLAGS)
         held = not self.shaper.pending and self.state == TargetState.ENABLED and k > self.enable_k
@@ -658,9 +659,9 @@ class Session:
         mp = self._mpack
         dwell = now_ns - self.echo_rx_ns if self.echo_t else 0
         if mp is not None:
-            return mp.pack(self._next_seq(), now_ns, k, t_sample_ns, self.echo_t, dwell, self.echo_seq, status,
+            return mp.pack(self.tx_seq, now_ns, k, t_sample_ns, self.echo_t, dwell, self.echo_seq, status,
                            self.state, self.counters["commands_late"], position, force, self.demand), held
-        return P.pack_measurement(self.sid, self._next_seq(), now_ns, sample=k, t_sample_ns=t_sample_ns,
+        return P.pack_measurement(self.sid, self.tx_seq, now_ns, sample=k, t_sample_ns=t_sample_ns,
                                   echo_t_ns=self.echo_t, echo_dwell_ns=dwell, echo_seq=self.echo_seq,
                                   status=status, state=self.state, commands_late=self.counters["commands_late"],
                                   position=position, force=force, demand=self.demand), held  # (tests: no session)
